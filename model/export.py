@@ -1,0 +1,125 @@
+"""The one TorchScript export and the one load.
+
+TorchScript is deprecated upstream; it stays behind these two functions so that a
+``torch.export`` path can replace it without touching callers. The artifact is a single
+file: the scripted network plus ``nhuman.json`` (config, node and edge types, dt,
+horizon, feature scaling, format version, name, version, free-form extras such as
+metrics) stored inside the TorchScript zip.
+
+A training checkpoint is something else: a plain dict (see `checkpoint_dict` and
+`model_from_checkpoint`), never a pickled module.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from model.config import ModelConfig
+from model.inference import ScenePredictor
+from model.network import FORMAT_VERSION, NHumanModel, parameter_count
+
+METADATA_FILE = "nhuman.json"
+# The single warning filtered: torch 2.13 deprecates TorchScript.
+_TORCHSCRIPT_DEPRECATION = r"`torch\.jit\.(script|load|save)` is deprecated"
+
+
+class ArtifactError(ValueError):
+    """A model file that is missing, not a nhuman artifact, or of another format."""
+
+
+@contextmanager
+def _torchscript_quietly():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_TORCHSCRIPT_DEPRECATION, category=DeprecationWarning)
+        yield
+
+
+def metadata_for(model: NHumanModel, *, name: str, version: str, extra: dict[str, Any] | None = None) -> dict:
+    cfg = model.config
+    return {
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "version": version,
+        "config": cfg.to_dict(),
+        "node_types": list(cfg.node_types),
+        "edge_types": [list(e) for e in cfg.edge_types],
+        "dt": cfg.dt,
+        "horizon": cfg.horizon,
+        "history_length": cfg.history_length,
+        "edge_radius": cfg.edge_radius,
+        "state_scale": [float(v) for v in model.state_scale],
+        "parameters": parameter_count(model),
+        "extra": extra or {},
+    }
+
+
+def script(model: NHumanModel) -> torch.jit.ScriptModule:
+    """The network compiled to TorchScript (eval mode)."""
+    with _torchscript_quietly():
+        return torch.jit.script(model.eval())
+
+
+def export(
+    model: NHumanModel,
+    path: str | Path,
+    *,
+    name: str,
+    version: str,
+    extra: dict[str, Any] | None = None,
+) -> dict:
+    """Write ``model`` as a self-contained TorchScript artifact; returns its metadata."""
+    metadata = metadata_for(model, name=name, version=version, extra=extra)
+    scripted = script(model)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files = {METADATA_FILE: json.dumps(metadata, sort_keys=True, indent=1)}
+    with _torchscript_quietly():
+        torch.jit.save(scripted, str(path), _extra_files=files)
+    return metadata
+
+
+def load(path: str | Path) -> ScenePredictor:
+    """Load an artifact written by `export`: a ready predictor with ``.metadata``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"model file {str(path)!r} does not exist")
+    files = {METADATA_FILE: ""}
+    try:
+        with _torchscript_quietly():
+            network = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
+    except RuntimeError as exc:
+        raise ArtifactError(f"model file {str(path)!r} is not a TorchScript archive: {exc}") from None
+    if not files[METADATA_FILE]:
+        raise ArtifactError(f"model file {str(path)!r} has no {METADATA_FILE}: not a nhuman artifact")
+    metadata = json.loads(files[METADATA_FILE])
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ArtifactError(
+            f"model file {str(path)!r} has format version {metadata.get('format_version')}, "
+            f"this code reads {FORMAT_VERSION}"
+        )
+    network.eval()
+    return ScenePredictor(network, ModelConfig.from_dict(metadata["config"]), metadata)
+
+
+def checkpoint_dict(model: NHumanModel, **extra: Any) -> dict[str, Any]:
+    """A training checkpoint: plain data only (config dict, state dict, format version)."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "config": model.config.to_dict(),
+        "state_dict": model.state_dict(),
+        **extra,
+    }
+
+
+def model_from_checkpoint(checkpoint: dict[str, Any]) -> NHumanModel:
+    if checkpoint.get("format_version") != FORMAT_VERSION:
+        raise ArtifactError(f"checkpoint format version {checkpoint.get('format_version')} is not {FORMAT_VERSION}")
+    model = NHumanModel(ModelConfig.from_dict(checkpoint["config"]))
+    model.load_state_dict(checkpoint["state_dict"])
+    return model

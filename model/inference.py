@@ -1,0 +1,138 @@
+"""Scenes in, sampled futures out: graph building, seeded noise, one network call.
+
+`ScenePredictor` wraps a network (eager `NHumanModel` or its TorchScript export) and
+is what the service and the evaluation call. Several scenes go through ONE forward
+call; each scene draws its noise from its own ``torch.Generator`` seeded with that
+scene's seed, so a scene's answer does not depend on what it was batched with. Noise is
+drawn per agent and shared by its plans (common random numbers), so the futures under
+two plans differ because of the plans, not because of the draw.
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from model.config import ModelConfig
+from model.graph import GraphBatch, Scene, build_batch
+
+
+@dataclass(frozen=True)
+class AgentPrediction:
+    agent_id: str
+    plan_index: int | None
+    samples: np.ndarray  # (N, S, 2) float32 positions in metres (world frame)
+    latent: np.ndarray  # (N,) int64 joint latent index of each sample
+
+
+@dataclass(frozen=True)
+class ScenePrediction:
+    edges: list[tuple[str, str]]  # undirected edges as pairs of agent ids
+    predictions: list[AgentPrediction]  # per modeled agent, per plan, in input order
+
+
+@dataclass(frozen=True)
+class Request:
+    """One scene to predict and how."""
+
+    scene: Scene
+    num_samples: int = 20
+    horizon: int | None = None  # None: the model's
+    most_likely: bool = False
+    seed: int | None = None  # None: a fresh random seed
+
+
+class ScenePredictor:
+    """Predicts futures of many scenes in one network call."""
+
+    def __init__(self, network: torch.nn.Module, config: ModelConfig, metadata: dict | None = None) -> None:
+        self.network = network
+        self.config = config
+        self.metadata = metadata or {}
+
+    def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
+        """Predict every request; all must share the horizon and the output mode.
+
+        Raises model.graph.SceneError naming the field of an unusable scene.
+        """
+        if not requests:
+            return []
+        horizon = self._horizon(requests[0])
+        mode = requests[0].most_likely
+        for r in requests:
+            if self._horizon(r) != horizon or r.most_likely != mode:
+                raise ValueError("predict: requests of one call must share horizon and output mode")
+        batch = build_batch([r.scene for r in requests], self.config, horizon=horizon)
+        with torch.inference_mode():
+            if mode:
+                positions, latent = self.network.most_likely(*batch.network_inputs(), horizon)
+                per_row = np.ones(batch.num_rows, dtype=np.int64)
+            else:
+                per_row = np.array([requests[s].num_samples for s in batch.row_scene], dtype=np.int64)
+                noise = self._noise(requests, batch, per_row, horizon)
+                positions, latent = self.network(*batch.network_inputs(), *noise)
+        positions = positions.numpy()
+        latent = latent.numpy()
+        return self._split(requests, batch, positions, latent, per_row)
+
+    def _horizon(self, request: Request) -> int:
+        return self.config.horizon if request.horizon is None else request.horizon
+
+    def _noise(
+        self, requests: Sequence[Request], batch: GraphBatch, per_row: np.ndarray, horizon: int
+    ) -> tuple[torch.Tensor, ...]:
+        """Per-scene seeded noise, laid out in the batch's row order."""
+        cfg = self.config
+        nk, kz, m = cfg.latent_variables, cfg.latent_values, cfg.mixture_components
+        width = nk * kz + horizon * m + horizon * 2
+        per_agent: dict[tuple[int, int], torch.Tensor] = {}
+        for s, request in enumerate(requests):
+            seed = secrets.randbits(63) if request.seed is None else request.seed
+            gen = torch.Generator().manual_seed(int(seed))
+            agents = sorted({int(a) for a in batch.row_agent[batch.row_scene == s]})
+            n = request.num_samples
+            # Exponential -> Gumbel for the first two blocks; standard normal for the last.
+            expo = torch.empty(len(agents), n, nk * kz + horizon * m).exponential_(generator=gen)
+            gauss = torch.randn(len(agents), n, horizon * 2, generator=gen)
+            block = torch.cat([-torch.log(expo), gauss], dim=-1)  # (A, N, width)
+            for i, a in enumerate(agents):
+                per_agent[(s, a)] = block[i]
+        rows = [per_agent[(int(s), int(a))] for s, a in zip(batch.row_scene, batch.row_agent, strict=True)]
+        flat = torch.cat(rows, dim=0) if rows else torch.zeros(0, width)  # (R, width)
+        r = flat.shape[0]
+        latent_noise = flat[:, : nk * kz].reshape(r, nk, kz)
+        component_noise = flat[:, nk * kz : nk * kz + horizon * m].reshape(r, horizon, m)
+        gaussian_noise = flat[:, nk * kz + horizon * m :].reshape(r, horizon, 2)
+        sample_row = torch.repeat_interleave(torch.arange(batch.num_rows), torch.from_numpy(per_row))
+        return sample_row, latent_noise.contiguous(), component_noise.contiguous(), gaussian_noise.contiguous()
+
+    @staticmethod
+    def _split(
+        requests: Sequence[Request],
+        batch: GraphBatch,
+        positions: np.ndarray,
+        latent: np.ndarray,
+        per_row: np.ndarray,
+    ) -> list[ScenePrediction]:
+        """Per-row outputs back to per-scene, per-agent, per-plan predictions."""
+        starts = np.concatenate([[0], np.cumsum(per_row)])
+        origin = batch.origin.numpy()
+        found: dict[int, list[tuple[int, int, AgentPrediction]]] = {s: [] for s in range(len(requests))}
+        for row in range(batch.num_rows):
+            s, a, p = int(batch.row_scene[row]), int(batch.row_agent[row]), int(batch.row_plan[row])
+            agent = requests[s].scene.agents[a]
+            sl = slice(starts[row], starts[row + 1])
+            samples = (positions[sl] + origin[row]).astype(np.float32)
+            pred = AgentPrediction(agent.id, None if p < 0 else p, samples, latent[sl].astype(np.int64))
+            found[s].append((a, p, pred))
+        out = []
+        for s, request in enumerate(requests):
+            ids = [a.id for a in request.scene.agents]
+            edges = [(ids[i], ids[j]) for i, j in batch.edges[s]]
+            preds = [pred for _, _, pred in sorted(found[s], key=lambda t: (t[0], t[1]))]
+            out.append(ScenePrediction(edges, preds))
+        return out

@@ -1,0 +1,562 @@
+"""The CVAE-LSTM graph model: one replica per modeled node, weights shared by type.
+
+Per node type (a `NodeModel`): the Edge Encoders of its edge types (one LSTM per
+neighbour type), the Edge Influence Encoder, the Node History Encoder, the Node Future
+Encoder (training only), p(z|x), q(z|x,y) and the GMM decoder. Shared by all: the
+Future Conditional Encoder over the conditioning agent's plan. The parameter count
+therefore depends on the number of node and edge types only.
+
+The latent z is N_K categorical variables with K_z values; joint index
+``j = sum_k z_k * K_z ** (N_K - 1 - k)``. The decoder is autoregressive over the
+horizon and outputs, per step, a Gaussian mixture over the action (velocity, m/s);
+actions are capped at ``max_speed`` and integrated to positions.
+
+Randomness never comes from a global generator: `sample` takes its noise as tensors
+(made by the caller from a seeded ``torch.Generator``), so the same noise gives the
+same samples, in eager mode and in TorchScript alike.
+
+Shapes: B rows (sorted by node type), R = decoder rows (row x sample), T history steps,
+S horizon, K node types, D state features, Z = K_z ** N_K, M = N_GMM.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from model.config import ModelConfig
+
+FORMAT_VERSION = 1
+
+
+class TypedLSTM(nn.Module):
+    """G independent LSTMs (one per group: an edge type) run at once, with step masks.
+
+    Where the mask is False, the state is carried over unchanged, so left-padded
+    (short) histories start from a zero state at their first observed step.
+    """
+
+    def __init__(self, groups: int, input_size: int, hidden_size: int) -> None:
+        super().__init__()
+        self.hidden_size = hidden_size
+        bound = 1.0 / math.sqrt(hidden_size)
+        self.weight_ih = nn.Parameter(torch.empty(groups, input_size, 4 * hidden_size).uniform_(-bound, bound))
+        self.weight_hh = nn.Parameter(torch.empty(groups, hidden_size, 4 * hidden_size).uniform_(-bound, bound))
+        bias = torch.empty(groups, 1, 4 * hidden_size).uniform_(-bound, bound)
+        bias[..., hidden_size : 2 * hidden_size] += 1.0  # forget gate starts open
+        self.bias = nn.Parameter(bias)
+
+    def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """x (G, B, T, In), mask (G, B, T) -> final h, c, each (G, B, H)."""
+        g, b, t_len, _ = x.shape
+        xw = torch.matmul(x, self.weight_ih.unsqueeze(1)) + self.bias.unsqueeze(1)  # (G, B, T, 4H)
+        h = x.new_zeros(g, b, self.hidden_size)
+        c = x.new_zeros(g, b, self.hidden_size)
+        for t in range(t_len):
+            gates = torch.baddbmm(xw[:, :, t], h, self.weight_hh)  # (G, B, 4H)
+            i, f, gg, o = gates.chunk(4, dim=-1)
+            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
+            h_new = torch.sigmoid(o) * torch.tanh(c_new)
+            m = mask[:, :, t].unsqueeze(-1)  # (G, B, 1)
+            c = torch.where(m, c_new, c)
+            h = torch.where(m, h_new, h)
+        return h, c
+
+
+class NodeModel(nn.Module):
+    """Everything of one node type: encoders, latent networks and decoder."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d, k = config.state_dim, config.num_node_types
+        self.edge_influence = config.edge_influence
+        self.edge_combine_mean = config.edge_combine == "mean"
+        self.latent_variables = config.latent_variables
+        self.latent_values = config.latent_values
+        self.mixture_components = config.mixture_components
+        self.log_sigma_min = config.log_sigma_min
+        self.log_sigma_max = config.log_sigma_max
+        self.max_speed = config.max_speed
+        self.dt = config.dt
+        hidden = config.decoder_hidden
+        self.decoder_hidden = hidden
+        x_dim, z_dim = config.encoding_dim, config.latent_variables * config.latent_values
+
+        self.edge_encoders = TypedLSTM(k, 2 * d, config.edge_hidden)  # one per edge type
+        self.edge_influence_forward = TypedLSTM(1, config.edge_hidden, config.edge_influence_hidden)
+        self.edge_influence_backward = TypedLSTM(1, config.edge_hidden, config.edge_influence_hidden)
+        self.history_encoder = TypedLSTM(1, d, config.history_hidden)
+        self.future_encoder = nn.LSTM(d, config.future_hidden, batch_first=True, bidirectional=True)
+        self.prior = nn.Sequential(
+            nn.Linear(x_dim, config.latent_mlp_hidden), nn.ReLU(), nn.Linear(config.latent_mlp_hidden, z_dim)
+        )
+        self.posterior = nn.Sequential(
+            nn.Linear(x_dim + 2 * config.future_hidden, config.latent_mlp_hidden),
+            nn.ReLU(),
+            nn.Linear(config.latent_mlp_hidden, z_dim),
+        )
+        self.decoder_init = nn.Linear(x_dim + z_dim, hidden)
+        self.decoder_input = nn.Linear(x_dim + z_dim, 4 * hidden)  # constant part of the input
+        self.decoder_action = nn.Linear(2, 4 * hidden, bias=False)  # previous action (scaled)
+        self.decoder_recurrent = nn.Linear(hidden, 4 * hidden, bias=False)
+        self.mixture_head = nn.Linear(hidden, 6 * config.mixture_components)
+        self.x_dim = x_dim
+
+    # Encoders ------------------------------------------------------------------------
+
+    def encode_history(self, history: Tensor, history_mask: Tensor) -> Tensor:
+        """history (B, T, D) scaled, mask (B, T) -> (B, NHE hidden)."""
+        h, _ = self.history_encoder(history.unsqueeze(0), history_mask.unsqueeze(0))
+        return h.squeeze(0)
+
+    def encode_edges(
+        self, history: Tensor, history_mask: Tensor, neighbors: Tensor, neighbor_count: Tensor, edge_mask: Tensor
+    ) -> Tensor:
+        """Per edge type EE, then the EIE: -> (B, edge influence dim); zero without edges."""
+        if self.edge_combine_mean:
+            neighbors = neighbors / neighbor_count.clamp(min=1.0).unsqueeze(-1)
+        k = neighbors.shape[1]
+        own = history.unsqueeze(0).expand(k, -1, -1, -1)  # (K, B, T, D)
+        edge_in = torch.cat([own, neighbors.transpose(0, 1)], dim=-1)  # (K, B, T, 2D)
+        mask = history_mask.unsqueeze(0).expand(k, -1, -1)  # (K, B, T)
+        encoded, _ = self.edge_encoders(edge_in, mask)  # (K, B, He)
+        encoded = encoded.transpose(0, 1)  # (B, K, He)
+        present = edge_mask.unsqueeze(-1)  # (B, K, 1)
+        if self.edge_influence == "sum":
+            return (encoded * present).sum(dim=1)
+        if self.edge_influence == "max":
+            best = encoded.masked_fill(~present, -1e9).max(dim=1).values
+            return torch.where(edge_mask.any(dim=1, keepdim=True), best, torch.zeros_like(best))
+        fh, fc = self.edge_influence_forward(encoded.unsqueeze(0), edge_mask.unsqueeze(0))
+        bh, bc = self.edge_influence_backward(encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
+        return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)
+
+    def encode_future(self, future: Tensor) -> Tensor:
+        """NFE (training only): future (B, S, D) scaled -> (B, 2 * NFE hidden)."""
+        _, (h, _) = self.future_encoder(future)
+        return torch.cat([h[0], h[1]], dim=-1)
+
+    # Latent ----------------------------------------------------------------------------
+
+    def prior_logits(self, x: Tensor) -> Tensor:
+        """p(z|x): x (B, X) -> (B, N_K, K_z) unnormalised log-probabilities."""
+        return self.prior(x).view(-1, self.latent_variables, self.latent_values)
+
+    def posterior_logits(self, x: Tensor, future_code: Tensor) -> Tensor:
+        """q(z|x,y): -> (B, N_K, K_z)."""
+        out = self.posterior(torch.cat([x, future_code], dim=-1))
+        return out.view(-1, self.latent_variables, self.latent_values)
+
+    # Decoder ---------------------------------------------------------------------------
+
+    def _start(self, x: Tensor, onehots: Tensor, rows: Tensor, latent: Tensor) -> tuple[Tensor, Tensor]:
+        """Constant input gates and initial hidden state of decoder rows.
+
+        x (B, X), onehots (Z, N_K*K_z), rows (R,) into B, latent (R,) joint index
+        -> gates (R, 4H), h0 (R, H). The x and z parts are computed once, not per step.
+        """
+        w_in, w_init = self.decoder_input.weight, self.decoder_init.weight
+        x_dim = self.x_dim
+        gx = F.linear(x, w_in[:, :x_dim], self.decoder_input.bias)  # (B, 4H)
+        gz = F.linear(onehots, w_in[:, x_dim:])  # (Z, 4H)
+        hx = F.linear(x, w_init[:, :x_dim], self.decoder_init.bias)  # (B, H)
+        hz = F.linear(onehots, w_init[:, x_dim:])  # (Z, H)
+        return gx[rows] + gz[latent], hx[rows] + hz[latent]
+
+    def _cell(self, gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
+        i, f, g, o = gates.chunk(4, dim=-1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        return torch.sigmoid(o) * torch.tanh(c), c
+
+    def _mixture(self, h: Tensor, velocity_scale: float) -> Tensor:
+        """Mixture parameters (..., M, 6): logit, mu_x, mu_y (m/s), log_sx, log_sy, rho."""
+        shape = list(h.shape[:-1])
+        shape.append(self.mixture_components)
+        shape.append(6)
+        out = self.mixture_head(h).view(shape)
+        logit = out[..., 0:1]
+        mu = out[..., 1:3] * velocity_scale
+        log_sigma = out[..., 3:5].clamp(self.log_sigma_min, self.log_sigma_max) + math.log(velocity_scale)
+        rho = torch.tanh(out[..., 5:6]) * 0.999
+        return torch.cat([logit, mu, log_sigma, rho], dim=-1)
+
+    def _cap(self, action: Tensor) -> Tensor:
+        speed = torch.linalg.vector_norm(action, dim=-1, keepdim=True).clamp(min=self.max_speed)
+        return action * (self.max_speed / speed)
+
+    def decode(
+        self,
+        x: Tensor,
+        onehots: Tensor,
+        rows: Tensor,
+        latent: Tensor,
+        start_action: Tensor,
+        velocity_scale: float,
+        component_noise: Tensor,
+        gaussian_noise: Tensor,
+        mode: bool,
+    ) -> Tensor:
+        """Roll the decoder out autoregressively -> actions (R, S, 2) in m/s.
+
+        start_action (R, 2) is each row's present velocity. With ``mode`` the most
+        probable component's mean is taken at each step (noise is ignored); otherwise
+        component_noise (R, S, M) Gumbel and gaussian_noise (R, S, 2) standard normal.
+        """
+        gates_const, h = self._start(x, onehots, rows, latent)
+        c = torch.zeros_like(h)
+        action = start_action
+        horizon = gaussian_noise.shape[1]
+        w_action = self.decoder_action.weight.t() / velocity_scale  # (2, 4H)
+        w_rec = self.decoder_recurrent.weight.t()  # (H, 4H)
+        actions: list[Tensor] = []
+        for s in range(horizon):
+            gates = torch.addmm(torch.addmm(gates_const, action, w_action), h, w_rec)
+            h, c = self._cell(gates, c)
+            mix = self._mixture(h, velocity_scale)  # (R, M, 6)
+            if mode:
+                pick = mix[..., 0].argmax(dim=-1)
+            else:
+                pick = (mix[..., 0] + component_noise[:, s]).argmax(dim=-1)  # Gumbel-max
+            chosen = mix.gather(1, pick.view(-1, 1, 1).expand(-1, 1, 6)).squeeze(1)  # (R, 6)
+            mu = chosen[:, 1:3]
+            if mode:
+                action = mu
+            else:
+                sigma = chosen[:, 3:5].exp()
+                rho = chosen[:, 5]
+                e = gaussian_noise[:, s]
+                ex = e[:, 0]
+                ey = rho * ex + torch.sqrt(1.0 - rho * rho) * e[:, 1]
+                action = mu + sigma * torch.stack([ex, ey], dim=-1)
+            action = self._cap(action)
+            actions.append(action)
+        return torch.stack(actions, dim=1)
+
+    def teacher_forced_log_prob(
+        self, x: Tensor, onehots: Tensor, start_action: Tensor, target: Tensor, velocity_scale: float
+    ) -> Tensor:
+        """log p(y | x, z) for every joint z, feeding the true previous action (training).
+
+        x (B, X), start_action (B, 2), target (B, S, 2) true actions (m/s) -> (B, Z).
+        """
+        b, z = x.shape[0], onehots.shape[0]
+        rows = torch.arange(b, device=x.device).repeat_interleave(z)  # (B*Z,)
+        latent = torch.arange(z, device=x.device).repeat(b)  # (B*Z,)
+        gates_const, h = self._start(x, onehots, rows, latent)
+        c = torch.zeros_like(h)
+        previous = torch.cat([start_action.unsqueeze(1), target[:, :-1]], dim=1)  # (B, S, 2)
+        action_gates = self.decoder_action(previous / velocity_scale)  # (B, S, 4H)
+        action_gates = action_gates.repeat_interleave(z, dim=0)  # (B*Z, S, 4H)
+        hs = []
+        for s in range(target.shape[1]):
+            gates = gates_const + action_gates[:, s] + self.decoder_recurrent(h)
+            h, c = self._cell(gates, c)
+            hs.append(h)
+        mix = self._mixture(torch.stack(hs, dim=1), velocity_scale)  # (B*Z, S, M, 6)
+        y = target.repeat_interleave(z, dim=0).unsqueeze(2)  # (B*Z, S, 1, 2)
+        log_pi = torch.log_softmax(mix[..., 0], dim=-1)
+        mu, log_sigma, rho = mix[..., 1:3], mix[..., 3:5], mix[..., 5]
+        d = (y - mu) / log_sigma.exp()
+        one_minus = 1.0 - rho * rho
+        quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_minus
+        log_n = -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
+        step = torch.logsumexp(log_pi + log_n, dim=-1)  # (B*Z, S)
+        return step.sum(dim=1).view(b, z)
+
+
+class NHumanModel(nn.Module):
+    """All node types' replicas and the shared plan encoder; one call for all rows."""
+
+    __jit_ignored_attributes__ = ["config"]
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        for name in config.node_types:
+            if "." in name or not name:
+                raise ValueError(f"node_types: {name!r} cannot name a sub-network")
+        self.config = config
+        self.num_types = config.num_node_types
+        self.latent_variables = config.latent_variables
+        self.latent_values = config.latent_values
+        self.num_latents = config.num_latents
+        self.plan_hidden = config.plan_hidden
+        self.dt = config.dt
+        self.node_models = nn.ModuleDict({name: NodeModel(config) for name in config.node_types})
+        self.plan_encoder = nn.LSTM(config.state_dim, config.plan_hidden, batch_first=True, bidirectional=True)
+        # Feature scaling (position, velocity[, acceleration]); set by training from data.
+        self.register_buffer("state_scale", torch.ones(config.state_dim))
+        self.register_buffer("latent_onehots", _latent_onehots(config))
+        self.register_buffer("latent_digits", _latent_digits(config))
+
+    # Encoding --------------------------------------------------------------------------
+
+    def _velocity_scale(self) -> float:
+        return float(self.state_scale[2])
+
+    def encode_plan(self, plan: Tensor, plan_mask: Tensor) -> Tensor:
+        """FCE on connected rows only: plan (B, S, D) scaled -> (B, 2 * FCE hidden)."""
+        out = plan.new_zeros(plan.shape[0], 2 * self.plan_hidden)
+        if plan.shape[1] == 0 or not bool(plan_mask.any()):
+            return out
+        idx = plan_mask.nonzero().squeeze(1)
+        _, (h, _) = self.plan_encoder(plan.index_select(0, idx))
+        return out.index_copy(0, idx, torch.cat([h[0], h[1]], dim=-1))
+
+    def encode(
+        self,
+        history: Tensor,
+        history_mask: Tensor,
+        neighbors: Tensor,
+        neighbor_count: Tensor,
+        edge_mask: Tensor,
+        row_type: Tensor,
+        plan: Tensor,
+        plan_mask: Tensor,
+    ) -> Tensor:
+        """Encoder inputs (see GraphBatch) -> x (B, X) = [history, edge influence, plan]."""
+        scale = self.state_scale
+        history_s = history / scale
+        neighbors_s = neighbors / scale
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        parts: list[Tensor] = []
+        start = 0
+        i = 0
+        for node_model in self.node_models.values():
+            n = counts[i]
+            if n > 0:
+                sl_h = history_s[start : start + n]
+                sl_m = history_mask[start : start + n]
+                own = node_model.encode_history(sl_h, sl_m)
+                edges = node_model.encode_edges(
+                    sl_h, sl_m, neighbors_s[start : start + n], neighbor_count[start : start + n],
+                    edge_mask[start : start + n],
+                )
+                parts.append(torch.cat([own, edges], dim=-1))
+            start += n
+            i += 1
+        plan_code = self.encode_plan(plan / scale, plan_mask)
+        return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
+
+    def prior_logits(self, x: Tensor, row_type: Tensor) -> Tensor:
+        """p(z|x) per row: -> (B, N_K, K_z)."""
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        parts: list[Tensor] = []
+        start = 0
+        i = 0
+        for node_model in self.node_models.values():
+            n = counts[i]
+            if n > 0:
+                parts.append(node_model.prior_logits(x[start : start + n]))
+            start += n
+            i += 1
+        return torch.cat(parts, dim=0)
+
+    def joint_log_prior(self, logits: Tensor) -> Tensor:
+        """(B, N_K, K_z) logits -> (B, Z) log p(z = j | x) over joint values."""
+        log_p = torch.log_softmax(logits, dim=-1).flatten(1)  # (B, N_K*K_z)
+        return log_p @ self.latent_onehots.t()
+
+    # Inference -------------------------------------------------------------------------
+
+    def _decode_all(
+        self,
+        x: Tensor,
+        row_type: Tensor,
+        rows: Tensor,
+        latent: Tensor,
+        start_action: Tensor,
+        component_noise: Tensor,
+        gaussian_noise: Tensor,
+        mode: bool,
+    ) -> Tensor:
+        """Decoder rows (sorted by their row's type) through their type's decoder."""
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        dec_counts: list[int] = torch.bincount(row_type[rows], minlength=self.num_types).tolist()
+        vs = self._velocity_scale()
+        parts: list[Tensor] = []
+        start = 0
+        dstart = 0
+        i = 0
+        for node_model in self.node_models.values():
+            n, m = counts[i], dec_counts[i]
+            if m > 0:
+                parts.append(
+                    node_model.decode(
+                        x[start : start + n],
+                        self.latent_onehots,
+                        rows[dstart : dstart + m] - start,
+                        latent[dstart : dstart + m],
+                        start_action[dstart : dstart + m],
+                        vs,
+                        component_noise[dstart : dstart + m],
+                        gaussian_noise[dstart : dstart + m],
+                        mode,
+                    )
+                )
+            start += n
+            dstart += m
+            i += 1
+        return torch.cat(parts, dim=0)
+
+    def _to_positions(self, actions: Tensor) -> Tensor:
+        return torch.cumsum(actions * self.dt, dim=1)
+
+    def forward(
+        self,
+        history: Tensor,
+        history_mask: Tensor,
+        neighbors: Tensor,
+        neighbor_count: Tensor,
+        edge_mask: Tensor,
+        row_type: Tensor,
+        plan: Tensor,
+        plan_mask: Tensor,
+        sample_row: Tensor,
+        latent_noise: Tensor,
+        component_noise: Tensor,
+        gaussian_noise: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """Sample futures: z ~ p(z|x), then actions from the GMM at each step.
+
+        sample_row (R,) non-decreasing row index of each sample; latent_noise
+        (R, N_K, K_z), component_noise (R, S, M) Gumbel; gaussian_noise (R, S, 2)
+        standard normal. Returns positions (R, S, 2) in metres relative to each row's
+        present position, and the joint latent index (R,).
+        """
+        x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
+        logits = self.prior_logits(x, row_type)  # (B, N_K, K_z)
+        log_p = torch.log_softmax(logits, dim=-1)
+        digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
+        latent = (digits * self.latent_digits).sum(dim=-1)  # (R,)
+        start_action = history[:, -1, 2:4][sample_row]
+        actions = self._decode_all(
+            x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False
+        )
+        return self._to_positions(actions), latent
+
+    @torch.jit.export
+    def most_likely(
+        self,
+        history: Tensor,
+        history_mask: Tensor,
+        neighbors: Tensor,
+        neighbor_count: Tensor,
+        edge_mask: Tensor,
+        row_type: Tensor,
+        plan: Tensor,
+        plan_mask: Tensor,
+        horizon: int,
+    ) -> tuple[Tensor, Tensor]:
+        """Deterministic future: argmax z, then the most probable component's mean.
+
+        Returns positions (B, S, 2) relative to each row's present, and latent (B,).
+        """
+        x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
+        digits = self.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
+        latent = (digits * self.latent_digits).sum(dim=-1)
+        rows = torch.arange(x.shape[0], device=x.device)
+        empty = x.new_zeros(x.shape[0], horizon, 0)
+        noise = x.new_zeros(x.shape[0], horizon, 2)
+        actions = self._decode_all(x, row_type, rows, latent, history[:, -1, 2:4], empty, noise, True)
+        return self._to_positions(actions), latent
+
+    # Training (eager only) -----------------------------------------------------------
+
+    @torch.jit.unused
+    def latent_log_likelihoods(self, inputs: tuple[Tensor, ...], future: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Encodings and teacher-forced log p(y|x,z) for all z.
+
+        inputs = GraphBatch.network_inputs(), future (B, S, D) true future states.
+        Returns x (B, X), log p(y|x,z) over actions (B, Z), log p(z|x) (B, Z).
+        """
+        x = self.encode(*inputs)
+        row_type = inputs[5]
+        history = inputs[0]
+        target = future[..., 2:4]
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        parts = []
+        start = 0
+        for i, node_model in enumerate(self.node_models.values()):
+            n = counts[i]
+            if n > 0:
+                sl = slice(start, start + n)
+                parts.append(
+                    node_model.teacher_forced_log_prob(
+                        x[sl], self.latent_onehots, history[sl, -1, 2:4], target[sl], self._velocity_scale()
+                    )
+                )
+            start += n
+        log_prior = self.joint_log_prior(self.prior_logits(x, row_type))
+        return x, torch.cat(parts, dim=0), log_prior
+
+    @torch.jit.unused
+    def position_log_density_offset(self, horizon: int) -> float:
+        """log p(positions) = log p(actions) + this: positions = cumsum(actions * dt)."""
+        return -2.0 * horizon * math.log(self.dt)
+
+    @torch.jit.unused
+    def log_likelihood(self, inputs: tuple[Tensor, ...], future: Tensor) -> Tensor:
+        """EXACT log p(y|x) of the true future positions, summing over all Z latents -> (B,)."""
+        _, log_lik, log_prior = self.latent_log_likelihoods(inputs, future)
+        exact = torch.logsumexp(log_prior + log_lik, dim=-1)
+        return exact + self.position_log_density_offset(future.shape[1])
+
+    @torch.jit.unused
+    def loss(self, inputs: tuple[Tensor, ...], future: Tensor, kl_weight: float = 1.0) -> dict[str, Tensor]:
+        """Negative ELBO with exact categorical KL, plus the exact NLL for monitoring.
+
+        E_q[log p(y|x,z)] is computed exactly over the Z joint values (no sampling).
+        ``kl_weight`` is the KL annealing hook (0 -> 1 over training). Values are means
+        over rows; ``nll`` is per row, in nats of the future positions.
+        """
+        x, log_lik, log_prior = self.latent_log_likelihoods(inputs, future)
+        row_type = inputs[5]
+        scale = self.state_scale
+        future_s = future / scale
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        q_parts = []
+        start = 0
+        for i, node_model in enumerate(self.node_models.values()):
+            n = counts[i]
+            if n > 0:
+                sl = slice(start, start + n)
+                q_parts.append(node_model.posterior_logits(x[sl], node_model.encode_future(future_s[sl])))
+            start += n
+        q_logits = torch.cat(q_parts, dim=0)  # (B, N_K, K_z)
+        log_q = torch.log_softmax(q_logits, dim=-1)
+        log_p = torch.log_softmax(self.prior_logits(x, row_type), dim=-1)
+        kl = (log_q.exp() * (log_q - log_p)).sum(dim=(-1, -2))  # (B,)
+        q_joint = (log_q.flatten(1) @ self.latent_onehots.t()).exp()  # (B, Z)
+        expected = (q_joint * log_lik).sum(dim=-1)  # (B,)
+        elbo = expected - kl_weight * kl
+        offset = self.position_log_density_offset(future.shape[1])
+        nll = -(torch.logsumexp(log_prior + log_lik, dim=-1) + offset)
+        return {"loss": -elbo.mean(), "nll": nll.mean(), "kl": kl.mean(), "reconstruction": -expected.mean()}
+
+
+def _latent_onehots(config: ModelConfig) -> Tensor:
+    """(Z, N_K * K_z): row j is the concatenated one-hot code of joint latent j."""
+    digits = _digit_table(config)
+    onehots = torch.zeros(config.num_latents, config.latent_variables * config.latent_values)
+    for k in range(config.latent_variables):
+        onehots[torch.arange(config.num_latents), k * config.latent_values + digits[:, k]] = 1.0
+    return onehots
+
+
+def _digit_table(config: ModelConfig) -> Tensor:
+    j = torch.arange(config.num_latents)
+    powers = _latent_digits(config)
+    return (j.unsqueeze(1) // powers) % config.latent_values  # (Z, N_K)
+
+
+def _latent_digits(config: ModelConfig) -> Tensor:
+    """(N_K,) place values: joint = sum_k digit_k * K_z ** (N_K - 1 - k)."""
+    n = config.latent_variables
+    return torch.tensor([config.latent_values ** (n - 1 - k) for k in range(n)], dtype=torch.long)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
