@@ -74,9 +74,7 @@ class ModelConfig:
         if self.edge_combine not in _EDGE_COMBINE:
             raise ValueError(f"edge_combine: {self.edge_combine!r} is not one of {_EDGE_COMBINE}")
         if self.edge_influence not in _EDGE_INFLUENCE:
-            raise ValueError(
-                f"edge_influence: {self.edge_influence!r} is not one of {_EDGE_INFLUENCE}"
-            )
+            raise ValueError(f"edge_influence: {self.edge_influence!r} is not one of {_EDGE_INFLUENCE}")
         for name in (
             "history_length",
             "horizon",

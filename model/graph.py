@@ -254,9 +254,7 @@ def _track_states(tracks: np.ndarray, config: ModelConfig) -> tuple[np.ndarray, 
     return np.concatenate(parts, axis=-1), observed
 
 
-def _continue_states(
-    start: np.ndarray, start_state: np.ndarray, path: np.ndarray, config: ModelConfig
-) -> np.ndarray:
+def _continue_states(start: np.ndarray, start_state: np.ndarray, path: np.ndarray, config: ModelConfig) -> np.ndarray:
     """States along a future path that starts after a known present.
 
     start (N, 2) present positions, start_state (N, D) present states (absolute),
@@ -385,9 +383,7 @@ def build_batch(
 
     plan_len = max(r["plan"].shape[1] for r in per_scene)
     plans = [
-        r["plan"]
-        if r["plan"].shape[1] == plan_len
-        else np.zeros((len(r["row_agent"]), plan_len, config.state_dim))
+        r["plan"] if r["plan"].shape[1] == plan_len else np.zeros((len(r["row_agent"]), plan_len, config.state_dim))
         for r in per_scene
     ]
     row_type = cat("row_type")

@@ -87,26 +87,27 @@ class ScenePredictor:
     ) -> tuple[torch.Tensor, ...]:
         """Per-scene seeded noise, laid out in the batch's row order."""
         cfg = self.config
-        nk, kz, m = cfg.latent_variables, cfg.latent_values, cfg.mixture_components
-        width = nk * kz + horizon * m + horizon * 2
+        nk, kz = cfg.latent_variables, cfg.latent_values
+        width = nk * kz + horizon + horizon * 2
         per_agent: dict[tuple[int, int], torch.Tensor] = {}
         for s, request in enumerate(requests):
             seed = secrets.randbits(63) if request.seed is None else request.seed
             gen = torch.Generator().manual_seed(int(seed))
             agents = sorted({int(a) for a in batch.row_agent[batch.row_scene == s]})
             n = request.num_samples
-            # Exponential -> Gumbel for the first two blocks; standard normal for the last.
-            expo = torch.empty(len(agents), n, nk * kz + horizon * m).exponential_(generator=gen)
+            # Gumbel for the latent, uniform for mixture components, normal for the rest.
+            uniform = torch.rand(len(agents), n, nk * kz + horizon, generator=gen)
+            gumbel = -torch.log(-torch.log(uniform[..., : nk * kz].clamp(1e-12, 1.0 - 1e-7)))
             gauss = torch.randn(len(agents), n, horizon * 2, generator=gen)
-            block = torch.cat([-torch.log(expo), gauss], dim=-1)  # (A, N, width)
+            block = torch.cat([gumbel, uniform[..., nk * kz :], gauss], dim=-1)  # (A, N, width)
             for i, a in enumerate(agents):
                 per_agent[(s, a)] = block[i]
         rows = [per_agent[(int(s), int(a))] for s, a in zip(batch.row_scene, batch.row_agent, strict=True)]
         flat = torch.cat(rows, dim=0) if rows else torch.zeros(0, width)  # (R, width)
         r = flat.shape[0]
         latent_noise = flat[:, : nk * kz].reshape(r, nk, kz)
-        component_noise = flat[:, nk * kz : nk * kz + horizon * m].reshape(r, horizon, m)
-        gaussian_noise = flat[:, nk * kz + horizon * m :].reshape(r, horizon, 2)
+        component_noise = flat[:, nk * kz : nk * kz + horizon]
+        gaussian_noise = flat[:, nk * kz + horizon :].reshape(r, horizon, 2)
         sample_row = torch.repeat_interleave(torch.arange(batch.num_rows), torch.from_numpy(per_row))
         return sample_row, latent_noise.contiguous(), component_noise.contiguous(), gaussian_noise.contiguous()
 

@@ -24,12 +24,19 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.config import ModelConfig
 
 FORMAT_VERSION = 1
+
+
+def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor, Tensor]:
+    """LSTM update from pre-activations laid out (input, forget, output | cell) on ``dim``."""
+    sig = torch.sigmoid(gates.narrow(dim, 0, 3 * hidden))
+    g = torch.tanh(gates.narrow(dim, 3 * hidden, hidden))
+    c = torch.addcmul(sig.narrow(dim, hidden, hidden) * c, sig.narrow(dim, 0, hidden), g)
+    return sig.narrow(dim, 2 * hidden, hidden) * torch.tanh(c), c
 
 
 class TypedLSTM(nn.Module):
@@ -46,7 +53,7 @@ class TypedLSTM(nn.Module):
         self.weight_ih = nn.Parameter(torch.empty(groups, input_size, 4 * hidden_size).uniform_(-bound, bound))
         self.weight_hh = nn.Parameter(torch.empty(groups, hidden_size, 4 * hidden_size).uniform_(-bound, bound))
         bias = torch.empty(groups, 1, 4 * hidden_size).uniform_(-bound, bound)
-        bias[..., hidden_size : 2 * hidden_size] += 1.0  # forget gate starts open
+        bias[..., hidden_size : 2 * hidden_size] += 1.0  # forget gate starts open (i, f, o, g)
         self.bias = nn.Parameter(bias)
 
     def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -57,9 +64,7 @@ class TypedLSTM(nn.Module):
         c = x.new_zeros(g, b, self.hidden_size)
         for t in range(t_len):
             gates = torch.baddbmm(xw[:, :, t], h, self.weight_hh)  # (G, B, 4H)
-            i, f, gg, o = gates.chunk(4, dim=-1)
-            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)
-            h_new = torch.sigmoid(o) * torch.tanh(c_new)
+            h_new, c_new = _lstm_cell(gates, c, self.hidden_size, -1)
             m = mask[:, :, t].unsqueeze(-1)  # (G, B, 1)
             c = torch.where(m, c_new, c)
             h = torch.where(m, h_new, h)
@@ -100,8 +105,8 @@ class NodeModel(nn.Module):
         )
         self.decoder_init = nn.Linear(x_dim + z_dim, hidden)
         self.decoder_input = nn.Linear(x_dim + z_dim, 4 * hidden)  # constant part of the input
-        self.decoder_action = nn.Linear(2, 4 * hidden, bias=False)  # previous action (scaled)
-        self.decoder_recurrent = nn.Linear(hidden, 4 * hidden, bias=False)
+        # On [h, previous action / velocity scale].
+        self.decoder_recurrent = nn.Linear(hidden + 2, 4 * hidden, bias=False)
         self.mixture_head = nn.Linear(hidden, 6 * config.mixture_components)
         self.x_dim = x_dim
 
@@ -153,39 +158,37 @@ class NodeModel(nn.Module):
     # Decoder ---------------------------------------------------------------------------
 
     def _start(self, x: Tensor, onehots: Tensor, rows: Tensor, latent: Tensor) -> tuple[Tensor, Tensor]:
-        """Constant input gates and initial hidden state of decoder rows.
+        """Constant input gates and initial hidden state of decoder rows, FEATURE-MAJOR.
 
         x (B, X), onehots (Z, N_K*K_z), rows (R,) into B, latent (R,) joint index
-        -> gates (R, 4H), h0 (R, H). The x and z parts are computed once, not per step.
+        -> gates (4H, R), h0 (H, R). The x and z parts are projected once, not per step;
+        feature-major layout keeps every gate slice contiguous (much faster on CPU).
         """
         w_in, w_init = self.decoder_input.weight, self.decoder_init.weight
         x_dim = self.x_dim
-        gx = F.linear(x, w_in[:, :x_dim], self.decoder_input.bias)  # (B, 4H)
-        gz = F.linear(onehots, w_in[:, x_dim:])  # (Z, 4H)
-        hx = F.linear(x, w_init[:, :x_dim], self.decoder_init.bias)  # (B, H)
-        hz = F.linear(onehots, w_init[:, x_dim:])  # (Z, H)
-        return gx[rows] + gz[latent], hx[rows] + hz[latent]
+        gx = torch.addmm(self.decoder_input.bias.unsqueeze(1), w_in[:, :x_dim], x.t())  # (4H, B)
+        gz = torch.mm(w_in[:, x_dim:], onehots.t())  # (4H, Z)
+        hx = torch.addmm(self.decoder_init.bias.unsqueeze(1), w_init[:, :x_dim], x.t())  # (H, B)
+        hz = torch.mm(w_init[:, x_dim:], onehots.t())  # (H, Z)
+        gates = gx.index_select(1, rows) + gz.index_select(1, latent)
+        return gates, hx.index_select(1, rows) + hz.index_select(1, latent)
 
-    def _cell(self, gates: Tensor, c: Tensor) -> tuple[Tensor, Tensor]:
-        i, f, g, o = gates.chunk(4, dim=-1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.sigmoid(o) * torch.tanh(c), c
+    def _mixture(self, raw: Tensor, velocity_scale: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Head output (..., 6M) -> log weights (..., M), means (..., M, 2) in m/s,
+        log standard deviations (..., M, 2) in log m/s, correlations (..., M)."""
+        m = self.mixture_components
+        log_pi = torch.log_softmax(raw[..., :m], dim=-1)
+        mu = torch.stack([raw[..., m : 2 * m], raw[..., 2 * m : 3 * m]], dim=-1) * velocity_scale
+        log_sigma = torch.stack([raw[..., 3 * m : 4 * m], raw[..., 4 * m : 5 * m]], dim=-1)
+        log_sigma = log_sigma.clamp(self.log_sigma_min, self.log_sigma_max) + math.log(velocity_scale)
+        rho = torch.tanh(raw[..., 5 * m :]) * 0.999
+        return log_pi, mu, log_sigma, rho
 
-    def _mixture(self, h: Tensor, velocity_scale: float) -> Tensor:
-        """Mixture parameters (..., M, 6): logit, mu_x, mu_y (m/s), log_sx, log_sy, rho."""
-        shape = list(h.shape[:-1])
-        shape.append(self.mixture_components)
-        shape.append(6)
-        out = self.mixture_head(h).view(shape)
-        logit = out[..., 0:1]
-        mu = out[..., 1:3] * velocity_scale
-        log_sigma = out[..., 3:5].clamp(self.log_sigma_min, self.log_sigma_max) + math.log(velocity_scale)
-        rho = torch.tanh(out[..., 5:6]) * 0.999
-        return torch.cat([logit, mu, log_sigma, rho], dim=-1)
-
-    def _cap(self, action: Tensor) -> Tensor:
-        speed = torch.linalg.vector_norm(action, dim=-1, keepdim=True).clamp(min=self.max_speed)
-        return action * (self.max_speed / speed)
+    def _cap(self, action: Tensor, velocity_scale: float) -> Tensor:
+        """Cap the speed of scaled actions (2, R) at max_speed m/s."""
+        limit = self.max_speed / velocity_scale
+        speed = torch.hypot(action[0], action[1]).clamp(min=limit)  # (R,)
+        return action * (limit / speed)
 
     def decode(
         self,
@@ -203,37 +206,46 @@ class NodeModel(nn.Module):
 
         start_action (R, 2) is each row's present velocity. With ``mode`` the most
         probable component's mean is taken at each step (noise is ignored); otherwise
-        component_noise (R, S, M) Gumbel and gaussian_noise (R, S, 2) standard normal.
+        a component is drawn by inverse CDF from component_noise (R, S) uniform in
+        [0, 1), and a correlated Gaussian from gaussian_noise (R, S, 2) standard normal.
+        Written for speed: the x and z parts of the input are projected once, the
+        state is feature-major (H, R), and per step only the chosen component's
+        parameters are transformed.
         """
-        gates_const, h = self._start(x, onehots, rows, latent)
+        m, hid = self.mixture_components, self.decoder_hidden
+        gates_const, h = self._start(x, onehots, rows, latent)  # (4H, R), (H, R)
         c = torch.zeros_like(h)
-        action = start_action
+        action = start_action.t() / velocity_scale  # (2, R), scaled
         horizon = gaussian_noise.shape[1]
-        w_action = self.decoder_action.weight.t() / velocity_scale  # (2, 4H)
-        w_rec = self.decoder_recurrent.weight.t()  # (H, 4H)
+        w_rec = self.decoder_recurrent.weight  # (4H, H + 2)
+        w_head = self.mixture_head.weight  # (6M, H)
+        b_head = self.mixture_head.bias.unsqueeze(1)  # (6M, 1)
+        uniform = component_noise.t().contiguous()  # (S, R)
+        normal = gaussian_noise.permute(1, 2, 0).contiguous()  # (S, 2, R)
         actions: list[Tensor] = []
         for s in range(horizon):
-            gates = torch.addmm(torch.addmm(gates_const, action, w_action), h, w_rec)
-            h, c = self._cell(gates, c)
-            mix = self._mixture(h, velocity_scale)  # (R, M, 6)
+            gates = torch.addmm(gates_const, w_rec, torch.cat([h, action], dim=0))  # (4H, R)
+            h, c = _lstm_cell(gates, c, hid, 0)
+            raw = torch.addmm(b_head, w_head, h)  # (6M, R)
+            logits = raw[:m]
             if mode:
-                pick = mix[..., 0].argmax(dim=-1)
+                pick = logits.argmax(dim=0)
             else:
-                pick = (mix[..., 0] + component_noise[:, s]).argmax(dim=-1)  # Gumbel-max
-            chosen = mix.gather(1, pick.view(-1, 1, 1).expand(-1, 1, 6)).squeeze(1)  # (R, 6)
-            mu = chosen[:, 1:3]
+                cdf = torch.softmax(logits, dim=0).cumsum(dim=0)  # (M, R)
+                pick = (cdf < uniform[s : s + 1]).sum(dim=0).clamp(max=m - 1)
+            chosen = raw.view(6, m, -1).gather(1, pick.view(1, 1, -1).expand(6, 1, -1)).squeeze(1)  # (6, R)
+            mu = chosen[1:3]
             if mode:
                 action = mu
             else:
-                sigma = chosen[:, 3:5].exp()
-                rho = chosen[:, 5]
-                e = gaussian_noise[:, s]
-                ex = e[:, 0]
-                ey = rho * ex + torch.sqrt(1.0 - rho * rho) * e[:, 1]
-                action = mu + sigma * torch.stack([ex, ey], dim=-1)
-            action = self._cap(action)
+                sigma = chosen[3:5].clamp(self.log_sigma_min, self.log_sigma_max).exp()
+                rho = torch.tanh(chosen[5]) * 0.999
+                e = normal[s]
+                ey = rho * e[0] + torch.sqrt(1.0 - rho * rho) * e[1]
+                action = mu + sigma * torch.stack([e[0], ey], dim=0)
+            action = self._cap(action, velocity_scale)
             actions.append(action)
-        return torch.stack(actions, dim=1)
+        return torch.stack(actions, dim=0).permute(2, 0, 1) * velocity_scale  # (R, S, 2)
 
     def teacher_forced_log_prob(
         self, x: Tensor, onehots: Tensor, start_action: Tensor, target: Tensor, velocity_scale: float
@@ -243,27 +255,28 @@ class NodeModel(nn.Module):
         x (B, X), start_action (B, 2), target (B, S, 2) true actions (m/s) -> (B, Z).
         """
         b, z = x.shape[0], onehots.shape[0]
+        n = b * z
         rows = torch.arange(b, device=x.device).repeat_interleave(z)  # (B*Z,)
         latent = torch.arange(z, device=x.device).repeat(b)  # (B*Z,)
-        gates_const, h = self._start(x, onehots, rows, latent)
+        gates_const, h = self._start(x, onehots, rows, latent)  # (4H, N), (H, N)
         c = torch.zeros_like(h)
-        previous = torch.cat([start_action.unsqueeze(1), target[:, :-1]], dim=1)  # (B, S, 2)
-        action_gates = self.decoder_action(previous / velocity_scale)  # (B, S, 4H)
-        action_gates = action_gates.repeat_interleave(z, dim=0)  # (B*Z, S, 4H)
+        previous = torch.cat([start_action.unsqueeze(1), target[:, :-1]], dim=1) / velocity_scale  # (B, S, 2)
+        previous = previous.permute(1, 2, 0).repeat_interleave(z, dim=2)  # (S, 2, N)
+        w_rec = self.decoder_recurrent.weight
         hs = []
         for s in range(target.shape[1]):
-            gates = gates_const + action_gates[:, s] + self.decoder_recurrent(h)
-            h, c = self._cell(gates, c)
+            gates = torch.addmm(gates_const, w_rec, torch.cat([h, previous[s]], dim=0))
+            h, c = _lstm_cell(gates, c, self.decoder_hidden, 0)
             hs.append(h)
-        mix = self._mixture(torch.stack(hs, dim=1), velocity_scale)  # (B*Z, S, M, 6)
-        y = target.repeat_interleave(z, dim=0).unsqueeze(2)  # (B*Z, S, 1, 2)
-        log_pi = torch.log_softmax(mix[..., 0], dim=-1)
-        mu, log_sigma, rho = mix[..., 1:3], mix[..., 3:5], mix[..., 5]
+        hidden = torch.stack(hs, dim=0).permute(2, 0, 1)  # (N, S, H)
+        raw = self.mixture_head(hidden)  # (N, S, 6M)
+        log_pi, mu, log_sigma, rho = self._mixture(raw, velocity_scale)
+        y = target.repeat_interleave(z, dim=0).unsqueeze(2)  # (N, S, 1, 2)
         d = (y - mu) / log_sigma.exp()
         one_minus = 1.0 - rho * rho
         quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_minus
         log_n = -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
-        step = torch.logsumexp(log_pi + log_n, dim=-1)  # (B*Z, S)
+        step = torch.logsumexp(log_pi + log_n, dim=-1)  # (N, S)
         return step.sum(dim=1).view(b, z)
 
 
@@ -331,7 +344,10 @@ class NHumanModel(nn.Module):
                 sl_m = history_mask[start : start + n]
                 own = node_model.encode_history(sl_h, sl_m)
                 edges = node_model.encode_edges(
-                    sl_h, sl_m, neighbors_s[start : start + n], neighbor_count[start : start + n],
+                    sl_h,
+                    sl_m,
+                    neighbors_s[start : start + n],
+                    neighbor_count[start : start + n],
                     edge_mask[start : start + n],
                 )
                 parts.append(torch.cat([own, edges], dim=-1))
@@ -458,7 +474,7 @@ class NHumanModel(nn.Module):
         digits = self.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
         latent = (digits * self.latent_digits).sum(dim=-1)
         rows = torch.arange(x.shape[0], device=x.device)
-        empty = x.new_zeros(x.shape[0], horizon, 0)
+        empty = x.new_zeros(x.shape[0], horizon)
         noise = x.new_zeros(x.shape[0], horizon, 2)
         actions = self._decode_all(x, row_type, rows, latent, history[:, -1, 2:4], empty, noise, True)
         return self._to_positions(actions), latent
