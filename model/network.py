@@ -22,6 +22,7 @@ S horizon, K node types, D state features, Z = K_z ** N_K, M = N_GMM.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -255,7 +256,6 @@ class NodeModel(nn.Module):
         x (B, X), start_action (B, 2), target (B, S, 2) true actions (m/s) -> (B, Z).
         """
         b, z = x.shape[0], onehots.shape[0]
-        n = b * z
         rows = torch.arange(b, device=x.device).repeat_interleave(z)  # (B*Z,)
         latent = torch.arange(z, device=x.device).repeat(b)  # (B*Z,)
         gates_const, h = self._start(x, onehots, rows, latent)  # (4H, N), (H, N)
@@ -283,7 +283,7 @@ class NodeModel(nn.Module):
 class NHumanModel(nn.Module):
     """All node types' replicas and the shared plan encoder; one call for all rows."""
 
-    __jit_ignored_attributes__ = ["config"]
+    __jit_ignored_attributes__: ClassVar[list[str]] = ["config"]
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -336,8 +336,7 @@ class NHumanModel(nn.Module):
         counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
         parts: list[Tensor] = []
         start = 0
-        i = 0
-        for node_model in self.node_models.values():
+        for i, node_model in enumerate(self.node_models.values()):
             n = counts[i]
             if n > 0:
                 sl_h = history_s[start : start + n]
@@ -352,7 +351,6 @@ class NHumanModel(nn.Module):
                 )
                 parts.append(torch.cat([own, edges], dim=-1))
             start += n
-            i += 1
         plan_code = self.encode_plan(plan / scale, plan_mask)
         return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
 
@@ -361,13 +359,11 @@ class NHumanModel(nn.Module):
         counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
         parts: list[Tensor] = []
         start = 0
-        i = 0
-        for node_model in self.node_models.values():
+        for i, node_model in enumerate(self.node_models.values()):
             n = counts[i]
             if n > 0:
                 parts.append(node_model.prior_logits(x[start : start + n]))
             start += n
-            i += 1
         return torch.cat(parts, dim=0)
 
     def joint_log_prior(self, logits: Tensor) -> Tensor:
@@ -395,8 +391,7 @@ class NHumanModel(nn.Module):
         parts: list[Tensor] = []
         start = 0
         dstart = 0
-        i = 0
-        for node_model in self.node_models.values():
+        for i, node_model in enumerate(self.node_models.values()):
             n, m = counts[i], dec_counts[i]
             if m > 0:
                 parts.append(
@@ -414,7 +409,6 @@ class NHumanModel(nn.Module):
                 )
             start += n
             dstart += m
-            i += 1
         return torch.cat(parts, dim=0)
 
     def _to_positions(self, actions: Tensor) -> Tensor:
