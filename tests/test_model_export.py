@@ -1,0 +1,71 @@
+"""TorchScript artifacts and training checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import ModelConfig
+from model.export import ArtifactError, checkpoint_dict, export, load, model_from_checkpoint
+from model.graph import feature_scale
+from model.inference import Request, ScenePredictor
+from model.network import FORMAT_VERSION, NHumanModel
+from tests.scenes import crowd
+
+
+def test_export_carries_its_metadata_and_loads_without_the_source_model(tmp_path):
+    config = ModelConfig(edge_radius=2.5, horizon=10)
+    torch.manual_seed(0)
+    model = NHumanModel(config)
+    model.state_scale.copy_(feature_scale(config, 2.0, 1.5, 1.0))
+    path = tmp_path / "m.pt"
+    meta = export(model, path, name="peds", version="1.2", extra={"ade": 0.3})
+    loaded = load(path)
+    assert loaded.metadata == meta
+    assert meta["format_version"] == FORMAT_VERSION
+    assert meta["node_types"] == ["PEDESTRIAN"] and meta["edge_types"] == [["PEDESTRIAN", "PEDESTRIAN"]]
+    assert (meta["dt"], meta["horizon"], meta["edge_radius"]) == (0.4, 10, 2.5)
+    assert meta["state_scale"] == [2.0, 2.0, 1.5, 1.5]
+    assert meta["extra"] == {"ade": 0.3}
+    assert loaded.config == config
+    assert isinstance(loaded.network, torch.jit.ScriptModule)
+    scene = crowd(4)
+    scene = type(scene)(scene.agents, type(scene.conditioning)("robot", scene.conditioning.plans[:, :10]))
+    request = Request(scene, num_samples=4, seed=9, horizon=10)
+    [a] = loaded.predict([request])
+    [b] = ScenePredictor(model.eval(), config).predict([request])
+    for x, y in zip(a.predictions, b.predictions, strict=True):
+        np.testing.assert_allclose(x.samples, y.samples, atol=1e-4)
+
+
+def test_load_rejects_a_missing_file(tmp_path):
+    with pytest.raises(ArtifactError, match="does not exist"):
+        load(tmp_path / "nope.pt")
+
+
+def test_load_rejects_a_file_that_is_not_torchscript(tmp_path):
+    path = tmp_path / "junk.pt"
+    path.write_bytes(b"not a model")
+    with pytest.raises(ArtifactError, match="not a TorchScript archive"):
+        load(path)
+
+
+def test_load_rejects_torchscript_without_nhuman_metadata(tmp_path):
+    path = tmp_path / "other.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), str(path))
+    with pytest.raises(ArtifactError, match="not a nhuman artifact"):
+        load(path)
+
+
+def test_checkpoint_is_plain_data_and_round_trips(tmp_path):
+    torch.manual_seed(1)
+    model = NHumanModel(ModelConfig(node_types=("A", "B")))
+    path = tmp_path / "ckpt.pt"
+    torch.save(checkpoint_dict(model, epoch=3), path)
+    ckpt = torch.load(path, weights_only=True)  # no pickled classes needed
+    assert ckpt["epoch"] == 3 and ckpt["format_version"] == FORMAT_VERSION
+    restored = model_from_checkpoint(ckpt)
+    assert restored.config == model.config
+    for (name, a), (_, b) in zip(model.state_dict().items(), restored.state_dict().items(), strict=True):
+        assert torch.equal(a, b), name

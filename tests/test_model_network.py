@@ -1,0 +1,224 @@
+"""The network: shapes, gradients, likelihood, TorchScript parity, locality, invariances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import ModelConfig
+from model.export import script
+from model.graph import Agent, Conditioning, Scene, build_batch
+from model.inference import Request, ScenePredictor
+from model.network import NHumanModel, parameter_count
+from tests.scenes import crowd, plan_from, walker
+
+CFG = ModelConfig()
+TWO_TYPES = ModelConfig(node_types=("PEDESTRIAN", "BIKE"))
+
+
+def make_model(config: ModelConfig = CFG, seed: int = 0) -> NHumanModel:
+    torch.manual_seed(seed)
+    return NHumanModel(config).eval()
+
+
+def training_batch(config: ModelConfig, scene: Scene, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = len(scene.agents)
+    starts = np.stack([a.history[-1] for a in scene.agents])
+    steps = rng.normal(0, 0.4, size=(n, config.horizon, 2)).cumsum(axis=1)
+    return build_batch([scene], config, futures=[starts[:, None] + steps])
+
+
+def test_sample_and_most_likely_shapes():
+    model = make_model()
+    scene = crowd(6, plans=2)
+    predictor = ScenePredictor(model, CFG)
+    [out] = predictor.predict([Request(scene, num_samples=7, seed=1)])
+    assert len(out.predictions) == 6 * 2
+    for pred in out.predictions:
+        assert pred.samples.shape == (7, 12, 2) and pred.samples.dtype == np.float32
+        assert pred.latent.shape == (7,)
+        assert ((pred.latent >= 0) & (pred.latent < 25)).all()
+        assert pred.plan_index in (0, 1)
+    [ml] = predictor.predict([Request(scene, most_likely=True, horizon=12)])
+    assert all(p.samples.shape == (1, 12, 2) for p in ml.predictions)
+
+
+def test_samples_start_near_the_present_and_respect_the_speed_cap():
+    model = make_model()
+    with torch.no_grad():  # make the mixture absurdly fast: means of ~1000 m/s
+        for node_model in model.node_models.values():
+            node_model.mixture_head.bias[16:48] = 1000.0
+    scene = crowd(4)
+    [out] = ScenePredictor(model, CFG).predict([Request(scene, num_samples=30, seed=3)])
+    for pred in out.predictions:
+        agent = next(a for a in scene.agents if a.id == pred.agent_id)
+        path = np.concatenate([np.repeat(agent.history[-1][None, None], 30, 0), pred.samples], axis=1)
+        speeds = np.linalg.norm(np.diff(path, axis=1), axis=-1) / CFG.dt
+        assert speeds.max() <= CFG.max_speed * (1 + 1e-4)
+        assert speeds.max() > CFG.max_speed * 0.99  # the cap really bit
+
+
+def test_gradients_reach_every_sub_network():
+    model = make_model(TWO_TYPES).train()
+    scene = crowd(12, kinds=("PEDESTRIAN", "BIKE"), spacing=1.0)
+    batch = training_batch(TWO_TYPES, scene)
+    assert batch.plan_mask.any() and batch.edge_mask.any(dim=0).all()
+    model.loss(batch.network_inputs(), batch.future, kl_weight=1.0)["loss"].backward()
+    missing = [name for name, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []
+
+
+def test_exact_log_likelihood_bounds_the_elbo():
+    model = make_model()
+    batch = training_batch(CFG, crowd(8, spacing=1.0))
+    with torch.no_grad():
+        exact = model.log_likelihood(batch.network_inputs(), batch.future)
+        parts = model.loss(batch.network_inputs(), batch.future, kl_weight=1.0)
+    assert exact.shape == (batch.num_rows,)
+    assert torch.isfinite(exact).all()
+    # -ELBO >= NLL, by Jensen; the reported nll is the exact one.
+    assert parts["loss"] >= parts["nll"] - 1e-3
+    assert parts["nll"] == pytest.approx(-exact.mean().item(), rel=1e-5)
+
+
+def test_exact_log_likelihood_sums_over_every_latent_value():
+    model = make_model()
+    batch = training_batch(CFG, crowd(3))
+    with torch.no_grad():
+        _, per_latent, log_prior = model.latent_log_likelihoods(batch.network_inputs(), batch.future)
+        exact = model.log_likelihood(batch.network_inputs(), batch.future)
+    assert per_latent.shape == (batch.num_rows, 25)
+    assert torch.allclose(log_prior.exp().sum(dim=1), torch.ones(batch.num_rows), atol=1e-5)
+    offset = model.position_log_density_offset(12)
+    by_hand = torch.log((log_prior.exp() * per_latent.exp()).sum(dim=1)) + offset
+    assert torch.allclose(exact, by_hand, atol=1e-3)
+
+
+def test_a_few_optimisation_steps_lower_the_loss():
+    model = make_model().train()
+    batch = training_batch(CFG, crowd(8, spacing=1.0))
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(15):
+        optim.zero_grad()
+        loss = model.loss(batch.network_inputs(), batch.future, kl_weight=0.5)["loss"]
+        loss.backward()
+        optim.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] - 1.0
+
+
+def test_torchscript_matches_eager_for_samples_and_most_likely():
+    model = make_model(TWO_TYPES)
+    scripted = script(model)
+    scene = crowd(9, kinds=("PEDESTRIAN", "BIKE"), plans=2)
+    eager_p, script_p = ScenePredictor(model, TWO_TYPES), ScenePredictor(scripted, TWO_TYPES)
+    for request in (Request(scene, num_samples=11, seed=5), Request(scene, most_likely=True)):
+        [a], [b] = eager_p.predict([request]), script_p.predict([request])
+        for x, y in zip(a.predictions, b.predictions, strict=True):
+            assert x.agent_id == y.agent_id
+            np.testing.assert_allclose(x.samples, y.samples, atol=1e-4)
+            np.testing.assert_array_equal(x.latent, y.latent)
+
+
+def test_same_seed_same_samples_and_no_global_rng_touched():
+    predictor = ScenePredictor(make_model(), CFG)
+    scene = crowd(5)
+    state = torch.get_rng_state()
+    [a] = predictor.predict([Request(scene, seed=42)])
+    [b] = predictor.predict([Request(scene, seed=42)])
+    [c] = predictor.predict([Request(scene, seed=43)])
+    assert torch.equal(state, torch.get_rng_state())
+    for x, y, z in zip(a.predictions, b.predictions, c.predictions, strict=True):
+        np.testing.assert_array_equal(x.samples, y.samples)
+        assert not np.array_equal(x.samples, z.samples)
+
+
+def test_a_scene_predicts_the_same_alone_or_batched_with_others():
+    predictor = ScenePredictor(make_model(), CFG)
+    scenes = [crowd(4, seed=1), crowd(7, seed=2, plans=2), crowd(2, seed=3)]
+    requests = [Request(s, num_samples=5 + i, seed=10 + i) for i, s in enumerate(scenes)]
+    together = predictor.predict(requests)
+    for request, joint in zip(requests, together, strict=True):
+        [alone] = predictor.predict([request])
+        assert alone.edges == joint.edges
+        for x, y in zip(alone.predictions, joint.predictions, strict=True):
+            np.testing.assert_allclose(x.samples, y.samples, atol=1e-4)
+            np.testing.assert_array_equal(x.latent, y.latent)
+
+
+def test_parameter_count_depends_on_types_not_on_nodes_or_edges():
+    model = make_model()
+    count = parameter_count(model)
+    # Same model, scenes of 2 and 40 agents: nothing is created per node.
+    predictor = ScenePredictor(model, CFG)
+    predictor.predict([Request(crowd(2), num_samples=2, seed=0)])
+    predictor.predict([Request(crowd(40, spacing=1.0), num_samples=2, seed=0)])
+    assert parameter_count(model) == count
+    two = parameter_count(NHumanModel(TWO_TYPES))
+    three = parameter_count(NHumanModel(ModelConfig(node_types=("A", "B", "C"))))
+    assert count < two < three
+
+
+def test_a_node_far_from_the_conditioning_agent_ignores_the_plan():
+    model = make_model()
+    robot = walker("robot", (0.0, 0.0), (1.0, 0.0))
+    near = walker("near", (2.0, 0.5), (0.0, 0.1))
+    far = walker("far", (30.0, 0.0), (0.0, 1.0))
+    plans = np.stack([plan_from(robot, (1.5, 0.0)), plan_from(robot, (0.0, -1.5))])
+    scene = Scene((robot, near, far), Conditioning("robot", plans))
+    [out] = ScenePredictor(model, CFG).predict([Request(scene, most_likely=True)])
+    futures = {(p.agent_id, p.plan_index): p.samples[0] for p in out.predictions}
+    np.testing.assert_array_equal(futures[("far", 0)], futures[("far", 1)])
+    assert np.abs(futures[("near", 0)] - futures[("near", 1)]).max() > 1e-3
+
+
+def test_reordering_agents_does_not_change_any_most_likely_future():
+    model = make_model(TWO_TYPES)
+    scene = crowd(8, kinds=("PEDESTRIAN", "BIKE"), spacing=1.2, plans=2)
+    order = np.random.default_rng(0).permutation(len(scene.agents))
+    shuffled = Scene(tuple(scene.agents[i] for i in order), scene.conditioning)
+    predictor = ScenePredictor(model, TWO_TYPES)
+    [a] = predictor.predict([Request(scene, most_likely=True)])
+    [b] = predictor.predict([Request(shuffled, most_likely=True)])
+    key = lambda p: (p.agent_id, p.plan_index)  # noqa: E731
+    by_a = {key(p): p for p in a.predictions}
+    for p in b.predictions:
+        np.testing.assert_allclose(p.samples, by_a[key(p)].samples, atol=1e-4)
+        assert p.latent[0] == by_a[key(p)].latent[0]
+    assert {frozenset(e) for e in a.edges} == {frozenset(e) for e in b.edges}
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"latent_variables": 1, "latent_values": 1, "mixture_components": 1},
+        {"latent_variables": 2, "latent_values": 5, "mixture_components": 1},
+        {"latent_variables": 1, "latent_values": 1, "mixture_components": 16},
+        {"edge_combine": "mean"},
+        {"edge_influence": "sum"},
+        {"edge_influence": "max"},
+        {"edge_radius": 1.0},
+        {"use_acceleration": True},
+    ],
+)
+def test_every_ablation_is_a_config_value_that_trains_and_scripts(changes):
+    config = CFG.replace(**changes)
+    model = make_model(config).train()
+    batch = training_batch(config, crowd(5, spacing=1.0))
+    model.loss(batch.network_inputs(), batch.future)["loss"].backward()
+    scripted = script(model)
+    request = Request(crowd(5), num_samples=3, seed=2)
+    [a] = ScenePredictor(model.eval(), config).predict([request])
+    [b] = ScenePredictor(scripted, config).predict([request])
+    np.testing.assert_allclose(a.predictions[0].samples, b.predictions[0].samples, atol=1e-4)
+    assert a.predictions[0].latent.max() < config.num_latents
+
+
+def test_scene_without_conditioning_predicts_every_agent_with_no_plan():
+    scene = Scene((walker("a", (0.0, 0.0), (1.0, 0.0)), Agent("b", "PEDESTRIAN", np.array([[1.0, 1.0]]))))
+    [out] = ScenePredictor(make_model(), CFG).predict([Request(scene, num_samples=2, seed=0)])
+    assert [(p.agent_id, p.plan_index) for p in out.predictions] == [("a", None), ("b", None)]
+    assert out.edges == [("a", "b")]
