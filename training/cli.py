@@ -1,0 +1,129 @@
+"""``python -m training {train,evaluate,export}``: the one command line of the package.
+
+python -m training train --data DATA/eth_ucy --split eth --out runs/eth --max-minutes 10
+python -m training evaluate --data DATA/eth_ucy --runs runs --out training/results
+python -m training export --checkpoint runs/eth/best.pt --out model/artifacts/pedestrians.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from training.config import TrainConfig
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a model on ETH/UCY or NBA data")
+    d = TrainConfig()
+    p.add_argument("--data", required=True, help="data directory (eth_ucy/ layout, or the NBA array folder)")
+    p.add_argument("--dataset", choices=["eth_ucy", "nba"], default=d.dataset)
+    p.add_argument("--split", default=d.split, help="ETH/UCY test scene: eth, hotel, univ, zara1, zara2")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, metrics.jsonl, curves.png)")
+    p.add_argument("--resume", help="checkpoint to resume from (e.g. runs/eth/last.pt)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--lr", type=float, default=d.learning_rate)
+    p.add_argument("--batch-rows", type=int, default=d.batch_rows)
+    p.add_argument("--max-epochs", type=int, default=d.max_epochs)
+    p.add_argument("--max-steps-per-epoch", type=int, default=d.max_steps_per_epoch)
+    p.add_argument("--max-minutes", type=float, default=d.max_minutes)
+    p.add_argument("--patience", type=int, default=d.patience)
+    p.add_argument("--kl-anneal-steps", type=int, default=d.kl_anneal_steps)
+    p.add_argument("--conditioning-fraction", type=float, default=d.conditioning_fraction)
+    p.add_argument("--no-rotation", action="store_true", help="no rotation augmentation")
+    p.add_argument("--frame-stride", type=int, default=d.frame_stride)
+    p.add_argument("--max-val-rows", type=int, default=d.max_val_rows)
+    p.add_argument("--nba-types", choices=["team_role", "team"], default=d.nba_types)
+    p.add_argument("--threads", type=int, default=d.threads)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--model", default="", help="model config overrides, e.g. 'edge_radius=2,mixture_components=1'")
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="ADE/FDE (best-of-20, most likely), exact NLL, baselines")
+    p.add_argument("--data", required=True, help="eth_ucy/ data directory")
+    p.add_argument("--runs", required=True, help="folder holding one run per split (<runs>/<split>/best.pt)")
+    p.add_argument("--splits", default="eth,hotel,univ,zara1,zara2")
+    p.add_argument("--out", required=True, help="folder for eth_ucy.json and eth_ucy.md")
+    p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="checkpoint -> TorchScript artifact for the service")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--name", default="pedestrians")
+    p.add_argument("--version", default="1")
+    p.add_argument("--metrics", help="JSON file of metrics stored in the artifact's metadata")
+
+
+def parse_overrides(text: str) -> dict:
+    out: dict = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        key, _, value = item.partition("=")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_train(sub)
+    _add_evaluate(sub)
+    _add_export(sub)
+    args = parser.parse_args(argv)
+
+    if args.command == "train":
+        from training.train import default_model_config, train
+
+        cfg = TrainConfig(
+            dataset=args.dataset,
+            split=args.split,
+            nba_types=args.nba_types,
+            seed=args.seed,
+            learning_rate=args.lr,
+            batch_rows=args.batch_rows,
+            max_epochs=args.max_epochs,
+            max_steps_per_epoch=args.max_steps_per_epoch,
+            max_minutes=args.max_minutes,
+            patience=args.patience,
+            kl_anneal_steps=args.kl_anneal_steps,
+            conditioning_fraction=args.conditioning_fraction,
+            rotation_augmentation=not args.no_rotation and args.dataset == "eth_ucy",
+            frame_stride=args.frame_stride,
+            max_val_rows=args.max_val_rows,
+            threads=args.threads,
+        )
+        model_cfg = default_model_config(cfg, **parse_overrides(args.model))
+        summary = train(
+            cfg, args.data, args.out, model_cfg=model_cfg, resume=args.resume, progress=not args.no_progress
+        )
+        print(json.dumps(summary))
+        return 0
+    if args.command == "evaluate":
+        from training.evaluate import evaluate_runs
+
+        splits = [s for s in args.splits.split(",") if s]
+        evaluate_runs(
+            args.data, args.runs, splits, args.out, samples=args.samples, seed=args.seed, threads=args.threads
+        )
+        return 0
+    if args.command == "export":
+        from training.evaluate import export_checkpoint
+
+        metrics = json.loads(Path(args.metrics).read_text()) if args.metrics else {}
+        meta = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version, extra=metrics)
+        print(json.dumps({k: meta[k] for k in ("name", "version", "parameters")}))
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

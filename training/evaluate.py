@@ -1,0 +1,245 @@
+"""The ETH/UCY leave-one-scene-out protocol, baselines, export and the model card.
+
+Protocol: every frame of the test recording(s) is a prediction time; the agents
+evaluated there are those with the full window, 8 observed positions (the present
+included) and 12 future ones. Every agent visible at the present is in the scene (as a
+neighbour), whatever its history. No conditioning agent. Per evaluated agent:
+best-of-20 ADE/FDE (20 samples through `model.inference.ScenePredictor`, the path the
+service uses), most-likely ADE/FDE, and the exact NLL of the true future positions
+(`NHumanModel.log_likelihood`, nats, summed over the 25 latent values). The scene's
+number is the mean over its agent-times; the average row is the mean of the scenes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.config import ModelConfig
+from model.export import export, model_from_checkpoint
+from model.graph import build_batch
+from model.inference import Request, ScenePredictor
+from model.network import NHumanModel
+from training import data as D
+from training import metrics as M
+from training.train import load_checkpoint
+
+# Published best-of-20 ADE/FDE (metres) on the same protocol, as quoted in issue 3.
+PUBLISHED = {
+    "Trajectron++ (published; velocities leak the future)": {"average": (0.19, 0.41)},
+    "Trajectron++ (leak fixed)": {
+        "eth": (0.67, 1.18),
+        "hotel": (0.18, 0.28),
+        "univ": (0.30, 0.54),
+        "zara1": (0.25, 0.41),
+        "zara2": (0.18, 0.32),
+        "average": (0.32, 0.55),
+    },
+    "PECNet": {"average": (0.29, 0.48)},
+    "Social GAN": {"average": (0.58, 1.18)},
+}
+PUBLISHED_MOST_LIKELY = {"Trajectron++ (most likely)": {"average": (0.38, 0.93)}}
+
+
+def evaluation_snapshots(recordings: Sequence[D.Recording], config: ModelConfig) -> list[D.Snapshot]:
+    """Snapshots whose non-NaN futures are exactly the agents with the full 8 + 12 window."""
+    return D.all_snapshots(
+        recordings,
+        history_points=config.history_length + 1,
+        horizon=config.horizon,
+        min_history_points=config.history_length,
+    )
+
+
+def _targets(snap: D.Snapshot) -> np.ndarray:
+    return np.nonzero(np.isfinite(snap.future).all(axis=(1, 2)))[0]
+
+
+def baseline_errors(snaps: Sequence[D.Snapshot], config: ModelConfig) -> dict[str, dict[str, float]]:
+    """Constant velocity and linear least squares over the 8 observed positions."""
+    out = {}
+    for name, fn in (("constant_velocity", M.constant_velocity), ("linear", M.linear_fit)):
+        ade, fde = [], []
+        for snap in snaps:
+            for a in _targets(snap):
+                pred = fn(snap.scene.agents[a].history[-config.history_length :], config.horizon)
+                e_ade, e_fde = M.displacement_errors(pred[None], snap.future[a])
+                ade.append(e_ade[0])
+                fde.append(e_fde[0])
+        out[name] = {"ade": float(np.mean(ade)), "fde": float(np.mean(fde)), "count": len(ade)}
+    return out
+
+
+def model_errors(
+    network: NHumanModel, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
+) -> dict[str, float]:
+    """Best-of-N and most-likely ADE/FDE and the exact NLL of one model on snapshots."""
+    config = network.config
+    network.eval()
+    predictor = ScenePredictor(network, config)
+    best_ade, best_fde, ml_ade, ml_fde, nll = [], [], [], [], []
+    for start in range(0, len(snaps), chunk):
+        part = snaps[start : start + chunk]
+        reqs = [Request(s.scene, num_samples=samples, seed=seed + start + i) for i, s in enumerate(part)]
+        sampled = predictor.predict(reqs)
+        likely = predictor.predict([Request(s.scene, most_likely=True) for s in part])
+        for snap, pred_s, pred_m in zip(part, sampled, likely, strict=True):
+            by_id_s = {p.agent_id: p for p in pred_s.predictions}
+            by_id_m = {p.agent_id: p for p in pred_m.predictions}
+            for a in _targets(snap):
+                agent_id = snap.scene.agents[a].id
+                b_ade, b_fde = M.best_of_n(by_id_s[agent_id].samples, snap.future[a])
+                m_ade, m_fde = M.displacement_errors(by_id_m[agent_id].samples, snap.future[a])
+                best_ade.append(b_ade)
+                best_fde.append(b_fde)
+                ml_ade.append(float(m_ade[0]))
+                ml_fde.append(float(m_fde[0]))
+        batch = build_batch([s.scene for s in part], config, futures=[s.future for s in part])
+        with torch.no_grad():
+            nll.extend((-network.log_likelihood(batch.network_inputs(), batch.future)).tolist())
+    return {
+        "ade_best_of_20" if samples == 20 else f"ade_best_of_{samples}": float(np.mean(best_ade)),
+        "fde_best_of_20" if samples == 20 else f"fde_best_of_{samples}": float(np.mean(best_fde)),
+        "ade_most_likely": float(np.mean(ml_ade)),
+        "fde_most_likely": float(np.mean(ml_fde)),
+        "nll": float(np.mean(nll)),
+        "count": len(best_ade),
+    }
+
+
+def evaluate_split(
+    data_dir: str | Path, split: str, checkpoint: str | Path | None, *, samples: int = 20, seed: int = 0
+) -> dict[str, Any]:
+    """Baselines and (if a checkpoint is given) the model on one split's test scene."""
+    config = ModelConfig()
+    network = None
+    train_info: dict[str, Any] = {}
+    if checkpoint is not None:
+        ckpt = load_checkpoint(checkpoint)
+        network = model_from_checkpoint(ckpt)
+        config = network.config
+        train_info = {k: ckpt.get(k) for k in ("epoch", "step", "best_val_nll", "wall_s")}
+        train_info["checkpoint"] = str(checkpoint)
+    snaps = evaluation_snapshots(D.load_eth_ucy(data_dir, split, "test"), config)
+    result: dict[str, Any] = {"split": split, "baselines": baseline_errors(snaps, config)}
+    if network is not None:
+        t0 = time.monotonic()
+        result["model"] = model_errors(network, snaps, samples=samples, seed=seed)
+        result["model"]["eval_wall_s"] = time.monotonic() - t0
+        result["training"] = train_info
+    return result
+
+
+def evaluate_runs(
+    data_dir: str | Path,
+    runs: str | Path,
+    splits: Sequence[str],
+    out_dir: str | Path,
+    *,
+    samples: int = 20,
+    seed: int = 0,
+    threads: int = 1,
+) -> dict[str, Any]:
+    """Every split (``<runs>/<split>/best.pt`` when it exists), to JSON and Markdown."""
+    torch.set_num_threads(threads)
+    results = {}
+    for split in splits:
+        ckpt = Path(runs) / split / "best.pt"
+        results[split] = evaluate_split(data_dir, split, ckpt if ckpt.is_file() else None, samples=samples, seed=seed)
+        print(json.dumps(results[split]))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "eth_ucy.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out_dir / "eth_ucy.md").write_text(markdown_table(results))
+    return results
+
+
+def _fmt(pair: tuple[float, float] | None) -> str:
+    return "–" if pair is None else f"{pair[0]:.2f} / {pair[1]:.2f}"
+
+
+def markdown_table(results: dict[str, Any]) -> str:
+    """Per-scene ADE/FDE table (ours, baselines, published) and a second one for NLL."""
+    scenes = list(results)
+    with_model = [s for s in scenes if "model" in results[s]]
+
+    def avg(rows: list[tuple[float, float]]) -> tuple[float, float] | None:
+        return (float(np.mean([r[0] for r in rows])), float(np.mean([r[1] for r in rows]))) if rows else None
+
+    def ours(key_ade: str, key_fde: str) -> list[str]:
+        cells = [
+            _fmt((results[s]["model"][key_ade], results[s]["model"][key_fde])) if s in with_model else "not trained"
+            for s in scenes
+        ]
+        complete = len(with_model) == len(scenes)
+        mean = avg([(results[s]["model"][key_ade], results[s]["model"][key_fde]) for s in with_model])
+        return [*cells, _fmt(mean) if complete else f"{_fmt(mean)} (of {len(with_model)})"]
+
+    def baseline(name: str) -> list[str]:
+        pairs = [(results[s]["baselines"][name]["ade"], results[s]["baselines"][name]["fde"]) for s in scenes]
+        return [*[_fmt(p) for p in pairs], _fmt(avg(pairs))]
+
+    def published(table: dict[str, tuple[float, float]]) -> list[str]:
+        return [_fmt(table.get(s)) for s in scenes] + [_fmt(table.get("average"))]
+
+    header = "| method | " + " | ".join(scenes) + " | average |\n"
+    rule = "|---" * (len(scenes) + 2) + "|\n"
+    lines = [
+        "# ETH/UCY leave-one-scene-out: ADE / FDE (metres)\n\n",
+        "8 observed positions (3.2 s, present included), 12 predicted (4.8 s); agents with the full window only; ",
+        "trained on the four other scenes. Produced by `python -m training evaluate`; published numbers are as ",
+        "quoted in issue 3, not rerun here.\n\n",
+        "## Best of 20 samples\n\n",
+        header,
+        rule,
+        "| **nhuman (ours)** | " + " | ".join(ours("ade_best_of_20", "fde_best_of_20")) + " |\n",
+    ]
+    for name, table in PUBLISHED.items():
+        lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
+    lines += [
+        "\n## Deterministic (most likely; baselines)\n\n",
+        header,
+        rule,
+        "| **nhuman most likely (ours)** | " + " | ".join(ours("ade_most_likely", "fde_most_likely")) + " |\n",
+        "| constant velocity (ours) | " + " | ".join(baseline("constant_velocity")) + " |\n",
+        "| linear least squares (ours) | " + " | ".join(baseline("linear")) + " |\n",
+    ]
+    for name, table in PUBLISHED_MOST_LIKELY.items():
+        lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
+    lines += [
+        "\n## Exact NLL of the true future positions (nats per agent, lower is better) and counts\n\n",
+        "| scene | NLL | evaluated agent-times | training wall time (s) | epochs | checkpoint |\n",
+        "|---|---|---|---|---|---|\n",
+    ]
+    for s in scenes:
+        r = results[s]
+        if "model" in r:
+            t = r["training"]
+            lines.append(
+                f"| {s} | {r['model']['nll']:.2f} | {r['model']['count']} | {t.get('wall_s') or 0:.0f} | "
+                f"{t.get('epoch')} | `{t.get('checkpoint')}` |\n"
+            )
+        else:
+            lines.append(f"| {s} | not trained | {r['baselines']['linear']['count']} | – | – | – |\n")
+    return "".join(lines)
+
+
+# Export and model card ----------------------------------------------------------------
+
+
+def export_checkpoint(
+    checkpoint: str | Path, out: str | Path, *, name: str, version: str, extra: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    network = model_from_checkpoint(load_checkpoint(checkpoint))
+    return export(network, out, name=name, version=version, extra=extra)
+
+
+def sha256(path: str | Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
