@@ -1,0 +1,358 @@
+"""Model time and memory per scene, eager vs TorchScript: prints tables, writes results.
+
+    python benchmarks/model_bench.py [--quick]
+
+For 1, 5, 10, 20, 50, 100 agents plus a conditioning agent with one plan, horizon 12,
+with 20 and 100 samples and `most_likely`: p50 and p90 of the time of one
+`ScenePredictor.predict` call (graph building, seeded noise, the network, unpacking),
+the network alone, peak memory (RSS of a fresh process, above its state after loading),
+and time and memory against nodes + edges. Writes benchmarks/results/model.{json,md}
+and model_scaling.png. The weights do not change the time, so a seeded random model of
+the paper's configuration is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model.config import ModelConfig  # noqa: E402
+from model.export import script  # noqa: E402
+from model.graph import build_batch  # noqa: E402
+from model.inference import Request, ScenePredictor  # noqa: E402
+from model.network import NHumanModel, parameter_count  # noqa: E402
+from model.synthetic import crowd  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+SIZES = (1, 5, 10, 20, 50, 100)
+OUTPUTS = ("20", "100", "most_likely")
+PAPER_SECONDS = 0.25  # the paper's forward pass for a 10-node, 10-edge graph
+PAPER_MB = 458.0
+
+
+def predictors() -> dict[str, ScenePredictor]:
+    """A seeded random model of the paper's configuration, eager and TorchScript."""
+    torch.manual_seed(0)
+    config = ModelConfig()
+    model = NHumanModel(config).eval()
+    return {"eager": ScenePredictor(model, config), "torchscript": ScenePredictor(script(model), config)}
+
+
+def request(n: int, output: str, seed: int = 0) -> Request:
+    scene = crowd(n, seed=seed)
+    if output == "most_likely":
+        return Request(scene, most_likely=True)
+    return Request(scene, num_samples=int(output), seed=seed)
+
+
+def time_calls(fn, min_runs: int, min_seconds: float, max_runs: int) -> np.ndarray:
+    for _ in range(3):
+        fn()
+    times = []
+    start = time.perf_counter()
+    while len(times) < max_runs and (len(times) < min_runs or time.perf_counter() - start < min_seconds):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return np.array(times) * 1e3
+
+
+def network_only(predictor: ScenePredictor, req: Request):
+    batch = build_batch([req.scene], predictor.config)
+    per_row = np.full(batch.num_rows, req.num_samples, dtype=np.int64)
+    noise = predictor._noise([req], batch, per_row, predictor.config.horizon)
+    inputs = batch.network_inputs()
+
+    def run():
+        with torch.inference_mode():
+            predictor.network(*inputs, *noise)
+
+    return run
+
+
+def _status_mb(field: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def memory_probe(n: int, output: str) -> None:
+    """In a fresh process that loads an exported artifact, as the service does: print
+    the peak RSS while predicting one scene, and its rise above the RSS before (MB)."""
+    import tempfile
+
+    from model.export import export, load
+
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        export(NHumanModel(ModelConfig()), Path(tmp) / "m.pt", name="bench", version="0")
+        predictor = load(Path(tmp) / "m.pt")
+    predictor.predict([request(1, "20")])  # warm-up on the smallest scene
+    Path("/proc/self/clear_refs").write_text("5")  # reset the peak (VmHWM) to the current RSS
+    before = _status_mb("VmRSS")
+    for _ in range(3):
+        predictor.predict([request(n, output)])
+    peak = _status_mb("VmHWM")
+    print(json.dumps({"peak_mb": peak, "delta_mb": peak - before}))
+
+
+def probe(n: int, output: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--memory-probe", str(n), output],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def profile_standard(predictor: ScenePredictor) -> list[dict]:
+    req = request(10, "20")
+    run = network_only(predictor, req)
+    for _ in range(5):
+        run()
+    with torch.profiler.profile() as prof:
+        for _ in range(20):
+            run()
+    rows = []
+    total = sum(e.self_cpu_time_total for e in prof.key_averages())
+    for e in sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]:
+        rows.append(
+            {
+                "op": e.key,
+                "self_ms_per_call": e.self_cpu_time_total / 1e3 / 20,
+                "share": e.self_cpu_time_total / total,
+                "calls_per_scene": e.count // 20,
+            }
+        )
+    return rows
+
+
+def linear_fit(x: np.ndarray, y: np.ndarray) -> dict:
+    slope, intercept = np.polyfit(x, y, 1)
+    pred = slope * x + intercept
+    r2 = 1 - ((y - pred) ** 2).sum() / ((y - y.mean()) ** 2).sum()
+    return {"slope": float(slope), "intercept": float(intercept), "r2": float(r2)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer runs (a smoke test of the script)")
+    parser.add_argument("--memory-probe", nargs=2, metavar=("N", "OUTPUT"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.memory_probe:
+        n, output = args.memory_probe
+        memory_probe(int(n), output)
+        return
+
+    min_runs, min_s, max_runs = (5, 0.2, 20) if args.quick else (50, 1.5, 400)
+    preds = predictors()
+    config = preds["torchscript"].config
+    results = []
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+    header = (
+        f"{'agents':>6} {'nodes+edges':>11} {'output':>11} {'backend':>11} {'p50 ms':>8} {'p90 ms':>8} {'net p50':>8}"
+    )
+    print(header)
+    for n in SIZES:
+        for output in OUTPUTS:
+            for backend, predictor in preds.items():
+                req = request(n, output)
+                [answer] = predictor.predict([req])
+                nodes, edges = n + 1, len(answer.edges)
+                times = time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs)
+                net = None
+                if output != "most_likely":
+                    net_times = time_calls(network_only(predictor, req), min_runs, min_s, max_runs)
+                    net = float(np.percentile(net_times, 50))
+                row = {
+                    "agents": n,
+                    "nodes": nodes,
+                    "edges": edges,
+                    "output": output,
+                    "backend": backend,
+                    "p50_ms": float(np.percentile(times, 50)),
+                    "p90_ms": float(np.percentile(times, 90)),
+                    "network_p50_ms": net,
+                    "runs": len(times),
+                }
+                results.append(row)
+                net_s = f"{net:8.2f}" if net is not None else f"{'-':>8}"
+                print(
+                    f"{n:>6} {nodes + edges:>11} {output:>11} {backend:>11} {row['p50_ms']:8.2f} "
+                    f"{row['p90_ms']:8.2f} {net_s}"
+                )
+
+    memory = []
+    for n in SIZES:
+        for output in ("20", "100"):
+            m = probe(n, output)
+            edges = next(r["edges"] for r in results if r["agents"] == n)
+            memory.append({"agents": n, "nodes": n + 1, "edges": edges, "output": output, **m})
+            print(f"memory {n:>4} agents, {output:>3} samples: peak RSS {m['peak_mb']:.0f} MB, +{m['delta_mb']:.1f} MB")
+
+    params = {
+        "pedestrian (1 node type, 1 edge type)": parameter_count(NHumanModel(config)),
+        "2 node types, 4 edge types": parameter_count(NHumanModel(ModelConfig(node_types=("A", "B")))),
+        "10 node types, 100 edge types (NBA)": parameter_count(
+            NHumanModel(ModelConfig(node_types=tuple(f"T{i}" for i in range(10))))
+        ),
+    }
+    profile = profile_standard(preds["torchscript"])
+    standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
+    ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
+    fit_time = linear_fit(np.array([r["nodes"] + r["edges"] for r in ts]), np.array([r["p50_ms"] for r in ts]))
+    mem20 = [m for m in memory if m["output"] == "20"]
+    fit_mem = linear_fit(np.array([m["nodes"] + m["edges"] for m in mem20]), np.array([m["delta_mb"] for m in mem20]))
+    summary = {
+        "machine": {
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+            "cpu": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+        },
+        "standard_scene": {
+            "description": "10 agents + conditioning agent (1 plan), 20 samples, horizon 12",
+            "torchscript_p50_ms": standard["torchscript"]["p50_ms"],
+            "eager_p50_ms": standard["eager"]["p50_ms"],
+            "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
+            "paper_forward_s": PAPER_SECONDS,
+            "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
+            "goal_ms": 5.0,
+        },
+        "time_fit_vs_nodes_plus_edges": fit_time,
+        "memory_fit_vs_nodes_plus_edges": fit_mem,
+        "parameters": params,
+        "results": results,
+        "memory": memory,
+        "profile_standard_scene_network": profile,
+    }
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    if not args.quick:
+        (RESULTS / "model.json").write_text(json.dumps(summary, indent=1) + "\n")
+        write_markdown(summary)
+        plot(summary)
+    print(json.dumps(summary["standard_scene"], indent=1))
+
+
+def write_markdown(s: dict) -> None:
+    std = s["standard_scene"]
+    m = s["machine"]
+    lines = [
+        "# Model benchmark",
+        "",
+        f"`python benchmarks/model_bench.py` (`make bench`) on {m['cpu']}, torch {m['torch']}, "
+        f"{m['threads']} threads, Python {m['python']}. Time of one `ScenePredictor.predict` call "
+        "(graph building + seeded noise + network + unpacking); `net` = the network call alone.",
+        "",
+        "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
+        "",
+        "| backend | p50 ms | network p50 ms | vs paper's 0.25 s |",
+        "|---|---:|---:|---:|",
+        f"| TorchScript | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
+        f"{std['speedup_vs_paper']:.0f}x faster |",
+        f"| eager | {std['eager_p50_ms']:.2f} | - | {PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster |",
+        "",
+        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms.",
+        "",
+        "## All sizes",
+        "",
+        "| agents | nodes+edges | output | backend | p50 ms | p90 ms | network p50 ms |",
+        "|---:|---:|---|---|---:|---:|---:|",
+    ]
+    for r in s["results"]:
+        net = f"{r['network_p50_ms']:.2f}" if r["network_p50_ms"] is not None else "-"
+        lines.append(
+            f"| {r['agents']} | {r['nodes'] + r['edges']} | {r['output']} | {r['backend']} | "
+            f"{r['p50_ms']:.2f} | {r['p90_ms']:.2f} | {net} |"
+        )
+    ft, fm = s["time_fit_vs_nodes_plus_edges"], s["memory_fit_vs_nodes_plus_edges"]
+    lines += [
+        "",
+        "## Memory (fresh process that loads the exported artifact, as the service does)",
+        "",
+        "Peak RSS while predicting the scene, and its rise above the RSS just before.",
+        "",
+        "| agents | nodes+edges | samples | peak RSS MB | rise MB |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for r in s["memory"]:
+        lines.append(
+            f"| {r['agents']} | {r['nodes'] + r['edges']} | {r['output']} | {r['peak_mb']:.0f} | {r['delta_mb']:.1f} |"
+        )
+    lines += [
+        "",
+        f"The paper's model took {PAPER_MB:.0f} MB for a 10-node graph.",
+        "",
+        "## Scaling with nodes + edges (TorchScript, 20 samples)",
+        "",
+        f"- time: {ft['slope'] * 1e3:.1f} us per node-or-edge + {ft['intercept']:.2f} ms, R^2 = {ft['r2']:.3f}",
+        f"- memory rise: {fm['slope'] * 1e3:.0f} KB per node-or-edge + {fm['intercept']:.1f} MB, R^2 = {fm['r2']:.3f}",
+        "- parameters (constant in the number of nodes and edges, growing with the number of types):",
+    ]
+    for name, count in s["parameters"].items():
+        lines.append(f"  - {name}: {count:,}")
+    lines += [
+        "",
+        "![scaling](model_scaling.png)",
+        "",
+        "## Where the time goes (standard scene, TorchScript network, torch.profiler)",
+        "",
+        "| op | ms per scene | share | calls per scene |",
+        "|---|---:|---:|---:|",
+    ]
+    for r in s["profile_standard_scene_network"]:
+        lines.append(f"| `{r['op']}` | {r['self_ms_per_call']:.3f} | {r['share']:.0%} | {r['calls_per_scene']} |")
+    (RESULTS / "model.md").write_text("\n".join(lines) + "\n")
+
+
+def plot(s: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for output, marker in (("20", "o"), ("100", "s"), ("most_likely", "^")):
+        rows = [r for r in s["results"] if r["backend"] == "torchscript" and r["output"] == output]
+        axes[0].plot(
+            [r["nodes"] + r["edges"] for r in rows],
+            [r["p50_ms"] for r in rows],
+            marker=marker,
+            label=f"{output} samples" if output != "most_likely" else "most likely",
+        )
+    axes[0].set(xlabel="nodes + edges", ylabel="p50 ms per scene", title="Time (TorchScript)")
+    axes[0].legend()
+    for output, marker in (("20", "o"), ("100", "s")):
+        rows = [r for r in s["memory"] if r["output"] == output]
+        axes[1].plot(
+            [r["nodes"] + r["edges"] for r in rows],
+            [r["delta_mb"] for r in rows],
+            marker=marker,
+            label=f"{output} samples",
+        )
+    axes[1].set(xlabel="nodes + edges", ylabel="peak RSS rise, MB", title="Memory")
+    axes[1].legend()
+    sizes = [r["nodes"] + r["edges"] for r in s["results"] if r["backend"] == "torchscript" and r["output"] == "20"]
+    count = next(iter(s["parameters"].values()))
+    axes[2].plot(sizes, [count] * len(sizes), marker="o")
+    axes[2].set(xlabel="nodes + edges", ylabel="parameters", title="Parameters (one node type)")
+    axes[2].set_ylim(0, count * 1.3)
+    fig.tight_layout()
+    fig.savefig(RESULTS / "model_scaling.png", dpi=110)
+
+
+if __name__ == "__main__":
+    main()
