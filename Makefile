@@ -27,5 +27,9 @@ test: lint
 bench: $(STAMP)
 	$(PY) benchmarks/model_bench.py
 
+# gRPC code in service/gen/ from proto/ (grpc_tools.protoc; tests/test_service_proto.py checks it is current).
+proto: $(STAMP)
+	$(PY) -m service.protogen
+
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,5 @@
+"""``python -m service serve`` is ``nhuman serve``."""
+
+from service.cli import main
+
+main()

@@ -1,0 +1,239 @@
+"""Dynamic batching across requests: one queue of (item, future), one task, one worker thread.
+
+Requests that arrive while the model is busy, or within ``max_wait`` of the first one
+waiting, go through the model in ONE call, up to ``max_rows`` rows x samples; each
+request's result (or the call's exception) is fanned back to its own future. Only
+requests with the same key (horizon, output mode) share a call; others wait in order
+for the next one. The model runs in a single worker thread, so the event loop never
+blocks and at most one model call runs at a time.
+
+The queue is bounded: `submit` raises `Overloaded` at once when it is full, and
+`ShuttingDown` once `close_intake` has been called. A request whose caller gave up
+(timeout, deadline, disconnect: its future is cancelled) is dropped before it reaches
+the model. All times come from the monotonic clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Hashable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+from service.errors import DeadlineExceeded, ModelFailure, Overloaded, ShuttingDown
+from service.metrics import Metrics
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")  # a work item
+R = TypeVar("R")  # its result
+
+
+@dataclass(frozen=True)
+class BatchInfo:
+    """How a request was served."""
+
+    size: int  # requests in the model call
+    rows: int  # rows x samples in the model call
+    queue_s: float  # from submit to the start of the model call
+    model_s: float  # duration of the model call
+
+
+@dataclass
+class _Pending(Generic[T]):
+    item: T
+    key: Hashable
+    cost: int
+    future: asyncio.Future
+    enqueued: float
+
+
+class Batcher(Generic[T, R]):
+    """Gathers items into calls of ``run(items) -> results`` (one result per item, in order)."""
+
+    def __init__(
+        self,
+        run: Callable[[list[T]], Sequence[R]],
+        executor: Executor,
+        *,
+        max_rows: int,
+        max_wait_s: float,
+        max_queue: int,
+        enabled: bool = True,
+        metrics: Metrics | None = None,
+    ) -> None:
+        self._run = run
+        self._executor = executor
+        self.max_rows = max_rows
+        self.max_wait_s = max_wait_s
+        self.max_queue = max_queue
+        self.enabled = enabled
+        self._metrics = metrics
+        self._queue: deque[_Pending[T]] = deque()
+        self._arrived = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._running: list[_Pending[T]] = []  # items in the model call now
+        self._accepting = True
+        self._task: asyncio.Task | None = None
+
+    # Lifecycle ---------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._loop(), name="nhuman-batcher")
+
+    def close_intake(self) -> None:
+        """Refuse new items; queued and running ones still finish."""
+        self._accepting = False
+
+    async def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until nothing is queued or running; False if ``timeout`` seconds passed first."""
+        try:
+            async with asyncio.timeout(timeout):
+                await self._idle.wait()
+        except TimeoutError:
+            return False
+        return True
+
+    async def stop(self) -> None:
+        """Fail what is still queued with ShuttingDown and end the task."""
+        self._accepting = False
+        while self._queue:
+            pending = self._queue.popleft()
+            if not pending.future.done():
+                pending.future.set_exception(ShuttingDown("server is shutting down"))
+        for pending in self._running:
+            if not pending.future.done():
+                pending.future.set_exception(ShuttingDown("server is shutting down"))
+        self._update_depth()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    @property
+    def depth(self) -> int:
+        return len(self._queue)
+
+    # Submitting ----------------------------------------------------------------------
+
+    async def submit(self, item: T, *, key: Hashable, cost: int, timeout: float | None) -> tuple[R, BatchInfo]:
+        """Queue ``item`` and wait for its result; raises Overloaded, ShuttingDown, DeadlineExceeded."""
+        if not self._accepting:
+            raise ShuttingDown("server is shutting down")
+        if len(self._queue) >= self.max_queue:
+            raise Overloaded(f"server overloaded: {len(self._queue)} requests already waiting; retry later")
+        if timeout is not None and timeout <= 0:
+            raise DeadlineExceeded("deadline exceeded before the request was queued")
+        loop = asyncio.get_running_loop()
+        pending = _Pending(item, key, max(1, cost), loop.create_future(), time.monotonic())
+        self._queue.append(pending)
+        self._idle.clear()
+        self._update_depth()
+        self._arrived.set()
+        try:
+            async with asyncio.timeout(timeout):
+                return await pending.future
+        except TimeoutError:
+            raise DeadlineExceeded(f"no answer within {timeout:.3f} s") from None
+
+    # The task ----------------------------------------------------------------------
+
+    def _update_depth(self) -> None:
+        if self._metrics is not None:
+            self._metrics.queue_depth.set(len(self._queue))
+
+    def _drop_abandoned(self) -> None:
+        while self._queue and self._queue[0].future.done():
+            self._queue.popleft()
+
+    def _same_key_cost(self, key: Hashable) -> int:
+        return sum(p.cost for p in self._queue if p.key == key and not p.future.done())
+
+    async def _gather(self) -> list[_Pending[T]]:
+        """Wait (size or timeout) and take the next batch off the queue."""
+        self._drop_abandoned()
+        if not self._queue:
+            return []
+        head = self._queue[0]
+        if self.enabled and self.max_wait_s > 0:
+            deadline = head.enqueued + self.max_wait_s
+            while self._same_key_cost(head.key) < self.max_rows:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._arrived.clear()
+                try:
+                    async with asyncio.timeout(left):
+                        await self._arrived.wait()
+                except TimeoutError:
+                    break
+            self._drop_abandoned()
+            if not self._queue:
+                return []
+            head = self._queue[0]
+        batch: list[_Pending[T]] = []
+        rest: deque[_Pending[T]] = deque()
+        rows = 0
+        full = False
+        for pending in self._queue:
+            if pending.future.done():
+                continue
+            fits = not batch or (self.enabled and rows + pending.cost <= self.max_rows)
+            if not full and pending.key == head.key and fits:
+                batch.append(pending)
+                rows += pending.cost
+            else:
+                if pending.key == head.key:
+                    full = True  # keep arrival order within a key
+                rest.append(pending)
+        self._queue = rest
+        self._update_depth()
+        return batch
+
+    async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self._queue:
+                if not self._running:
+                    self._idle.set()
+                self._arrived.clear()
+                await self._arrived.wait()
+            batch = await self._gather()
+            batch = [p for p in batch if not p.future.done()]
+            if not batch:
+                continue
+            await self._execute(loop, batch)
+
+    async def _execute(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
+        rows = sum(p.cost for p in batch)
+        self._running = batch
+        started = time.monotonic()
+        try:
+            results: Any = await loop.run_in_executor(self._executor, self._run, [p.item for p in batch])
+            if len(results) != len(batch):
+                raise RuntimeError(f"model returned {len(results)} results for {len(batch)} requests")
+        except Exception as exc:
+            log.exception("model call of %d request(s) failed", len(batch))
+            error = ModelFailure(f"model call failed: {type(exc).__name__}: {exc}")
+            for p in batch:
+                if not p.future.done():
+                    p.future.set_exception(error)
+            return
+        finally:
+            self._running = []
+        model_s = time.monotonic() - started
+        if self._metrics is not None:
+            self._metrics.batch_size.observe(len(batch))
+            self._metrics.batch_rows.observe(rows)
+            self._metrics.model_seconds.observe(model_s)
+        for p, result in zip(batch, results, strict=True):
+            if not p.future.done():
+                p.future.set_result((result, BatchInfo(len(batch), rows, started - p.enqueued, model_s)))

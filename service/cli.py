@@ -1,0 +1,53 @@
+"""``nhuman serve``: HTTP and gRPC in one process (flags win over ``NHUMAN_*`` variables)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+from pydantic import ValidationError
+
+from service.server import Server
+from service.settings import Settings
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nhuman", description="nhuman trajectory prediction service")
+    commands = parser.add_subparsers(dest="command", required=True)
+    serve = commands.add_parser("serve", help="serve HTTP and gRPC (every setting also reads NHUMAN_<NAME>)")
+    serve.add_argument("--host", help="listen address (NHUMAN_HOST, default 127.0.0.1)")
+    serve.add_argument("--http-port", type=int, help="HTTP port (NHUMAN_HTTP_PORT, default 8000)")
+    serve.add_argument("--grpc-port", type=int, help="gRPC port (NHUMAN_GRPC_PORT, default 50051)")
+    serve.add_argument("--model", help="model artifact (NHUMAN_MODEL, default the shipped pedestrians.pt)")
+    return parser
+
+
+async def serve(settings: Settings) -> None:
+    server = Server(settings)
+    await server.start()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, server.request_shutdown)
+    print(
+        f"nhuman: serving HTTP on http://{settings.host}:{server.http_port} "
+        f"and gRPC on {settings.host}:{server.grpc_port} (model {settings.model})",
+        file=sys.stderr,
+        flush=True,
+    )
+    await server.wait()
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    overrides = {k: v for k, v in vars(args).items() if k != "command" and v is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        raise SystemExit(f"nhuman: bad settings:\n{exc}") from None
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    asyncio.run(serve(settings))
+    sys.exit(0)

@@ -1,0 +1,207 @@
+"""gRPC adapter (grpc.aio): the typed servicer, one converter, one error mapping.
+
+``nhuman.v1.Predictor``: ``Predict``, ``StreamPredict``, ``GetModel``, plus the standard
+health service (``grpc.health.v1``: SERVING once the model is ready, NOT_SERVING while
+loading or draining) and server reflection. Message size limits and the concurrent-RPC
+limit come from the settings; a call's deadline caps its wait in the batcher.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from model.graph import Agent
+from service.errors import (
+    DeadlineExceeded,
+    InvalidInput,
+    ModelFailure,
+    Overloaded,
+    PayloadTooLarge,
+    ServiceError,
+    Unavailable,
+)
+from service.gen.nhuman.v1 import predictor_pb2 as pb
+from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from service.predictor import Prediction, Predictor, Query
+from service.settings import Settings
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Predictor"].full_name  # "nhuman.v1.Predictor"
+
+# The one mapping of the error tree to gRPC status codes (most specific class first).
+GRPC_CODE: dict[type[ServiceError], grpc.StatusCode] = {
+    InvalidInput: grpc.StatusCode.INVALID_ARGUMENT,
+    PayloadTooLarge: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    Overloaded: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    Unavailable: grpc.StatusCode.UNAVAILABLE,
+    DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
+    ModelFailure: grpc.StatusCode.INTERNAL,
+    ServiceError: grpc.StatusCode.INTERNAL,
+}
+
+
+def grpc_code(error: ServiceError) -> grpc.StatusCode:
+    for cls in type(error).__mro__:
+        if cls in GRPC_CODE:
+            return GRPC_CODE[cls]
+    return grpc.StatusCode.INTERNAL
+
+
+# Conversion --------------------------------------------------------------------------
+
+
+def _points(points: Any) -> np.ndarray:
+    return np.array([(p.x, p.y) for p in points], dtype=np.float64).reshape(-1, 2)
+
+
+def to_query(request: pb.PredictRequest) -> Query:
+    agents = [Agent(a.id, a.type, _points(a.history)) for a in request.agents]
+    has_cond = request.HasField("conditioning")
+    cond = request.conditioning
+    if request.output not in (pb.OUTPUT_UNSPECIFIED, pb.OUTPUT_SAMPLES, pb.OUTPUT_MOST_LIKELY):
+        raise InvalidInput("output", f"unknown output {request.output}; use OUTPUT_SAMPLES or OUTPUT_MOST_LIKELY")
+    return Query(
+        agents=agents,
+        dt=request.dt if request.HasField("dt") else None,
+        conditioning_agent=cond.agent_id if has_cond else None,
+        plans=[_points(p.points) for p in cond.plans] if has_cond else (),
+        horizon=request.horizon if request.HasField("horizon") else None,
+        num_samples=request.num_samples if request.HasField("num_samples") else None,
+        most_likely=request.output == pb.OUTPUT_MOST_LIKELY,
+        seed=request.seed if request.HasField("seed") else None,
+    )
+
+
+def from_prediction(prediction: Prediction, model: dict[str, Any]) -> pb.PredictResponse:
+    t = prediction.timing
+    out = pb.PredictResponse(
+        model=pb.ModelRef(**model),
+        edges=[pb.Edge(a=a, b=b) for a, b in prediction.scene.edges],
+        seed=prediction.seed,
+        timing=pb.Timing(queue_ms=t.queue_ms, model_ms=t.model_ms, batch_size=t.batch_size, total_ms=t.total_ms),
+    )
+    for p in prediction.scene.predictions:
+        samples = p.samples
+        entry = pb.AgentPrediction(
+            agent_id=p.agent_id,
+            num_samples=samples.shape[0],
+            horizon=samples.shape[1],
+            samples=samples.ravel().tolist(),
+            latent=p.latent.tolist(),
+        )
+        if p.plan_index is not None:
+            entry.plan_index = p.plan_index
+        out.predictions.append(entry)
+    return out
+
+
+def model_info(info: dict[str, Any]) -> pb.ModelInfo:
+    return pb.ModelInfo(**{**info, "limits": pb.Limits(**info["limits"])})
+
+
+# The servicer ------------------------------------------------------------------------
+
+
+class PredictorServicer(pb_grpc.PredictorServicer):
+    def __init__(self, settings: Settings, predictor: Predictor) -> None:
+        self.settings = settings
+        self.predictor = predictor
+        self.metrics = predictor.metrics
+
+    async def _predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext) -> pb.PredictResponse:
+        """Raises ServiceError; the callers map it."""
+        received = time.monotonic()
+        remaining = context.time_remaining()
+        if remaining is not None and remaining <= 0:
+            raise DeadlineExceeded("deadline exceeded before the request was queued")
+        prediction = await self.predictor.predict(to_query(request), timeout=remaining, received=received)
+        return from_prediction(prediction, self.predictor.model_ref())
+
+    async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext) -> pb.PredictResponse:
+        started = time.monotonic()
+        try:
+            response = await self._predict(request, context)
+        except ServiceError as exc:
+            code = grpc_code(exc)
+            self.metrics.observe_request("grpc", code.name, time.monotonic() - started)
+            await context.abort(code, exc.message)
+        self.metrics.observe_request("grpc", "OK", time.monotonic() - started)
+        return response
+
+    async def _answer(
+        self, message: pb.StreamPredictRequest, context: grpc.aio.ServicerContext
+    ) -> pb.StreamPredictResponse:
+        started = time.monotonic()
+        try:
+            response = await self._predict(message.request, context)
+        except ServiceError as exc:
+            code = grpc_code(exc)
+            self.metrics.observe_request("grpc_stream", code.name, time.monotonic() - started)
+            error = pb.Error(code=code.name, message=exc.message)
+            return pb.StreamPredictResponse(request_id=message.request_id, error=error)
+        self.metrics.observe_request("grpc_stream", "OK", time.monotonic() - started)
+        return pb.StreamPredictResponse(request_id=message.request_id, prediction=response)
+
+    async def StreamPredict(
+        self, request_iterator: AsyncIterator[pb.StreamPredictRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.StreamPredictResponse]:
+        """Requests are read ahead (up to stream_max_in_flight) so one stream's snapshots can
+        share a batch; answers go out strictly in request order."""
+        in_flight: asyncio.Queue[asyncio.Task | None] = asyncio.Queue(maxsize=self.settings.stream_max_in_flight)
+
+        async def read() -> None:
+            try:
+                async for message in request_iterator:
+                    await in_flight.put(asyncio.ensure_future(self._answer(message, context)))
+            finally:
+                await in_flight.put(None)
+
+        reader = asyncio.ensure_future(read())
+        try:
+            while (task := await in_flight.get()) is not None:
+                yield await task
+            await reader  # re-raises a failed read
+        finally:
+            reader.cancel()
+            while not in_flight.empty():
+                task = in_flight.get_nowait()
+                if task is not None:
+                    task.cancel()
+
+    async def GetModel(self, request: pb.GetModelRequest, context: grpc.aio.ServicerContext) -> pb.ModelInfo:
+        try:
+            return model_info(self.predictor.info())
+        except ServiceError as exc:
+            await context.abort(grpc_code(exc), exc.message)
+
+
+def create_grpc_server(settings: Settings, predictor: Predictor) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
+    """An unstarted grpc.aio server with the predictor, health and reflection services."""
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", settings.grpc_max_receive_bytes),
+            ("grpc.max_send_message_length", settings.grpc_max_send_bytes),
+            ("grpc.so_reuseport", 0),
+        ],
+        maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
+    )
+    pb_grpc.add_PredictorServicer_to_server(PredictorServicer(settings, predictor), server)
+    health_servicer = health.aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    return server, health_servicer
+
+
+async def set_serving(health_servicer: health.aio.HealthServicer, serving: bool) -> None:
+    status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+    for name in ("", SERVICE_NAME):
+        await health_servicer.set(name, status)

@@ -1,0 +1,259 @@
+"""HTTP adapter: FastAPI app factory, one converter (JSON <-> `Query`/`Prediction`), one error handler.
+
+Routes: ``POST /predict``, ``GET /healthz``, ``GET /readyz``, ``GET /model``,
+``GET /metrics``, OpenAPI at ``/docs``. The body of ``/predict`` is read here (to
+enforce ``max_body_bytes`` with a 413) and parsed by pydantic straight from bytes;
+responses are encoded by orjson straight from numpy arrays.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import numpy as np
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import Response
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from model.graph import Agent
+from service import schemas
+from service.errors import (
+    DeadlineExceeded,
+    InvalidInput,
+    ModelFailure,
+    Overloaded,
+    PayloadTooLarge,
+    ServiceError,
+    Unavailable,
+)
+from service.metrics import CONTENT_TYPE
+from service.predictor import Prediction, Predictor, Query
+from service.settings import Settings
+
+# The one mapping of the error tree to HTTP (most specific class first).
+HTTP_STATUS: dict[type[ServiceError], int] = {
+    InvalidInput: 422,
+    PayloadTooLarge: 413,
+    Overloaded: 503,
+    Unavailable: 503,
+    DeadlineExceeded: 504,
+    ModelFailure: 500,
+    ServiceError: 500,
+}
+_DRAIN_LIMIT = 16  # read (and discard) at most this many times max_body_bytes of an oversize body
+
+
+def http_status(error: ServiceError) -> int:
+    for cls in type(error).__mro__:
+        if cls in HTTP_STATUS:
+            return HTTP_STATUS[cls]
+    return 500
+
+
+def _json(content: Any, status: int = 200, headers: dict[str, str] | None = None) -> Response:
+    return Response(
+        orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY),
+        status_code=status,
+        media_type="application/json",
+        headers=headers,
+    )
+
+
+def error_response(error: ServiceError) -> Response:
+    body: dict[str, Any] = {"code": error.code, "message": error.message}
+    if isinstance(error, InvalidInput):
+        body["field"] = error.field
+        body["reason"] = error.reason
+    status = http_status(error)
+    headers = {"Retry-After": "1"} if status == 503 else None
+    return _json(body, status, headers)
+
+
+# Conversion --------------------------------------------------------------------------
+
+
+def _field(loc: tuple[Any, ...]) -> str:
+    """pydantic's ('agents', 0, 'history') -> 'agents[0].history'."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out or "body"
+
+
+def _invalid(error: ValidationError) -> InvalidInput:
+    first = error.errors(include_url=False)[0]
+    if first["type"] == "json_invalid":
+        return InvalidInput("body", f"malformed JSON: {first['msg'].removeprefix('Invalid JSON: ')}")
+    return InvalidInput(_field(tuple(first["loc"])), first["msg"])
+
+
+def _points(points: list[tuple[float, float]]) -> np.ndarray:
+    return np.asarray(points, dtype=np.float64).reshape(-1, 2)
+
+
+def to_query(body: bytes) -> Query:
+    try:
+        req = schemas.PredictRequest.model_validate_json(body)
+    except ValidationError as exc:
+        raise _invalid(exc) from None
+    agents = [Agent(a.id, a.type, _points(a.history)) for a in req.agents]
+    cond = req.conditioning
+    return Query(
+        agents=agents,
+        dt=req.dt,
+        conditioning_agent=None if cond is None else cond.agent_id,
+        plans=() if cond is None else [_points(p) for p in cond.plans],
+        horizon=req.horizon,
+        num_samples=req.num_samples,
+        most_likely=req.output == "most_likely",
+        seed=req.seed,
+    )
+
+
+def from_prediction(prediction: Prediction, model: dict[str, Any]) -> dict[str, Any]:
+    t = prediction.timing
+    return {
+        "model": model,
+        "edges": prediction.scene.edges,
+        "predictions": [
+            {"agent_id": p.agent_id, "plan_index": p.plan_index, "samples": p.samples, "latent": p.latent}
+            for p in prediction.scene.predictions
+        ],
+        "seed": prediction.seed,
+        "timing": {"queue_ms": t.queue_ms, "model_ms": t.model_ms, "batch_size": t.batch_size, "total_ms": t.total_ms},
+    }
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    """The body, or PayloadTooLarge; an oversize body is drained so the client reads the 413."""
+    length = request.headers.get("content-length")
+    too_large = PayloadTooLarge(f"body: larger than the limit of {limit} bytes")
+    if length is not None and length.isdigit() and int(length) > _DRAIN_LIMIT * limit:
+        raise too_large
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > _DRAIN_LIMIT * limit:
+            raise too_large
+        if size <= limit:
+            chunks.append(chunk)
+    if size > limit:
+        raise too_large
+    return b"".join(chunks)
+
+
+# The app -----------------------------------------------------------------------------
+
+_ERRORS = {
+    413: {"model": schemas.ErrorBody, "description": "Body over the size limit."},
+    422: {"model": schemas.ErrorBody, "description": "Bad input: the message names the field and the reason."},
+    503: {"model": schemas.ErrorBody, "description": "Not ready, shutting down, or overloaded: retry later."},
+    504: {"model": schemas.ErrorBody, "description": "No answer within the request timeout."},
+}
+
+
+def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
+    """The HTTP app over ``predictor``. Starts (and stops) the predictor only if nobody else did."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        owned = await predictor.start()
+        try:
+            yield
+        finally:
+            if owned:
+                predictor.begin_drain()
+                await predictor.drain(settings.shutdown_grace_s)
+                await predictor.stop()
+
+    app = FastAPI(
+        title="nhuman",
+        summary="Predicts where the people around a robot will go next.",
+        version="1",
+        lifespan=lifespan,
+    )
+    metrics = predictor.metrics
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> Response:
+        return error_response(exc)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        return _json({"code": "http_error", "message": str(exc.detail)}, exc.status_code, exc.headers)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> Response:
+        return error_response(ServiceError(f"internal error: {type(exc).__name__}"))
+
+    @app.post(
+        "/predict",
+        summary="Predict the futures of every agent of a scene snapshot",
+        response_model=schemas.PredictResponse,
+        responses=_ERRORS,
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/PredictRequest"}}},
+            }
+        },
+    )
+    async def predict(request: Request) -> Response:
+        received = time.monotonic()
+        try:
+            body = await _read_body(request, settings.max_body_bytes)
+            prediction = await predictor.predict(to_query(body), received=received)
+            response = _json(from_prediction(prediction, predictor.model_ref()))
+        except ServiceError as exc:
+            response = error_response(exc)
+        except Exception as exc:
+            response = error_response(ServiceError(f"internal error: {type(exc).__name__}"))
+        metrics.observe_request("http", str(response.status_code), time.monotonic() - received)
+        return response
+
+    @app.get("/healthz", summary="Liveness: the process answers", response_model=schemas.Status)
+    async def healthz() -> Response:
+        return _json({"status": "alive"})
+
+    @app.get(
+        "/readyz",
+        summary="Readiness: the model is loaded and warmed up, and the server is not draining",
+        response_model=schemas.Status,
+        responses={503: {"model": schemas.Status, "description": "Loading, failed to load, or draining."}},
+    )
+    async def readyz() -> Response:
+        if predictor.ready:
+            return _json({"status": "ready"})
+        message = None if predictor.state == "loading" else predictor.status_message()
+        return _json({"status": predictor.state, "message": message}, 503)
+
+    @app.get("/model", summary="The served model and the request limits", response_model=schemas.ModelInfo)
+    async def model_info() -> Response:
+        return _json(predictor.info())
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    async def prometheus() -> Response:
+        return Response(metrics.exposition(), media_type=CONTENT_TYPE)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+            request_schema = schemas.PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            components.update(request_schema.pop("$defs", {}))
+            components["PredictRequest"] = request_schema
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,362 @@
+"""The one core of the service: load the artifact once, validate a query, predict.
+
+HTTP and gRPC both turn their request into a `Query` (plain domain types), call
+`Predictor.predict` and turn the `Prediction` back into their wire format; neither
+holds any logic. A query is validated completely in `Predictor.prepare` BEFORE it
+joins a batch, so one bad request can never fail a batch.
+
+Lifecycle: ``await start()`` starts the batcher and loads the model in the worker
+thread (``ready`` turns true once it is loaded and warmed up); ``begin_drain()``
+refuses new work, ``await drain(grace)`` lets in-flight work finish, ``await stop()``
+ends the batcher and the worker thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import secrets
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.config import ModelConfig
+from model.export import load
+from model.graph import Agent, Conditioning, Scene, SceneError, validate_scene
+from model.inference import Request, ScenePrediction, ScenePredictor
+from service.batching import Batcher, BatchInfo
+from service.errors import InvalidInput, NotReady, ShuttingDown
+from service.metrics import Metrics
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+MAX_SEED = 2**63 - 1
+_SERVER_SEED_BITS = 53  # seeds the server draws fit a JSON number exactly (JavaScript clients)
+
+
+@dataclass(frozen=True)
+class Query:
+    """One prediction request as both transports hand it over (not yet validated)."""
+
+    agents: Sequence[Agent]  # histories as (L, 2) float arrays, in metres
+    dt: float | None = None  # seconds; None: the request left it out
+    conditioning_agent: str | None = None  # id of the agent the plans belong to
+    plans: Sequence[np.ndarray] = ()  # each (H, 2) future positions in metres
+    horizon: int | None = None  # None: the model's
+    num_samples: int | None = None  # None: settings.default_samples
+    most_likely: bool = False
+    seed: int | None = None  # None: the server draws one
+
+
+@dataclass(frozen=True)
+class Job:
+    """A validated query, ready for the model."""
+
+    request: Request  # seed always set
+    horizon: int
+    cost: int  # rows x samples: its share of a batch
+
+    @property
+    def key(self) -> tuple[int, bool]:
+        """Requests of one model call must share horizon and output mode."""
+        return (self.horizon, self.request.most_likely)
+
+
+@dataclass(frozen=True)
+class Timing:
+    queue_ms: float  # waiting for a batch
+    model_ms: float  # the model call
+    batch_size: int  # requests in that call
+    total_ms: float  # receipt to answer
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The answer to one query."""
+
+    scene: ScenePrediction  # edges and per-agent, per-plan samples
+    seed: int
+    horizon: int
+    timing: Timing = field(default_factory=lambda: Timing(0.0, 0.0, 1, 0.0))
+
+
+def _warmup_queries(config: ModelConfig) -> list[Query]:
+    """Small synthetic scenes: with a conditioning agent (both outputs) and without."""
+    rng = np.random.default_rng(0)
+    node_type, horizon, dt = config.node_types[0], config.horizon, config.dt
+    agents = [Agent(f"w{i}", node_type, rng.uniform(0.0, 4.0, (8, 2))) for i in range(4)]
+    plan = np.cumsum(np.full((horizon, 2), 0.3), axis=0) + agents[-1].history[-1]
+    return [
+        Query(agents, dt, "w3", [plan], horizon, 20, False, 0),
+        Query(agents, dt, "w3", [plan], horizon, 20, True, 0),
+        Query(agents[:2], dt, seed=0),
+    ]
+
+
+class Predictor:
+    """Loads the artifact once and predicts scenes, batched across concurrent callers."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        loader: Callable[[Path], ScenePredictor] = load,
+        metrics: Metrics | None = None,
+    ) -> None:
+        self.settings = settings
+        self.metrics = metrics or Metrics()
+        self._loader = loader  # a seam: tests gate or fail loading
+        self._model: ScenePredictor | None = None
+        self.state = "idle"  # idle -> loading -> ready | failed; ready -> draining
+        self.error: str | None = None  # why loading failed
+        self._executor: ThreadPoolExecutor | None = None
+        self._batcher: Batcher[Job, ScenePrediction] | None = None
+        self._load_task: asyncio.Future | None = None
+
+    # State ---------------------------------------------------------------------------
+
+    @property
+    def ready(self) -> bool:
+        return self.state == "ready"
+
+    @property
+    def started(self) -> bool:
+        return self._batcher is not None
+
+    @property
+    def model(self) -> ScenePredictor:
+        if self._model is None:
+            raise NotReady(self.status_message())
+        return self._model
+
+    def status_message(self) -> str:
+        if self.state == "failed":
+            return f"model failed to load: {self.error}"
+        if self.state == "draining":
+            return "server is shutting down"
+        return "model is loading"
+
+    def info(self) -> dict[str, Any]:
+        """What GET /model and GetModel return."""
+        meta = self.model.metadata
+        s = self.settings
+        return {
+            "name": str(meta.get("name", "")),
+            "version": str(meta.get("version", "")),
+            "dt": float(meta.get("dt", self.model.config.dt)),
+            "horizon": int(meta.get("horizon", self.model.config.horizon)),
+            "history_length": int(meta.get("history_length", self.model.config.history_length)),
+            "node_types": list(self.model.config.node_types),
+            "edge_radius": float(meta.get("edge_radius", self.model.config.edge_radius)),
+            "parameters": int(meta.get("parameters", 0)),
+            "limits": {
+                "max_agents": s.max_agents,
+                "max_plans": s.max_plans,
+                "max_samples": s.max_samples,
+                "max_horizon": s.max_horizon,
+                "max_history_points": s.max_history_points,
+                "max_output_points": s.max_output_points,
+            },
+        }
+
+    def model_ref(self) -> dict[str, Any]:
+        """The ``model`` field of every response."""
+        info = self.info()
+        return {k: info[k] for k in ("name", "version", "dt", "horizon", "node_types")}
+
+    # Lifecycle -----------------------------------------------------------------------
+
+    def load(self) -> None:
+        """Load and warm up the model (blocking); sets ``state`` to ready or failed."""
+        self.state = "loading"
+        started = time.monotonic()
+        try:
+            if self.settings.torch_threads:
+                torch.set_num_threads(self.settings.torch_threads)
+            model = self._loader(Path(self.settings.model))
+            self._model = model
+            if self.settings.warmup:
+                self._warm_up(model)
+        except Exception as exc:  # any failure leaves the service alive and not ready
+            self._model = None
+            self.error = str(exc)
+            self.state = "failed"
+            self.metrics.ready.set(0)
+            log.error("model %s failed to load: %s", self.settings.model, exc)
+            return
+        if self.state == "loading":
+            self.state = "ready"
+            self.metrics.ready.set(1)
+        meta = model.metadata
+        log.info(
+            "model %s %s loaded from %s in %.2f s",
+            meta.get("name"),
+            meta.get("version"),
+            self.settings.model,
+            time.monotonic() - started,
+        )
+
+    def _warm_up(self, model: ScenePredictor) -> None:
+        """TorchScript optimises a graph on its first runs: run them before going ready."""
+        for query in _warmup_queries(model.config):
+            request = self._prepare(query, model).request
+            for _ in range(3):
+                model.predict([request])
+
+    async def start(self) -> bool:
+        """Start the batcher and load the model in the background; False if already started."""
+        if self.started:
+            return False
+        s = self.settings
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhuman-model")
+        self._batcher = Batcher(
+            self._run,
+            self._executor,
+            max_rows=s.batch_max_rows,
+            max_wait_s=s.batch_max_wait_ms / 1000.0,
+            max_queue=s.queue_max,
+            enabled=s.batching,
+            metrics=self.metrics,
+        )
+        self._batcher.start()
+        if self._model is None and self.state in ("idle", "failed"):
+            self.state = "loading"
+            self._load_task = asyncio.get_running_loop().run_in_executor(self._executor, self.load)
+        return True
+
+    async def wait_loaded(self, timeout: float | None = None) -> bool:
+        """Wait for the background load; True if the model is ready."""
+        if self._load_task is not None:
+            async with asyncio.timeout(timeout):
+                await asyncio.shield(self._load_task)
+        return self.ready
+
+    def begin_drain(self) -> None:
+        """Refuse new work from now on (readiness turns false); in-flight work continues."""
+        if self.state in ("ready", "loading"):
+            self.state = "draining"
+        self.metrics.ready.set(0)
+        if self._batcher is not None:
+            self._batcher.close_intake()
+
+    async def drain(self, timeout: float | None) -> bool:
+        """Wait for queued and running work; False if ``timeout`` seconds passed first."""
+        if self._batcher is None:
+            return True
+        return await self._batcher.wait_idle(timeout)
+
+    async def stop(self) -> None:
+        self.begin_drain()
+        if self._batcher is not None:
+            await self._batcher.stop()
+            self._batcher = None
+        if self._load_task is not None:
+            await asyncio.gather(self._load_task, return_exceptions=True)
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    # Validation ----------------------------------------------------------------------
+
+    def prepare(self, query: Query) -> Job:
+        """Validate ``query`` completely; raises InvalidInput naming the field, or NotReady."""
+        if self.state == "draining":
+            raise ShuttingDown("server is shutting down")
+        return self._prepare(query, self.model)
+
+    def _prepare(self, query: Query, model: ScenePredictor) -> Job:
+        s = self.settings
+        config = model.config
+        if len(query.agents) > s.max_agents:
+            raise InvalidInput("agents", f"at most {s.max_agents} agents per request, got {len(query.agents)}")
+        if query.dt is None:
+            raise InvalidInput("dt", "Field required")
+        if not abs(query.dt - config.dt) <= 1e-6 * max(1.0, config.dt):
+            raise InvalidInput("dt", f"must equal the model's dt of {config.dt} s, got {query.dt}")
+        horizon = config.horizon if query.horizon is None else query.horizon
+        if not 1 <= horizon <= s.max_horizon:
+            raise InvalidInput("horizon", f"must be between 1 and {s.max_horizon}, got {horizon}")
+        num_samples = s.default_samples if query.num_samples is None else query.num_samples
+        if not 1 <= num_samples <= s.max_samples:
+            raise InvalidInput("num_samples", f"must be between 1 and {s.max_samples}, got {num_samples}")
+        if query.seed is not None and not 0 <= query.seed <= MAX_SEED:
+            raise InvalidInput("seed", f"must be between 0 and {MAX_SEED}, got {query.seed}")
+        for i, agent in enumerate(query.agents):
+            if not agent.id:
+                raise InvalidInput(f"agents[{i}].id", "must not be empty")
+            if len(agent.history) > s.max_history_points:
+                raise InvalidInput(
+                    f"agents[{i}].history", f"at most {s.max_history_points} points, got {len(agent.history)}"
+                )
+        conditioning = None
+        n_plans = 1
+        if query.conditioning_agent is not None:
+            plans = list(query.plans)
+            if len(plans) > s.max_plans:
+                raise InvalidInput("conditioning.plans", f"at most {s.max_plans} plans, got {len(plans)}")
+            for p, plan in enumerate(plans):
+                if len(plan) != horizon:
+                    raise InvalidInput(
+                        f"conditioning.plans[{p}]", f"must hold exactly horizon={horizon} positions, got {len(plan)}"
+                    )
+            stacked = np.stack(plans).astype(np.float64) if plans else np.zeros((0, horizon, 2))
+            conditioning = Conditioning(query.conditioning_agent, stacked)
+            n_plans = max(1, len(plans))
+        scene = Scene(tuple(query.agents), conditioning)
+        try:
+            validate_scene(scene, config, horizon)
+        except SceneError as exc:
+            raise InvalidInput(exc.field, exc.reason) from None
+        modeled = len(query.agents) - (1 if conditioning is not None else 0)
+        per_row = 1 if query.most_likely else num_samples
+        points = modeled * n_plans * per_row * horizon
+        if points > s.max_output_points:
+            raise InvalidInput(
+                "num_samples",
+                f"the answer would hold {points} positions (agents x plans x samples x horizon), "
+                f"more than the limit of {s.max_output_points}",
+            )
+        seed = secrets.randbits(_SERVER_SEED_BITS) if query.seed is None else query.seed
+        request = Request(scene, num_samples=num_samples, horizon=horizon, most_likely=query.most_likely, seed=seed)
+        return Job(request, horizon, modeled * n_plans * per_row)
+
+    # Prediction ----------------------------------------------------------------------
+
+    def _run(self, jobs: list[Job]) -> list[ScenePrediction]:
+        """One model call for jobs sharing a key (runs in the worker thread)."""
+        return self.model.predict([job.request for job in jobs])
+
+    def predict_now(self, query: Query) -> Prediction:
+        """Validate and predict in the calling thread, without batching (tests, tools)."""
+        started = time.monotonic()
+        job = self._prepare(query, self.model)
+        (scene,) = self._run([job])
+        took = (time.monotonic() - started) * 1000.0
+        return Prediction(scene, int(job.request.seed), job.horizon, Timing(0.0, took, 1, took))
+
+    async def predict(self, query: Query, *, timeout: float | None = None, received: float | None = None) -> Prediction:
+        """Validate, then predict through the batcher; ``timeout`` in seconds caps the wait."""
+        received = time.monotonic() if received is None else received
+        if self._batcher is None:
+            raise NotReady("predictor is not started")
+        job = self.prepare(query)
+        limit = self.settings.request_timeout_s if timeout is None else min(timeout, self.settings.request_timeout_s)
+        left = limit - (time.monotonic() - received)
+        scene, info = await self._batcher.submit(job, key=job.key, cost=job.cost, timeout=left)
+        return Prediction(scene, int(job.request.seed), job.horizon, _timing(info, received))
+
+
+def _timing(info: BatchInfo, received: float) -> Timing:
+    return Timing(
+        queue_ms=info.queue_s * 1000.0,
+        model_ms=info.model_s * 1000.0,
+        batch_size=info.size,
+        total_ms=(time.monotonic() - received) * 1000.0,
+    )

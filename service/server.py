@@ -1,0 +1,128 @@
+"""Both transports in one process, over one predictor and one batcher, and their shutdown.
+
+``Server.start`` binds HTTP (uvicorn) and gRPC, starts the predictor (the model loads in
+the background: ``/readyz`` and gRPC health say when it is ready). ``Server.shutdown``
+is what SIGTERM triggers:
+
+1. gRPC health turns NOT_SERVING, ``/readyz`` 503, and new predictions are refused
+   (503 / UNAVAILABLE);
+2. queued and running predictions get up to ``shutdown_grace_s`` to finish;
+3. the gRPC server stops (``server.stop(grace)``) and uvicorn closes its connections;
+4. the batcher and the model thread end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import time
+from collections.abc import Iterator
+
+import uvicorn
+
+from service.grpc_app import create_grpc_server, set_serving
+from service.http_app import create_app
+from service.predictor import Predictor
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling: `Server` owns SIGTERM."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.listen(2048)
+    sock.setblocking(False)
+    return sock
+
+
+class Server:
+    def __init__(self, settings: Settings, predictor: Predictor | None = None) -> None:
+        self.settings = settings
+        self.predictor = predictor or Predictor(settings)
+        self.http_port: int | None = None
+        self.grpc_port: int | None = None
+        self._stopping = asyncio.Event()
+        self._done = asyncio.Event()
+        self._http: _Uvicorn | None = None
+        self._http_task: asyncio.Task | None = None
+        self._watch_task: asyncio.Task | None = None
+
+    async def start(self) -> None:
+        s = self.settings
+        await self.predictor.start()
+        self._grpc, self._health = create_grpc_server(s, self.predictor)
+        await set_serving(self._health, False)
+        self.grpc_port = self._grpc.add_insecure_port(f"{s.host}:{s.grpc_port}")
+        if self.grpc_port == 0:
+            raise OSError(f"cannot listen for gRPC on {s.host}:{s.grpc_port}")
+        await self._grpc.start()
+        sock = _bind(s.host, s.http_port)
+        self.http_port = sock.getsockname()[1]
+        config = uvicorn.Config(
+            create_app(s, self.predictor),
+            lifespan="on",
+            log_level="warning",
+            access_log=False,
+            timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
+            limit_concurrency=None,
+            timeout_keep_alive=30,
+        )
+        self._http = _Uvicorn(config)
+        self._http_task = asyncio.create_task(self._http.serve(sockets=[sock]), name="nhuman-http")
+        while not self._http.started:
+            if self._http_task.done():
+                self._http_task.result()
+                raise RuntimeError("HTTP server stopped during start-up")
+            await asyncio.sleep(0.01)
+        self._watch_task = asyncio.create_task(self._watch_readiness(), name="nhuman-health")
+        log.info("nhuman: HTTP on http://%s:%d, gRPC on %s:%d", s.host, self.http_port, s.host, self.grpc_port)
+
+    async def _watch_readiness(self) -> None:
+        """gRPC health follows the predictor: SERVING once loaded (and until draining)."""
+        await asyncio.gather(self.predictor.wait_loaded(), return_exceptions=True)
+        if self.predictor.ready and not self._stopping.is_set():
+            await set_serving(self._health, True)
+
+    async def shutdown(self) -> None:
+        """Graceful: stop taking work, let in-flight work finish (grace period), stop."""
+        if self._stopping.is_set():
+            await self._done.wait()
+            return
+        self._stopping.set()
+        grace = self.settings.shutdown_grace_s
+        deadline = time.monotonic() + grace
+        log.info("nhuman: shutting down (grace %.1f s)", grace)
+        await set_serving(self._health, False)
+        self.predictor.begin_drain()
+        drained = await self.predictor.drain(grace)
+        if not drained:
+            log.warning("nhuman: grace period over with requests still in flight")
+        await self._grpc.stop(max(0.0, deadline - time.monotonic()))
+        if self._http is not None and self._http_task is not None:
+            self._http.should_exit = True
+            await self._http_task
+        if self._watch_task is not None:
+            self._watch_task.cancel()
+        await self.predictor.stop()
+        self._done.set()
+
+    async def wait(self) -> None:
+        await self._done.wait()
+
+    def request_shutdown(self) -> None:
+        """Signal-handler safe: schedule `shutdown` on the running loop."""
+        if not self._stopping.is_set():
+            asyncio.get_running_loop().create_task(self.shutdown())

@@ -1,0 +1,86 @@
+"""Every setting of the service in one pydantic-settings class (environment ``NHUMAN_*``).
+
+``NHUMAN_HTTP_PORT=9000 nhuman serve`` and ``nhuman serve --http-port 9000`` are the
+same; flags win over the environment. Nothing reads the environment at import time:
+`Settings()` is built by the CLI (or a test) and passed down explicitly.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_model_path() -> Path:
+    """The shipped artifact, ``model/artifacts/pedestrians.pt``, wherever the package lies."""
+    return Path(str(files("model") / "artifacts" / "pedestrians.pt"))
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="NHUMAN_", extra="forbid", frozen=True)
+
+    # Network ---------------------------------------------------------------------
+    # Address both servers listen on; a container sets 0.0.0.0.
+    host: str = "127.0.0.1"
+    # HTTP port (0: any free port).
+    http_port: int = Field(8000, ge=0, le=65535)
+    # gRPC port (0: any free port).
+    grpc_port: int = Field(50051, ge=0, le=65535)
+
+    # Model -----------------------------------------------------------------------
+    # TorchScript artifact written by model.export.export.
+    model: Path = Field(default_factory=default_model_path)
+    # Run a few predictions after loading, before reporting ready.
+    warmup: bool = True
+    # torch intra-op threads for the model (0: torch's default).
+    torch_threads: int = Field(0, ge=0)
+
+    # Limits of one request -------------------------------------------------------
+    # Agents per request, the conditioning agent included.
+    max_agents: int = Field(256, ge=1)
+    # Candidate plans of the conditioning agent.
+    max_plans: int = Field(16, ge=1)
+    # num_samples per agent and plan.
+    max_samples: int = Field(1000, ge=1)
+    # Default num_samples when the request gives none.
+    default_samples: int = Field(20, ge=1)
+    # Future steps a request may ask for.
+    max_horizon: int = Field(100, ge=1)
+    # Points per history (longer histories are fine up to this; the model reads its last points).
+    max_history_points: int = Field(1000, ge=1)
+    # Output size of one request: predicted agents x plans x samples x horizon.
+    max_output_points: int = Field(2_000_000, ge=1)
+    # HTTP request body in bytes (413 above it).
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024)
+    # gRPC message sizes in bytes.
+    grpc_max_receive_bytes: int = Field(4 * 1024 * 1024, ge=1024)
+    grpc_max_send_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    # Concurrent gRPC RPCs (streams included) before RESOURCE_EXHAUSTED.
+    grpc_max_concurrent_rpcs: int = Field(1024, ge=1)
+    # Requests of one gRPC stream being predicted at once (the rest wait: backpressure).
+    stream_max_in_flight: int = Field(8, ge=1)
+
+    # Batching --------------------------------------------------------------------
+    # Gather concurrent requests into one model call; false: one request per call.
+    batching: bool = True
+    # Most rows x samples (predicted agents x plans x num_samples) in one model call.
+    batch_max_rows: int = Field(8192, ge=1)
+    # Longest a request waits for others to join its batch, in milliseconds.
+    batch_max_wait_ms: float = Field(2.0, ge=0.0)
+    # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
+    queue_max: int = Field(256, ge=1)
+    # Longest a request may take in the server, in seconds (504 / DEADLINE_EXCEEDED).
+    request_timeout_s: float = Field(10.0, gt=0.0)
+
+    # Lifecycle -------------------------------------------------------------------
+    # On SIGTERM: seconds in-flight requests get to finish before the process exits.
+    shutdown_grace_s: float = Field(10.0, ge=0.0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Settings:
+        if self.default_samples > self.max_samples:
+            raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
+        return self

@@ -1,0 +1,172 @@
+"""Run a real `Server` in a background thread (tests, benchmarks, tools).
+
+    with running_server(Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=path)) as srv:
+        httpx.post(f"{srv.http_url}/predict", ...)
+
+The server gets its own event loop in its own thread, so the caller can use blocking
+clients. Leaving the block shuts it down gracefully (as SIGTERM does).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable, Coroutine, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+from service.predictor import Predictor
+from service.server import Server
+from service.settings import Settings
+
+T = TypeVar("T")
+
+
+class RunningServer:
+    def __init__(self, server: Server, loop: asyncio.AbstractEventLoop) -> None:
+        self.server = server
+        self.loop = loop
+
+    @property
+    def predictor(self) -> Predictor:
+        return self.server.predictor
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{self.server.settings.host}:{self.server.http_port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"{self.server.settings.host}:{self.server.grpc_port}"
+
+    def call(self, coroutine: Coroutine[Any, Any, T], timeout: float | None = 60.0) -> T:
+        """Run ``coroutine`` on the server's loop and return its result."""
+        return asyncio.run_coroutine_threadsafe(coroutine, self.loop).result(timeout)
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        return self.call(self.predictor.wait_loaded(timeout), timeout + 5)
+
+    def shutdown(self, timeout: float = 60.0) -> None:
+        self.call(self.server.shutdown(), timeout)
+
+
+@contextmanager
+def running_server(
+    settings: Settings,
+    predictor: Predictor | None = None,
+    *,
+    wait_ready: bool = True,
+    make_predictor: Callable[[Settings], Predictor] | None = None,
+) -> Iterator[RunningServer]:
+    """A started server on its own thread; shut down (gracefully) on exit."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="nhuman-test-server", daemon=True)
+    thread.start()
+    if predictor is None and make_predictor is not None:
+        predictor = make_predictor(settings)
+
+    async def start() -> Server:
+        server = Server(settings, predictor)
+        await server.start()
+        return server
+
+    try:
+        server = asyncio.run_coroutine_threadsafe(start(), loop).result(60)
+        running = RunningServer(server, loop)
+        if wait_ready:
+            running.wait_ready()
+        try:
+            yield running
+        finally:
+            running.shutdown()
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(10)
+        loop.close()
+
+
+# Scenes and artifacts for tests and benchmarks ----------------------------------------
+
+
+def export_test_model(path: str | Path, *, seed: int = 0) -> Path:
+    """A small artifact with random weights (wire tests need no trained model)."""
+    import torch
+
+    from model.config import ModelConfig
+    from model.export import export
+    from model.network import NHumanModel
+
+    torch.manual_seed(seed)
+    export(NHumanModel(ModelConfig()), path, name="test", version="0")
+    return Path(path)
+
+
+def scene_body(
+    *,
+    agents: int = 10,
+    plans: int = 1,
+    horizon: int = 12,
+    num_samples: int = 20,
+    history: int = 8,
+    seed: int | None = 7,
+    output: str = "samples",
+    rng_seed: int = 0,
+) -> dict[str, Any]:
+    """A JSON ``/predict`` body: ``agents`` walking people near a robot with ``plans`` plans.
+
+    ``agents=10, plans=1`` is the standard benchmark scene (10 people + the robot).
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(rng_seed)
+    people = []
+    for i in range(agents):
+        start = rng.uniform(-4.0, 4.0, 2)
+        velocity = rng.normal(0.0, 0.6, 2)
+        track = start + np.arange(history)[:, None] * 0.4 * velocity
+        people.append({"id": f"p{i}", "type": "PEDESTRIAN", "history": track.round(4).tolist()})
+    robot_track = np.stack([np.zeros(history), 0.4 * np.arange(history) - 2.0], axis=1)
+    people.append({"id": "robot", "type": "PEDESTRIAN", "history": robot_track.tolist()})
+    present = robot_track[-1]
+    candidates = []
+    for p in range(plans):
+        angle = np.pi / 2 + (p - (plans - 1) / 2) * 0.3
+        step = 0.4 * np.array([np.cos(angle), np.sin(angle)])
+        candidates.append((present + np.arange(1, horizon + 1)[:, None] * step).round(4).tolist())
+    body: dict[str, Any] = {
+        "dt": 0.4,
+        "agents": people,
+        "conditioning": {"agent_id": "robot", "plans": candidates} if plans else None,
+        "horizon": horizon,
+        "num_samples": num_samples,
+        "output": output,
+    }
+    if seed is not None:
+        body["seed"] = seed
+    if not plans:
+        del body["conditioning"]
+    return body
+
+
+def grpc_request(body: dict[str, Any]) -> Any:
+    """The gRPC ``PredictRequest`` of a JSON ``/predict`` body (same fields, same meaning)."""
+    from service.gen.nhuman.v1 import predictor_pb2 as pb
+
+    def points(values: list) -> list:
+        return [pb.Point(x=x, y=y) for x, y in values]
+
+    request = pb.PredictRequest(
+        agents=[pb.Agent(id=a["id"], type=a["type"], history=points(a["history"])) for a in body.get("agents", [])]
+    )
+    for name in ("dt", "horizon", "num_samples", "seed"):
+        if body.get(name) is not None:
+            setattr(request, name, body[name])
+    if body.get("output") is not None:
+        request.output = {"samples": pb.OUTPUT_SAMPLES, "most_likely": pb.OUTPUT_MOST_LIKELY}[body["output"]]
+    cond = body.get("conditioning")
+    if cond is not None:
+        request.conditioning.agent_id = cond["agent_id"]
+        for plan in cond["plans"]:
+            request.conditioning.plans.add(points=points(plan))
+    return request
