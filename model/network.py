@@ -241,9 +241,9 @@ class NodeModel(nn.Module):
             else:
                 sigma = chosen[3:5].clamp(self.log_sigma_min, self.log_sigma_max).exp()
                 rho = torch.tanh(chosen[5]) * 0.999
-                e = normal[s]
-                ey = rho * e[0] + torch.sqrt(1.0 - rho * rho) * e[1]
-                action = mu + sigma * torch.stack([e[0], ey], dim=0)
+                e0, e1 = normal[s, 0], normal[s, 1]
+                ey = torch.addcmul(rho * e0, torch.sqrt(1.0 - rho * rho), e1)  # correlated with e0
+                action = torch.addcmul(mu, sigma, torch.stack([e0, ey], dim=0))
             action = self._cap(action, velocity_scale)
             actions.append(action)
         return torch.stack(actions, dim=0).permute(2, 0, 1) * velocity_scale  # (R, S, 2)
