@@ -313,14 +313,15 @@ def train(
             out = wrapped(batch.network_inputs(), batch.future, kl_w)
             optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
+            out = {k: float(v.detach()) for k, v in out.items()}
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
             optimizer.step()
             scheduler.step()
             state["step"] += 1
             n = batch.num_rows
-            sums += [float(out["loss"]) * n, float(out["nll"]) * n, float(out["kl"]) * n, n]
+            sums += [out["loss"] * n, out["nll"] * n, out["kl"] * n, n]
             rate = (i + 1) / max(time.monotonic() - t0, 1e-9)
-            bar.set_postfix(loss=f"{float(out['loss']):.3f}", nll=f"{float(out['nll']):.3f}", steps_s=f"{rate:.2f}")
+            bar.set_postfix(loss=f"{out['loss']:.3f}", nll=f"{out['nll']:.3f}", steps_s=f"{rate:.2f}")
             if rank == 0 and state["step"] % 10 == 0:
                 log_event(
                     log_path,
@@ -328,9 +329,9 @@ def train(
                         "kind": "step",
                         "epoch": epoch,
                         "step": state["step"],
-                        "loss": float(out["loss"]),
-                        "nll": float(out["nll"]),
-                        "kl": float(out["kl"]),
+                        "loss": out["loss"],
+                        "nll": out["nll"],
+                        "kl": out["kl"],
                         "kl_weight": kl_w,
                         "grad_norm": grad_norm,
                         "lr": scheduler.get_last_lr()[0],

@@ -1,0 +1,197 @@
+"""A few training steps, checkpoints and resume, the CLI, and a 2-process DDP run (tiny model)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import ModelConfig
+from model.export import load, model_from_checkpoint
+from model.graph import GraphBatch
+from training import data as D
+from training.cli import main, parse_overrides
+from training.config import TrainConfig
+from training.train import (
+    default_model_config,
+    kl_weight_at,
+    load_checkpoint,
+    precompute,
+    read_log,
+    state_scale_from,
+    step_groups,
+    train,
+    training_snapshots,
+)
+
+DATA = Path(__file__).parent / "data"
+ETH = DATA / "eth_ucy"
+TINY = {
+    "edge_hidden": 4,
+    "edge_influence_hidden": 4,
+    "history_hidden": 8,
+    "plan_hidden": 8,
+    "future_hidden": 8,
+    "latent_mlp_hidden": 8,
+    "decoder_hidden": 16,
+    "mixture_components": 2,
+}
+TINY_CFG = ModelConfig(**TINY)
+FAST = TrainConfig(batch_rows=64, max_steps_per_epoch=3, max_epochs=1, max_val_rows=200, kl_anneal_steps=4)
+
+
+def _train_batches(cfg: ModelConfig = TINY_CFG) -> list[GraphBatch]:
+    snaps = training_snapshots(D.load_eth_ucy(ETH, "eth", "train"), FAST, cfg)
+    return precompute(snaps, cfg, 0.5, 0)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The machine is shared: one intra-op thread, as training uses by default."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_a_few_training_steps_lower_the_loss():
+    torch.manual_seed(0)
+    from model.network import NHumanModel
+
+    batches = _train_batches()
+    model = NHumanModel(TINY_CFG)
+    model.state_scale.copy_(state_scale_from(batches, TINY_CFG))
+    batch = GraphBatch.concat(batches[:6])
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    first = None
+    for _ in range(10):
+        out = model.loss(batch.network_inputs(), batch.future, 1.0)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        first = float(out["loss"].detach()) if first is None else first
+    with torch.no_grad():
+        assert float(model.loss(batch.network_inputs(), batch.future, 1.0)["loss"]) < first - 1.0
+
+
+def test_state_scale_is_isotropic_and_from_training_data():
+    batches = _train_batches()
+    scale = state_scale_from(batches, TINY_CFG)
+    assert scale[0] == scale[1] and scale[2] == scale[3]
+    hist = torch.cat([b.history for b in batches])[torch.cat([b.history_mask for b in batches])]
+    torch.testing.assert_close(scale[2], hist[:, 2:4].pow(2).mean().sqrt())
+
+
+def test_step_groups_cover_every_snapshot_once():
+    batches = _train_batches()
+    groups = step_groups(batches, 64, np.random.default_rng(0))
+    flat = sorted(i for g in groups for i in g)
+    assert flat == list(range(len(batches)))
+    assert all(sum(batches[i].num_rows for i in g) >= 64 for g in groups[:-1])
+
+
+def test_kl_weight_anneals_linearly_to_one():
+    cfg = TrainConfig(kl_start=0.2, kl_anneal_steps=10)
+    assert kl_weight_at(cfg, 0) == pytest.approx(0.2)
+    assert kl_weight_at(cfg, 5) == pytest.approx(0.6)
+    assert kl_weight_at(cfg, 50) == 1.0
+
+
+def test_nba_model_config_has_team_role_types_and_5hz():
+    cfg = default_model_config(TrainConfig(dataset="nba"))
+    assert cfg.dt == 0.2
+    assert len(cfg.node_types) == 6
+    assert "OPP_CENTER" in cfg.node_types
+
+
+def test_train_writes_checkpoints_log_curves_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    summary = train(FAST, ETH, out, model_cfg=TINY_CFG, progress=False)
+    assert summary["epochs"] == 1 and summary["steps"] == 3
+    for name in ("last.pt", "best.pt", "metrics.jsonl", "curves.png", "config.json"):
+        assert (out / name).is_file(), name
+    ckpt = load_checkpoint(out / "last.pt")
+    assert set(ckpt) >= {"format_version", "config", "state_dict", "optimizer", "train_config", "epoch"}
+    assert all(isinstance(v, torch.Tensor) for v in ckpt["state_dict"].values())
+    model = model_from_checkpoint(ckpt)
+    assert model.config == TINY_CFG
+    assert float(model.state_scale[0]) != 1.0  # set from the data
+    # round trip: same weights
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, ckpt["state_dict"][key])
+    # resume for one more epoch: continues the step count and appends to the log
+    summary2 = train(FAST.replace(max_epochs=2), ETH, out, resume=out / "last.pt", progress=False)
+    assert summary2["epochs"] == 2 and summary2["steps"] == 6
+    epochs = [r for r in read_log(out / "metrics.jsonl") if r["kind"] == "epoch"]
+    assert [r["epoch"] for r in epochs] == [0, 1]
+    assert all(np.isfinite(r["val_nll"]) for r in epochs)
+
+
+def test_same_seed_gives_the_same_weights(tmp_path):
+    a = train(FAST.replace(max_steps_per_epoch=2), ETH, tmp_path / "a", model_cfg=TINY_CFG, progress=False)
+    b = train(FAST.replace(max_steps_per_epoch=2), ETH, tmp_path / "b", model_cfg=TINY_CFG, progress=False)
+    assert a["best_val_nll"] == b["best_val_nll"]
+    sa = load_checkpoint(tmp_path / "a" / "last.pt")["state_dict"]
+    sb = load_checkpoint(tmp_path / "b" / "last.pt")["state_dict"]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_early_stopping_stops_when_validation_does_not_improve(tmp_path):
+    cfg = FAST.replace(max_epochs=5, patience=1, learning_rate=1e-9, lr_decay=1.0, max_steps_per_epoch=1)
+    summary = train(cfg, ETH, tmp_path / "run", model_cfg=TINY_CFG, progress=False)
+    assert summary["stop_reason"] == "early_stopping"
+    assert summary["epochs"] < 5
+
+
+def test_cli_train_then_export_gives_a_loadable_artifact(tmp_path):
+    out = tmp_path / "run"
+    overrides = ",".join(f"{k}={v}" for k, v in TINY.items())
+    args = ["train", "--data", str(ETH), "--split", "eth", "--out", str(out), "--max-epochs", "1"]
+    args += ["--max-steps-per-epoch", "2", "--batch-rows", "64", "--max-val-rows", "100", "--no-progress"]
+    assert main([*args, "--model", overrides]) == 0
+    assert main(["export", "--checkpoint", str(out / "best.pt"), "--out", str(tmp_path / "m.pt")]) == 0
+    predictor = load(tmp_path / "m.pt")
+    assert predictor.config.decoder_hidden == 16
+    assert predictor.metadata["name"] == "pedestrians"
+
+
+def test_parse_overrides_reads_json_values():
+    assert parse_overrides("edge_radius=2,edge_combine=mean,use_acceleration=true") == {
+        "edge_radius": 2,
+        "edge_combine": "mean",
+        "use_acceleration": True,
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_on_loopback(tmp_path):
+    out = tmp_path / "ddp"
+    overrides = ",".join(f"{k}={v}" for k, v in TINY.items())
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2"]
+    cmd += ["--master_addr=127.0.0.1", f"--master_port={_free_port()}", "-m", "training", "train"]
+    cmd += ["--data", str(ETH), "--split", "eth", "--out", str(out), "--max-epochs", "1"]
+    cmd += ["--max-steps-per-epoch", "2", "--batch-rows", "64", "--max-val-rows", "100", "--no-progress"]
+    cmd += ["--model", overrides]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = read_log(out / "metrics.jsonl")
+    assert log[0]["world_size"] == 2
+    end = [r for r in log if r["kind"] == "end"]
+    epoch = [r for r in log if r["kind"] == "epoch"]
+    assert end and end[0]["world_size"] == 2 and end[0]["steps"] == epoch[0]["steps"] >= 1
+    assert json.loads((out / "config.json").read_text())["world_size"] == 2
+    assert (out / "last.pt").is_file()

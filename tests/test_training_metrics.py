@@ -1,0 +1,107 @@
+"""Metrics on hand-computed cases, the baselines, and the evaluation protocol on the excerpt."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.config import ModelConfig
+from training import data as D
+from training import metrics as M
+from training.evaluate import evaluate_split, evaluation_snapshots, markdown_table, model_errors
+
+ETH = Path(__file__).parent / "data" / "eth_ucy"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """The machine is shared: one intra-op thread, as training uses by default."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_ade_and_fde_on_a_hand_computed_case():
+    truth = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    samples = np.array(
+        [
+            [[1.0, 0.0], [2.0, 0.0], [3.0, 4.0]],  # errors 0, 0, 4 -> ADE 4/3, FDE 4
+            [[1.0, 3.0], [2.0, 3.0], [3.0, 0.0]],  # errors 3, 3, 0 -> ADE 2, FDE 0
+        ]
+    )
+    ade, fde = M.displacement_errors(samples, truth)
+    np.testing.assert_allclose(ade, [4 / 3, 2.0])
+    np.testing.assert_allclose(fde, [4.0, 0.0])
+    # best of N takes each minimum separately
+    assert M.best_of_n(samples, truth) == pytest.approx((4 / 3, 0.0))
+
+
+def test_constant_velocity_extrapolates_the_last_step():
+    history = np.array([[0.0, 0.0], [5.0, 5.0], [6.0, 5.5]])
+    np.testing.assert_allclose(M.constant_velocity(history, 3), [[7.0, 6.0], [8.0, 6.5], [9.0, 7.0]])
+    np.testing.assert_allclose(M.constant_velocity(history[:1], 2), [[0.0, 0.0], [0.0, 0.0]])
+
+
+def test_linear_fit_is_exact_on_a_line_and_least_squares_otherwise():
+    t = np.arange(8, dtype=float)
+    line = np.stack([0.5 * t, 2.0 - 0.25 * t], axis=1)
+    np.testing.assert_allclose(M.linear_fit(line, 2), [[4.0, 0.0], [4.5, -0.25]], atol=1e-12)
+    # x = 0, 0, 3 at t = -2, -1, 0: the least-squares line is x = 2.5 + 1.5 t, so 4.0 at t = 1
+    zig = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 0.0]])
+    np.testing.assert_allclose(M.linear_fit(zig, 1), [[4.0, 0.0]], atol=1e-12)
+
+
+def test_evaluation_uses_only_agents_with_the_full_window():
+    cfg = ModelConfig()
+    snaps = evaluation_snapshots(D.load_eth_ucy(ETH, "eth", "test"), cfg)
+    assert snaps
+    for snap in snaps:
+        for agent, future in zip(snap.scene.agents, snap.future, strict=True):
+            if np.isfinite(future).all():
+                assert len(agent.history) >= 8
+    # every visible agent stays in the scene as a neighbour
+    assert any(not np.isfinite(s.future).all() for s in snaps)
+
+
+def test_a_perfectly_linear_walker_has_zero_baseline_error():
+    pos = np.full((25, 1, 2), np.nan)
+    pos[:, 0, 0] = np.arange(25) * 0.4
+    pos[:, 0, 1] = 1.0
+    rec = D.Recording("line", pos, ("PEDESTRIAN",), ("a",), 0.4)
+    from training.evaluate import baseline_errors
+
+    result = baseline_errors(evaluation_snapshots([rec], ModelConfig()), ModelConfig())
+    assert result["constant_velocity"]["count"] == 25 - 7 - 12
+    assert result["constant_velocity"]["ade"] == pytest.approx(0.0, abs=1e-9)
+    assert result["linear"]["fde"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_model_errors_and_table_on_the_excerpt(tmp_path):
+    import torch
+
+    from model.export import checkpoint_dict
+    from model.network import NHumanModel
+    from training.train import save_checkpoint
+
+    tiny = ModelConfig(decoder_hidden=16, mixture_components=2, history_hidden=8, latent_mlp_hidden=8)
+    torch.manual_seed(0)
+    net = NHumanModel(tiny)
+    snaps = evaluation_snapshots(D.load_eth_ucy(ETH, "eth", "test"), tiny)[:6]
+    errors = model_errors(net, snaps, samples=20, seed=0)
+    assert errors["count"] == sum(int(np.isfinite(s.future).all(axis=(1, 2)).sum()) for s in snaps)
+    assert errors["ade_best_of_20"] <= errors["ade_most_likely"] + 10.0
+    assert np.isfinite(errors["nll"])
+    # best of 20 is never worse than best of 1 with the same first sample seed
+    one = model_errors(net, snaps, samples=1, seed=0)
+    assert errors["ade_best_of_20"] <= one["ade_best_of_1"] + 1e-9
+
+    save_checkpoint(tmp_path / "best.pt", net, torch.optim.Adam(net.parameters()), train_config={}, epoch=1)
+    result = evaluate_split(ETH, "eth", tmp_path / "best.pt")
+    assert result["model"]["count"] == result["baselines"]["linear"]["count"] > 0
+    table = markdown_table({"eth": result})
+    assert "| **nhuman (ours)** |" in table and "Trajectron++ (leak fixed) | 0.67 / 1.18" in table
+    assert checkpoint_dict  # the checkpoint helper is the model's
