@@ -35,8 +35,10 @@ class Settings(BaseSettings):
     model: Path = Field(default_factory=default_model_path)
     # Run a few predictions after loading, before reporting ready.
     warmup: bool = True
-    # torch intra-op threads for the model (0: torch's default).
-    torch_threads: int = Field(0, ge=0)
+    # torch intra-op threads for the model (0: leave torch's default, one per core). One
+    # thread leaves the other core to the event loop (parsing, encoding) and avoids the
+    # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
+    torch_threads: int = Field(1, ge=0)
 
     # Limits of one request -------------------------------------------------------
     # Agents per request, the conditioning agent included.
