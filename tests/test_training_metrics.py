@@ -105,3 +105,28 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     table = markdown_table({"eth": result})
     assert "| **nhuman (ours)** |" in table and "Trajectron++ (leak fixed) | 0.67 / 1.18" in table
     assert checkpoint_dict  # the checkpoint helper is the model's
+
+
+def test_export_with_results_writes_a_model_card_with_the_sha256(tmp_path):
+    import hashlib
+    import json
+
+    from model.export import load
+    from model.network import NHumanModel
+    from training.cli import main
+    from training.train import save_checkpoint
+
+    tiny = ModelConfig(decoder_hidden=16, mixture_components=2, history_hidden=8, latent_mlp_hidden=8)
+    net = NHumanModel(tiny)
+    cfg = {"dataset": "eth_ucy", "split": "eth"}
+    save_checkpoint(
+        tmp_path / "best.pt", net, torch.optim.Adam(net.parameters()), train_config=cfg, epoch=1, wall_s=3.0
+    )
+    results = {"eth": {"split": "eth", "model": {"ade_best_of_20": 0.5, "count": 3}, "baselines": {}}}
+    (tmp_path / "r.json").write_text(json.dumps(results))
+    args = ["export", "--checkpoint", str(tmp_path / "best.pt"), "--out", str(tmp_path / "p.pt")]
+    assert main([*args, "--results", str(tmp_path / "r.json"), "--result-key", "eth", "--command-line", "cmd"]) == 0
+    card = (tmp_path / "p.md").read_text()
+    assert hashlib.sha256((tmp_path / "p.pt").read_bytes()).hexdigest() in card
+    assert "| ade_best_of_20 | 0.500 |" in card and "eth/test/*.txt" in card
+    assert load(tmp_path / "p.pt").metadata["extra"]["metrics"]["ade_best_of_20"] == 0.5

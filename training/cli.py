@@ -50,6 +50,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--dataset", choices=["eth_ucy", "nba"], default="eth_ucy")
+    p.add_argument("--frame-stride", type=int, default=5, help="NBA: every k-th validation frame")
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
@@ -58,7 +60,9 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--name", default="pedestrians")
     p.add_argument("--version", default="1")
-    p.add_argument("--metrics", help="JSON file of metrics stored in the artifact's metadata")
+    p.add_argument("--results", help="evaluation JSON (eth_ucy.json or nba.json) whose metrics go in the artifact")
+    p.add_argument("--result-key", help="entry of --results to use (e.g. eth); none for nba.json")
+    p.add_argument("--command-line", default="", help="the commands that reproduce it, for the model card")
 
 
 def parse_overrides(text: str) -> dict:
@@ -70,6 +74,57 @@ def parse_overrides(text: str) -> dict:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def _export(args: argparse.Namespace) -> int:
+    from training.evaluate import export_checkpoint, write_model_card
+    from training.train import load_checkpoint
+
+    result: dict = {}
+    if args.results:
+        result = json.loads(Path(args.results).read_text())
+        result = result[args.result_key] if args.result_key else result
+    metrics = {f"{k}": v for k, v in result.get("model", {}).items() if isinstance(v, int | float)}
+    for name, values in result.get("baselines", {}).items():
+        metrics.update({f"{name}_{k}": v for k, v in values.items() if k != "count"})
+    ckpt = load_checkpoint(args.checkpoint)
+    train_cfg = ckpt.get("train_config", {})
+    extra = {"metrics": metrics, "evaluated_on": result.get("split"), "train_config": train_cfg}
+    meta = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version, extra=extra)
+    if args.results:
+        out = Path(args.out)
+        if train_cfg.get("dataset") == "nba":
+            data = (
+                "NBA SportVU, Cleveland starters, 5 Hz, in metres (x * 28.65, y * 15.24); trained on the 5 training "
+                "games, early-stopped and evaluated on the 4 validation games (the 5 test games are held back). "
+                f"Node types: {', '.join(meta['node_types'])}."
+            )
+        else:
+            data = (
+                f"ETH/UCY raw files, leave-one-scene-out split `{train_cfg.get('split')}`: trained on "
+                f"`{train_cfg.get('split')}/train/*.txt` (the four other scenes), early-stopped on "
+                f"`{train_cfg.get('split')}/val/*.txt`, metrics on `{train_cfg.get('split')}/test/*.txt` "
+                "(8 observed positions, 12 predicted, agents with the full window)."
+            )
+        training = {
+            "epochs": ckpt.get("epoch"),
+            "steps": ckpt.get("step"),
+            "wall time (s)": round(ckpt.get("wall_s", 0)),
+            "best validation NLL": round(ckpt.get("best_val_nll", 0), 3),
+            "parameters": meta["parameters"],
+            "machine": "2-core CPU shared with other jobs, 1 thread",
+        }
+        write_model_card(
+            out,
+            out.with_suffix(".md"),
+            title=f"nhuman model `{args.name}` version {args.version}",
+            data=data,
+            command=args.command_line,
+            metrics=metrics,
+            training=training,
+        )
+    print(json.dumps({k: meta[k] for k in ("name", "version", "parameters")}))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,18 +165,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate":
         from training.evaluate import evaluate_runs
 
+        if args.dataset == "nba":
+            from training.evaluate import evaluate_nba
+
+            evaluate_nba(
+                args.data,
+                Path(args.runs) / "nba" / "best.pt",
+                args.out,
+                samples=args.samples,
+                seed=args.seed,
+                stride=args.frame_stride,
+                threads=args.threads,
+            )
+            return 0
         splits = [s for s in args.splits.split(",") if s]
         evaluate_runs(
             args.data, args.runs, splits, args.out, samples=args.samples, seed=args.seed, threads=args.threads
         )
         return 0
     if args.command == "export":
-        from training.evaluate import export_checkpoint
-
-        metrics = json.loads(Path(args.metrics).read_text()) if args.metrics else {}
-        meta = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version, extra=metrics)
-        print(json.dumps({k: meta[k] for k in ("name", "version", "parameters")}))
-        return 0
+        return _export(args)
     return 2
 
 

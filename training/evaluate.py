@@ -48,13 +48,15 @@ PUBLISHED = {
 PUBLISHED_MOST_LIKELY = {"Trajectron++ (most likely)": {"average": (0.38, 0.93)}}
 
 
-def evaluation_snapshots(recordings: Sequence[D.Recording], config: ModelConfig) -> list[D.Snapshot]:
-    """Snapshots whose non-NaN futures are exactly the agents with the full 8 + 12 window."""
+def evaluation_snapshots(recordings: Sequence[D.Recording], config: ModelConfig, stride: int = 1) -> list[D.Snapshot]:
+    """Snapshots whose non-NaN futures are exactly the agents with the full window
+    (``history_length`` observed positions, present included, and ``horizon`` future ones)."""
     return D.all_snapshots(
         recordings,
         history_points=config.history_length + 1,
         horizon=config.horizon,
         min_history_points=config.history_length,
+        stride=stride,
     )
 
 
@@ -115,9 +117,17 @@ def model_errors(
 
 
 def evaluate_split(
-    data_dir: str | Path, split: str, checkpoint: str | Path | None, *, samples: int = 20, seed: int = 0
+    data_dir: str | Path,
+    split: str,
+    checkpoint: str | Path | None,
+    *,
+    samples: int = 20,
+    seed: int = 0,
+    dataset: str = "eth_ucy",
+    stride: int = 1,
 ) -> dict[str, Any]:
-    """Baselines and (if a checkpoint is given) the model on one split's test scene."""
+    """Baselines and (if a checkpoint is given) the model on one split's held-out part:
+    an ETH/UCY split's test scene, or the NBA validation games (``split`` is then ignored)."""
     config = ModelConfig()
     network = None
     train_info: dict[str, Any] = {}
@@ -127,7 +137,13 @@ def evaluate_split(
         config = network.config
         train_info = {k: ckpt.get(k) for k in ("epoch", "step", "best_val_nll", "wall_s")}
         train_info["checkpoint"] = str(checkpoint)
-    snaps = evaluation_snapshots(D.load_eth_ucy(data_dir, split, "test"), config)
+    if dataset == "nba":
+        if network is None:
+            raise ValueError("NBA evaluation needs a checkpoint (its horizon and node types)")
+        recordings = D.load_nba(data_dir, "val", ckpt["train_config"].get("nba_types", "team_role"))
+    else:
+        recordings = D.load_eth_ucy(data_dir, split, "test")
+    snaps = evaluation_snapshots(recordings, config, stride)
     result: dict[str, Any] = {"split": split, "baselines": baseline_errors(snaps, config)}
     if network is not None:
         t0 = time.monotonic()
@@ -243,3 +259,92 @@ def export_checkpoint(
 
 def sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def evaluate_nba(
+    data_dir: str | Path,
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    *,
+    samples: int = 20,
+    seed: int = 0,
+    stride: int = 5,
+    threads: int = 1,
+) -> dict[str, Any]:
+    """The NBA validation games (the test games are held back), every ``stride``-th frame."""
+    torch.set_num_threads(threads)
+    result = evaluate_split(data_dir, "nba_val", checkpoint, samples=samples, seed=seed, dataset="nba", stride=stride)
+    result["frame_stride"] = stride
+    print(json.dumps(result))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "nba.json").write_text(json.dumps(result, indent=1) + "\n")
+    m, b = result["model"], result["baselines"]
+    cfg = load_checkpoint(checkpoint)["config"]
+    lines = [
+        "# NBA (Cleveland starters, 5 Hz): validation games\n\n",
+        f"{cfg['history_length']} observed positions ({cfg['history_length'] * cfg['dt']:.1f} s, present included), ",
+        f"{cfg['horizon']} predicted ({cfg['horizon'] * cfg['dt']:.1f} s); every {stride}th frame of the 4 validation ",
+        "games (the 5 test games are held back and not in the data); metres. Produced by ",
+        "`python -m training evaluate --dataset nba`.\n\n",
+        "| method | ADE / FDE (m) | NLL (nats) | agent-times |\n|---|---|---|---|\n",
+        f"| nhuman best of {samples} | {_fmt((m['ade_best_of_20'], m['fde_best_of_20']))} | {m['nll']:.2f} | "
+        f"{m['count']} |\n"
+        if samples == 20
+        else "",
+        f"| nhuman most likely | {_fmt((m['ade_most_likely'], m['fde_most_likely']))} | | {m['count']} |\n",
+        f"| constant velocity | {_fmt((b['constant_velocity']['ade'], b['constant_velocity']['fde']))} | | "
+        f"{b['constant_velocity']['count']} |\n",
+        f"| linear least squares | {_fmt((b['linear']['ade'], b['linear']['fde']))} | | {b['linear']['count']} |\n",
+    ]
+    (out_dir / "nba.md").write_text("".join(lines))
+    return result
+
+
+def write_model_card(
+    artifact: str | Path,
+    card: str | Path,
+    *,
+    title: str,
+    data: str,
+    command: str,
+    metrics: dict[str, Any],
+    training: dict[str, Any],
+) -> None:
+    """A Markdown model card beside the artifact: data, command, metrics, sha256, wall time."""
+    artifact = Path(artifact)
+    meta_lines = "\n".join(
+        f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in metrics.items()
+    )
+    train_lines = "\n".join(f"| {k} | {v} |" for k, v in training.items())
+    text = f"""# {title}
+
+| | |
+|---|---|
+| file | `{artifact.name}` |
+| sha256 | `{sha256(artifact)}` |
+| size | {artifact.stat().st_size} bytes |
+
+## Data and splits
+
+{data}
+
+## Reproduce
+
+```
+{command}
+```
+
+## Training
+
+| | |
+|---|---|
+{train_lines}
+
+## Metrics (held-out data; metres, nats)
+
+| metric | value |
+|---|---|
+{meta_lines}
+"""
+    Path(card).write_text(text)

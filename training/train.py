@@ -52,7 +52,7 @@ def load_recordings(cfg: TrainConfig, data_dir: str | Path, part: str) -> list[D
 def default_model_config(cfg: TrainConfig, **changes: Any) -> ModelConfig:
     """The paper's defaults for pedestrians; NBA gets its node types and dt 0.2 s."""
     if cfg.dataset == "nba":
-        base = ModelConfig(node_types=D.nba_node_types(cfg.nba_types), dt=D.NBA_DT, horizon=15, edge_radius=2.0)
+        base = ModelConfig(node_types=D.nba_node_types(cfg.nba_types), dt=D.NBA_DT, horizon=15)
     else:
         base = ModelConfig()
     return base.replace(**changes) if changes else base
