@@ -190,9 +190,14 @@ def test_rotation_keeps_lengths_and_turns_vectors():
         (Scene((Agent("a", "PEDESTRIAN", np.array([[0.0, np.inf]])),)), "agents[0].history"),
         (Scene((Agent("a", "PEDESTRIAN", np.zeros((0, 2))),)), "agents[0].history"),
         (Scene((Agent("a", "PEDESTRIAN", np.zeros((3, 3))),)), "agents[0].history"),
-        (Scene((Agent("a", "PEDESTRIAN", np.zeros((1, 2))), Agent("a", "PEDESTRIAN", np.ones((1, 2))))), "agents[1].id"),
-        (Scene((Agent("a", "PEDESTRIAN", np.zeros((1, 2))),), Conditioning("b", np.zeros((1, 12, 2)))),
-         "conditioning.agent_id"),
+        (
+            Scene((Agent("a", "PEDESTRIAN", np.zeros((1, 2))), Agent("a", "PEDESTRIAN", np.ones((1, 2))))),
+            "agents[1].id",
+        ),
+        (
+            Scene((Agent("a", "PEDESTRIAN", np.zeros((1, 2))),), Conditioning("b", np.zeros((1, 12, 2)))),
+            "conditioning.agent_id",
+        ),
         (
             Scene(
                 (Agent("a", "PEDESTRIAN", np.zeros((1, 2))), Agent("r", "PEDESTRIAN", np.ones((1, 2)))),
