@@ -41,13 +41,18 @@ async def serve(settings: Settings) -> None:
     await server.wait()
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
+    """Settings from ``NHUMAN_*`` variables, overridden by the flags that were given."""
     args = _parser().parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if k != "command" and v is not None}
     try:
-        settings = Settings(**overrides)
+        return Settings(**overrides)
     except ValidationError as exc:
         raise SystemExit(f"nhuman: bad settings:\n{exc}") from None
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    settings = settings_from_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     asyncio.run(serve(settings))
     sys.exit(0)

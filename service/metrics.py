@@ -5,6 +5,7 @@
 - ``nhuman_request_seconds{transport}``: end-to-end latency inside the server.
 - ``nhuman_batch_size``: requests per model call; ``nhuman_batch_rows``: rows x samples.
 - ``nhuman_queue_depth``: requests waiting for the model.
+- ``nhuman_in_flight``: requests accepted and not yet answered (waiting or in the model).
 - ``nhuman_model_seconds``: duration of each model call (featurisation included).
 - ``nhuman_ready``: 1 once the model is loaded and warmed up, 0 otherwise.
 """
@@ -38,6 +39,7 @@ class Metrics:
             "nhuman_batch_rows", "Rows x samples per model call.", buckets=_ROW_BUCKETS, registry=r
         )
         self.queue_depth = Gauge("nhuman_queue_depth", "Requests waiting for the model.", registry=r)
+        self.in_flight = Gauge("nhuman_in_flight", "Requests accepted and not yet answered.", registry=r)
         self.model_seconds = Histogram(
             "nhuman_model_seconds", "Duration of one model call.", buckets=_LATENCY_BUCKETS, registry=r
         )

@@ -349,7 +349,11 @@ class Predictor:
         job = self.prepare(query)
         limit = self.settings.request_timeout_s if timeout is None else min(timeout, self.settings.request_timeout_s)
         left = limit - (time.monotonic() - received)
-        scene, info = await self._batcher.submit(job, key=job.key, cost=job.cost, timeout=left)
+        self.metrics.in_flight.inc()
+        try:
+            scene, info = await self._batcher.submit(job, key=job.key, cost=job.cost, timeout=left)
+        finally:
+            self.metrics.in_flight.dec()
         return Prediction(scene, int(job.request.seed), job.horizon, _timing(info, received))
 
 

@@ -10,7 +10,9 @@ from service import protogen
 
 def test_generated_code_is_up_to_date_with_the_proto(tmp_path: Path) -> None:
     fresh = {p.relative_to(tmp_path) for p in protogen.generate(tmp_path)}
-    committed = {p.relative_to(protogen.GEN_DIR) for p in protogen.GEN_DIR.rglob("*.py*") if "__pycache__" not in p.parts}
+    committed = {
+        p.relative_to(protogen.GEN_DIR) for p in protogen.GEN_DIR.rglob("*.py*") if "__pycache__" not in p.parts
+    }
     assert fresh == committed, "service/gen/ has other files than `make proto` writes: run `make proto`"
     stale = [str(rel) for rel in sorted(fresh) if (tmp_path / rel).read_text() != (protogen.GEN_DIR / rel).read_text()]
     assert not stale, f"service/gen/ is out of date with proto/ ({stale}): run `make proto` and commit"

@@ -1,0 +1,172 @@
+"""Settings, readiness, failed loads, and SIGTERM with requests in flight (a real `nhuman serve`)."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from model.export import load
+from service.cli import settings_from_args
+from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from service.predictor import Predictor
+from service.settings import Settings, default_model_path
+from service.testing import export_test_model, grpc_request, running_server, scene_body
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
+
+
+def test_settings_default_to_the_shipped_model_and_standard_ports(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in list(os.environ):
+        if name.startswith("NHUMAN_"):
+            monkeypatch.delenv(name)
+    s = Settings()
+    assert (s.http_port, s.grpc_port) == (8000, 50051)
+    assert s.model == default_model_path() and s.model.parts[-3:] == ("model", "artifacts", "pedestrians.pt")
+
+
+def test_settings_read_the_environment_and_flags_win(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NHUMAN_HTTP_PORT", "9001")
+    monkeypatch.setenv("NHUMAN_GRPC_PORT", "9002")
+    monkeypatch.setenv("NHUMAN_MODEL", "/tmp/a.pt")
+    monkeypatch.setenv("NHUMAN_MAX_SAMPLES", "50")
+    s = settings_from_args(["serve"])
+    assert (s.http_port, s.grpc_port, str(s.model), s.max_samples) == (9001, 9002, "/tmp/a.pt", 50)
+    s = settings_from_args(["serve", "--http-port", "1", "--grpc-port", "2", "--model", "/tmp/b.pt"])
+    assert (s.http_port, s.grpc_port, str(s.model)) == (1, 2, "/tmp/b.pt")
+
+
+def test_bad_settings_stop_the_cli_with_a_message(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("NHUMAN_QUEUE_MAX", "0")
+    with pytest.raises(SystemExit, match="queue_max"):
+        settings_from_args(["serve"])
+
+
+def _health(target: str) -> int:
+    with grpc.insecure_channel(target) as channel:
+        return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status
+
+
+def test_ready_only_after_the_model_is_loaded(artifact: Path) -> None:
+    gate = threading.Event()
+
+    def slow_loader(path: Path):
+        assert gate.wait(30)
+        return load(path)
+
+    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False)
+    with running_server(s, Predictor(s, loader=slow_loader), wait_ready=False) as srv:
+        try:
+            assert httpx.get(f"{srv.http_url}/healthz").status_code == 200
+            r = httpx.get(f"{srv.http_url}/readyz")
+            assert r.status_code == 503 and r.json()["status"] == "loading"
+            early = httpx.post(f"{srv.http_url}/predict", json=scene_body(agents=2))
+            assert early.status_code == 503 and early.json()["code"] == "not_ready"
+            assert httpx.get(f"{srv.http_url}/model").status_code == 503
+            assert _health(srv.grpc_target) == health_pb2.HealthCheckResponse.NOT_SERVING
+        finally:
+            gate.set()
+        assert srv.wait_ready()
+        assert httpx.get(f"{srv.http_url}/readyz").json() == {"status": "ready"}
+        assert httpx.post(f"{srv.http_url}/predict", json=scene_body(agents=2)).status_code == 200
+        for _ in range(100):  # health follows readiness
+            if _health(srv.grpc_target) == health_pb2.HealthCheckResponse.SERVING:
+                break
+            time.sleep(0.02)
+        assert _health(srv.grpc_target) == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_a_missing_model_file_is_never_ready_and_says_why(tmp_path: Path) -> None:
+    missing = tmp_path / "nope.pt"
+    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=missing)
+    with running_server(s) as srv:
+        r = httpx.get(f"{srv.http_url}/readyz")
+        assert r.status_code == 503 and r.json()["status"] == "failed"
+        assert "does not exist" in r.json()["message"] and "nope.pt" in r.json()["message"]
+        p = httpx.post(f"{srv.http_url}/predict", json=scene_body(agents=2))
+        assert p.status_code == 503 and "failed to load" in p.json()["message"]
+        with grpc.insecure_channel(srv.grpc_target) as channel, pytest.raises(grpc.RpcError) as err:
+            pb_grpc.PredictorStub(channel).Predict(grpc_request(scene_body(agents=2)), timeout=5)
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE
+
+
+def test_a_corrupt_model_file_is_never_ready(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torchscript archive")
+    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=bad)
+    with running_server(s) as srv:
+        r = httpx.get(f"{srv.http_url}/readyz")
+        assert r.status_code == 503 and "not a TorchScript archive" in r.json()["message"]
+
+
+_LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
+
+
+def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifact: Path) -> None:
+    env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_SHUTDOWN_GRACE_S": "30", "NHUMAN_WARMUP": "false"}
+    cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(artifact)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        lines: list[str] = []
+        while (match := _LISTENING.search("".join(lines))) is None:
+            line = proc.stderr.readline()
+            assert line, f"server exited: {''.join(lines)}"
+            lines.append(line)
+        drain = threading.Thread(target=proc.stderr.read, daemon=True)  # keep the pipe drained
+        drain.start()
+        http = f"http://127.0.0.1:{match.group(1)}"
+        grpc_target = f"127.0.0.1:{match.group(2)}"
+        for _ in range(300):
+            if httpx.get(f"{http}/readyz").status_code == 200:
+                break
+            time.sleep(0.05)
+        heavy = scene_body(agents=10, plans=1, num_samples=400)  # 4000 rows: ~0.1 s of model time each
+        results: list[int] = []
+
+        def send() -> None:
+            results.append(httpx.post(f"{http}/predict", json=heavy, timeout=60).status_code)
+
+        threads = [threading.Thread(target=send) for _ in range(4)]
+        for t in threads:
+            t.start()
+        with grpc.insecure_channel(grpc_target) as channel:
+            in_flight_grpc = pb_grpc.PredictorStub(channel).Predict.future(grpc_request(heavy), timeout=60)
+            for _ in range(200):  # until the server holds the requests
+                metrics = httpx.get(f"{http}/metrics").text
+                if re.search(r"^nhuman_in_flight 5\.0$", metrics, re.M):
+                    break
+                time.sleep(0.01)
+            else:
+                pytest.fail("the five requests never reached the server together")
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.1)
+            refused = httpx.post(f"{http}/predict", json=scene_body(agents=2), timeout=10)
+            assert refused.status_code == 503 and refused.json()["code"] == "shutting_down"
+            assert httpx.get(f"{http}/readyz").status_code == 503
+            assert _health(grpc_target) == health_pb2.HealthCheckResponse.NOT_SERVING
+            assert in_flight_grpc.result(timeout=60).seed == 7
+        for t in threads:
+            t.join(60)
+        assert results == [200, 200, 200, 200]
+        assert proc.wait(timeout=60) == 0
+        drain.join(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
