@@ -84,8 +84,11 @@ def export(
     return metadata
 
 
-def load(path: str | Path) -> ScenePredictor:
-    """Load an artifact written by `export`: a ready predictor with ``.metadata``."""
+def load(path: str | Path, *, precision: str = "float32") -> ScenePredictor:
+    """Load an artifact written by `export`: a ready predictor with ``.metadata``.
+
+    ``precision`` is the decoder's matmul precision (see `ScenePredictor.set_precision`).
+    """
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"model file {str(path)!r} does not exist")
@@ -104,7 +107,7 @@ def load(path: str | Path) -> ScenePredictor:
             f"this code reads {FORMAT_VERSION}"
         )
     network.eval()
-    return ScenePredictor(network, ModelConfig.from_dict(metadata["config"]), metadata)
+    return ScenePredictor(network, ModelConfig.from_dict(metadata["config"]), metadata, precision=precision)
 
 
 def checkpoint_dict(model: NHumanModel, **extra: Any) -> dict[str, Any]:

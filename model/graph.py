@@ -31,6 +31,9 @@ import torch
 
 from model.config import ModelConfig
 
+# Positions are metres in a local frame; anything farther out is a unit or frame error.
+MAX_COORDINATE = 1e6
+
 
 class SceneError(ValueError):
     """A snapshot the graph builder cannot use; ``field`` names the offending input."""
@@ -187,6 +190,8 @@ def _positions(value: object, name: str, min_points: int) -> np.ndarray:
         raise SceneError(name, f"needs at least {min_points} point(s), got {array.shape[0]}")
     if not np.isfinite(array).all():
         raise SceneError(name, "contains NaN or infinite coordinates")
+    if np.abs(array).max(initial=0.0) > MAX_COORDINATE:
+        raise SceneError(name, f"has a coordinate beyond +-{MAX_COORDINATE:g} m")
     return array
 
 

@@ -20,6 +20,8 @@ import torch
 from model.config import ModelConfig
 from model.graph import GraphBatch, Scene, build_batch
 
+PRECISIONS = ("float32", "bfloat16")
+
 
 @dataclass(frozen=True)
 class AgentPrediction:
@@ -49,10 +51,30 @@ class Request:
 class ScenePredictor:
     """Predicts futures of many scenes in one network call."""
 
-    def __init__(self, network: torch.nn.Module, config: ModelConfig, metadata: dict | None = None) -> None:
+    def __init__(
+        self,
+        network: torch.nn.Module,
+        config: ModelConfig,
+        metadata: dict | None = None,
+        *,
+        precision: str = "float32",
+    ) -> None:
         self.network = network
         self.config = config
         self.metadata = metadata or {}
+        self.set_precision(precision)
+
+    def set_precision(self, precision: str) -> None:
+        """ "float32" (default) or "bfloat16" for the decoder's recurrent matmul.
+
+        bfloat16 uses the CPU's AMX/AVX-512-BF16 units where present; samples move by
+        about 1e-3 of their scale. It is an inference option: the model is unchanged.
+        """
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
+        for node_model in self.network.node_models.children():
+            node_model.bfloat16_decoder = precision == "bfloat16"
+        self.precision = precision
 
     def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.

@@ -110,6 +110,9 @@ class NodeModel(nn.Module):
         self.decoder_recurrent = nn.Linear(hidden + 2, 4 * hidden, bias=False)
         self.mixture_head = nn.Linear(hidden, 6 * config.mixture_components)
         self.x_dim = x_dim
+        # Inference option, not a model choice: run the decoder's recurrent matmul in
+        # bfloat16 (AMX on recent Xeons: about 2x faster; outputs differ by ~1e-2).
+        self.bfloat16_decoder = False
 
     # Encoders ------------------------------------------------------------------------
 
@@ -224,8 +227,14 @@ class NodeModel(nn.Module):
         uniform = component_noise.t().contiguous()  # (S, R)
         normal = gaussian_noise.permute(1, 2, 0).contiguous()  # (S, 2, R)
         actions: list[Tensor] = []
+        fast = self.bfloat16_decoder
+        w_rec_fast = w_rec.to(torch.bfloat16)
         for s in range(horizon):
-            gates = torch.addmm(gates_const, w_rec, torch.cat([h, action], dim=0))  # (4H, R)
+            if fast:
+                ha = torch.cat([h, action], dim=0).to(torch.bfloat16)
+                gates = torch.mm(w_rec_fast, ha).float() + gates_const
+            else:
+                gates = torch.addmm(gates_const, w_rec, torch.cat([h, action], dim=0))  # (4H, R)
             h, c = _lstm_cell(gates, c, hid, 0)
             raw = torch.addmm(b_head, w_head, h)  # (6M, R)
             logits = raw[:m]

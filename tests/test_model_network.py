@@ -222,3 +222,20 @@ def test_scene_without_conditioning_predicts_every_agent_with_no_plan():
     [out] = ScenePredictor(make_model(), CFG).predict([Request(scene, num_samples=2, seed=0)])
     assert [(p.agent_id, p.plan_index) for p in out.predictions] == [("a", None), ("b", None)]
     assert out.edges == [("a", "b")]
+
+
+def test_bfloat16_decoder_is_an_opt_in_that_stays_close_to_float32():
+    model = make_model()
+    scripted = script(model)
+    request = Request(crowd(6), num_samples=8, seed=4)
+    exact = ScenePredictor(scripted, CFG)
+    [a] = exact.predict([request])
+    fast = ScenePredictor(scripted, CFG, precision="bfloat16")
+    [b] = fast.predict([request])
+    diffs = [np.abs(x.samples - y.samples).max() for x, y in zip(a.predictions, b.predictions, strict=True)]
+    assert 0 < max(diffs) < 0.05  # it really ran in bfloat16, and stayed close
+    fast.set_precision("float32")
+    [c] = fast.predict([request])
+    np.testing.assert_array_equal(a.predictions[0].samples, c.predictions[0].samples)
+    with pytest.raises(ValueError, match="precision"):
+        ScenePredictor(model, CFG, precision="float16")
