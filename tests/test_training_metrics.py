@@ -130,3 +130,30 @@ def test_export_with_results_writes_a_model_card_with_the_sha256(tmp_path):
     assert hashlib.sha256((tmp_path / "p.pt").read_bytes()).hexdigest() in card
     assert "| ade_best_of_20 | 0.500 |" in card and "eth/test/*.txt" in card
     assert load(tmp_path / "p.pt").metadata["extra"]["metrics"]["ade_best_of_20"] == 0.5
+
+
+def test_render_writes_a_png_of_sampled_futures(tmp_path):
+    from model.network import NHumanModel
+    from training.render import render_from_data
+    from training.train import save_checkpoint
+
+    tiny = ModelConfig(decoder_hidden=16, mixture_components=2, history_hidden=8, latent_mlp_hidden=8)
+    net = NHumanModel(tiny)
+    save_checkpoint(tmp_path / "best.pt", net, torch.optim.Adam(net.parameters()), train_config={}, epoch=1)
+    snap = render_from_data(tmp_path / "best.pt", ETH, tmp_path / "fig.png", samples=5)
+    assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert snap.source == "eth/test/biwi_eth.txt"
+
+
+def test_ablation_variants_cover_the_papers_tables_and_tabulate():
+    from training.ablate import VARIANTS, markdown
+    from training.config import TrainConfig
+
+    groups = {g for g, _, _ in VARIANTS.values()}
+    assert groups == {"Table I", "Table II", "edge combination", "edge influence"}
+    radii = sorted(c.get("edge_radius", 3.0) for g, c, _ in VARIANTS.values() if g == "Table II")
+    assert radii == [1.0, 2.0, 3.0, 4.0, 5.0]
+    for _, changes, _ in VARIANTS.values():
+        ModelConfig(**changes)  # every variant is a valid config
+    fake = {"v": {"group": "Table I", "paper_val_nll": -19.0, "runs": {"0": {"best_val_nll": -3.0, "epochs": 2}}}}
+    assert "| Table I | v | -3.00 | 2 |  | -19.00 |" in markdown(fake, 2.0, TrainConfig())

@@ -65,6 +65,31 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--command-line", default="", help="the commands that reproduce it, for the model card")
 
 
+def _add_ablate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ablate", help="the paper's ablations on NBA, same budget and seed per variant")
+    p.add_argument("--data", required=True, help="NBA array folder")
+    p.add_argument("--out", required=True, help="folder for ablations.json and ablations.md")
+    p.add_argument("--runs", default="runs/ablations", help="folder for the variants' runs")
+    p.add_argument("--minutes", type=float, default=2.0, help="training budget per variant")
+    p.add_argument("--seeds", default="0", help="comma-separated seeds")
+    p.add_argument("--only", default="", help="comma-separated groups or variant names (default: all)")
+    p.add_argument("--frame-stride", type=int, default=10)
+    p.add_argument("--max-val-rows", type=int, default=2000)
+    p.add_argument("--batch-rows", type=int, default=256)
+
+
+def _add_render(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="a held-out scene's sampled futures coloured by latent value, to PNG")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--dataset", choices=["eth_ucy", "nba"], default="eth_ucy")
+    p.add_argument("--split", default="eth")
+    p.add_argument("--frame", type=int, help="frame of the present (default: the busiest one with movement)")
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True)
+
+
 def parse_overrides(text: str) -> dict:
     out: dict = {}
     for item in filter(None, (s.strip() for s in text.split(","))):
@@ -133,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     _add_train(sub)
     _add_evaluate(sub)
     _add_export(sub)
+    _add_ablate(sub)
+    _add_render(sub)
     args = parser.parse_args(argv)
 
     if args.command == "train":
@@ -182,6 +209,44 @@ def main(argv: list[str] | None = None) -> int:
         evaluate_runs(
             args.data, args.runs, splits, args.out, samples=args.samples, seed=args.seed, threads=args.threads
         )
+        return 0
+    if args.command == "ablate":
+        from training.ablate import ablate
+
+        base = TrainConfig(
+            dataset="nba",
+            rotation_augmentation=False,
+            frame_stride=args.frame_stride,
+            max_val_rows=args.max_val_rows,
+            batch_rows=args.batch_rows,
+            learning_rate=3e-3,
+            kl_anneal_steps=100,
+            patience=1000,
+        )
+        ablate(
+            args.data,
+            args.out,
+            args.runs,
+            minutes=args.minutes,
+            seeds=[int(s) for s in args.seeds.split(",")],
+            base=base,
+            only=[s for s in args.only.split(",") if s] or None,
+        )
+        return 0
+    if args.command == "render":
+        from training.render import render_from_data
+
+        snap = render_from_data(
+            args.checkpoint,
+            args.data,
+            args.out,
+            dataset=args.dataset,
+            split=args.split,
+            frame=args.frame,
+            samples=args.samples,
+            seed=args.seed,
+        )
+        print(json.dumps({"out": args.out, "source": snap.source, "frame": snap.frame}))
         return 0
     if args.command == "export":
         return _export(args)
