@@ -195,3 +195,10 @@ def test_torchrun_two_processes_on_loopback(tmp_path):
     assert end and end[0]["world_size"] == 2 and end[0]["steps"] == epoch[0]["steps"] >= 1
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
     assert (out / "last.pt").is_file()
+
+
+def test_max_steps_stops_mid_epoch_and_is_reported(tmp_path):
+    cfg = FAST.replace(max_steps_per_epoch=0, max_epochs=3, max_steps=2)
+    summary = train(cfg, ETH, tmp_path / "run", model_cfg=TINY_CFG, progress=False)
+    assert summary["stop_reason"] == "max_steps"
+    assert summary["steps"] == 2 and summary["epochs"] == 1

@@ -29,6 +29,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-epochs", type=int, default=d.max_epochs)
     p.add_argument("--max-steps-per-epoch", type=int, default=d.max_steps_per_epoch)
     p.add_argument("--max-minutes", type=float, default=d.max_minutes)
+    p.add_argument("--max-steps", type=int, default=d.max_steps, help="stop after this many steps in total")
     p.add_argument("--patience", type=int, default=d.patience)
     p.add_argument("--kl-anneal-steps", type=int, default=d.kl_anneal_steps)
     p.add_argument("--conditioning-fraction", type=float, default=d.conditioning_fraction)
@@ -175,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             max_epochs=args.max_epochs,
             max_steps_per_epoch=args.max_steps_per_epoch,
             max_minutes=args.max_minutes,
+            max_steps=args.max_steps,
             patience=args.patience,
             kl_anneal_steps=args.kl_anneal_steps,
             conditioning_fraction=args.conditioning_fraction,

@@ -31,6 +31,8 @@ class TrainConfig:
     max_epochs: int = 100
     # Stop after this many optimiser steps in one epoch (0: the whole epoch); shortens epochs.
     max_steps_per_epoch: int = 0
+    # Stop after this many optimiser steps in total (0: no limit); makes a time-boxed run reproducible.
+    max_steps: int = 0
     # Wall-clock budget in minutes for the whole run (0: none); checked after every step.
     max_minutes: float = 0.0
     # Early stopping: epochs without a better validation NLL before training stops.

@@ -243,6 +243,7 @@ def train(
                 **ckpt["train_config"],
                 "max_minutes": cfg.max_minutes,
                 "max_epochs": cfg.max_epochs,
+                "max_steps": cfg.max_steps,
                 "threads": cfg.threads,
             }
         )
@@ -338,8 +339,13 @@ def train(
                         "steps_per_s": rate,
                     },
                 )
+            if cfg.max_steps > 0 and state["step"] >= cfg.max_steps:
+                stop_reason = "max_steps"
+                out_of_time = True
+                break
             flag = _all_sum([1.0 if time.monotonic() > deadline else 0.0], world)[0]
             if flag > 0:
+                stop_reason = "max_minutes"
                 out_of_time = True
                 break
         bar.close()
@@ -382,7 +388,6 @@ def train(
                     f"{' (best)' if improved else ''} [{state['wall_s']:.0f} s]"
                 )
         if out_of_time:
-            stop_reason = "max_minutes"
             break
         if state["bad_epochs"] >= cfg.patience:
             stop_reason = "early_stopping"
