@@ -1,0 +1,313 @@
+"""gRPC clients of the nhuman service (``nhuman.v1.Predictor``): `GrpcClient` and `AsyncGrpcClient`.
+
+    with GrpcClient("127.0.0.1:50051") as client:
+        prediction = client.predict(snapshot)
+        for reply in client.stream(snapshots()):      # one reply per snapshot, in order
+            plan = choose(reply.result())
+
+``stream`` keeps one bidirectional ``StreamPredict`` call open: snapshots go in as an
+iterator (an async iterator for `AsyncGrpcClient`), replies come out as they are
+answered, each a `StreamReply` tagged with its request id. A bad snapshot gives a reply
+whose ``error`` is set, and the stream goes on. Unary calls retry RESOURCE_EXHAUSTED and
+UNAVAILABLE with backoff (a `Retry`); a stream is not retried (its replies would repeat).
+
+Options are keyword-only: ``timeout`` (seconds per unary call; streams have none unless
+given), ``retry``, ``options`` (channel arguments) and ``channel``, the seam to pass a
+channel of your own (TLS, interceptors, a test double); the client then does not close it.
+The protobuf code is the client's own copy (`clients._proto`), not the service's.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import time
+from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
+from typing import Any, TypeVar
+
+import grpc
+import grpc.aio
+import numpy as np
+
+from clients._proto.nhuman.v1 import predictor_pb2 as pb
+from clients._proto.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from clients.errors import InvalidRequest, NhumanError, ServerError, Timeout, Unavailable
+from clients.retry import Retry
+from clients.types import (
+    AgentPrediction,
+    Limits,
+    ModelInfo,
+    ModelRef,
+    Prediction,
+    Snapshot,
+    StreamReply,
+    Timing,
+    as_snapshot,
+)
+
+DEFAULT_TARGET = "127.0.0.1:50051"
+DEFAULT_TIMEOUT = 10.0
+# The service may send up to 64 MiB (grpc_max_send_bytes); gRPC's own default is 4 MiB.
+DEFAULT_OPTIONS: tuple[tuple[str, Any], ...] = (("grpc.max_receive_message_length", 64 * 1024 * 1024),)
+_RETRY_CODES = frozenset({"RESOURCE_EXHAUSTED", "UNAVAILABLE"})
+_OUTPUT = {"samples": pb.OUTPUT_SAMPLES, "most_likely": pb.OUTPUT_MOST_LIKELY}
+
+StreamItem = Snapshot | Mapping[str, Any] | tuple[str, Snapshot | Mapping[str, Any]]
+T = TypeVar("T")
+
+
+# Conversion --------------------------------------------------------------------------
+
+
+def _points(array: np.ndarray) -> list[pb.Point]:
+    return [pb.Point(x=x, y=y) for x, y in array.tolist()]
+
+
+def to_request(snapshot: Snapshot | Mapping[str, Any]) -> pb.PredictRequest:
+    """The ``PredictRequest`` of a snapshot (the same fields as the HTTP JSON)."""
+    s = as_snapshot(snapshot)
+    request = pb.PredictRequest(
+        dt=s.dt,
+        agents=[pb.Agent(id=a.id, type=a.type, history=_points(a.history)) for a in s.agents],
+        output=_OUTPUT[s.output],
+    )
+    for name in ("horizon", "num_samples", "seed"):
+        value = getattr(s, name)
+        if value is not None:
+            setattr(request, name, int(value))
+    if s.conditioning_agent is not None:
+        request.conditioning.agent_id = s.conditioning_agent
+        for plan in s.plans:
+            request.conditioning.plans.add(points=_points(plan))
+    return request
+
+
+def from_response(response: pb.PredictResponse, *, request_id: str | None = None) -> Prediction:
+    """A `Prediction` from a ``PredictResponse``: samples (S, H, 2) float64 (float32 on the wire)."""
+    m, t = response.model, response.timing
+    return Prediction(
+        model=ModelRef(m.name, m.version, m.dt, m.horizon, tuple(m.node_types)),
+        edges=tuple((e.a, e.b) for e in response.edges),
+        predictions=tuple(
+            AgentPrediction(
+                agent_id=p.agent_id,
+                plan_index=p.plan_index if p.HasField("plan_index") else None,
+                samples=np.asarray(p.samples, dtype=np.float64).reshape(p.num_samples, p.horizon, 2),
+                latent=np.asarray(p.latent, dtype=np.int64),
+            )
+            for p in response.predictions
+        ),
+        seed=response.seed,
+        timing=Timing(t.queue_ms, t.model_ms, t.batch_size, t.total_ms),
+        request_id=request_id,
+    )
+
+
+def from_model_info(info: pb.ModelInfo) -> ModelInfo:
+    lim = info.limits
+    return ModelInfo(
+        name=info.name,
+        version=info.version,
+        dt=info.dt,
+        horizon=info.horizon,
+        history_length=info.history_length,
+        node_types=tuple(info.node_types),
+        edge_radius=info.edge_radius,
+        parameters=info.parameters,
+        limits=Limits(
+            lim.max_agents,
+            lim.max_plans,
+            lim.max_samples,
+            lim.max_horizon,
+            lim.max_history_points,
+            lim.max_output_points,
+        ),
+    )
+
+
+def error_for(code: str, message: str) -> NhumanError:
+    """The client error for a gRPC status code name and message."""
+    if code == "INVALID_ARGUMENT":
+        return InvalidRequest(message, status=code)
+    if code in _RETRY_CODES:
+        return Unavailable(message, code=code.lower(), status=code)
+    if code == "DEADLINE_EXCEEDED":
+        return Timeout(message, code="deadline_exceeded", status=code)
+    return ServerError(message, code=code.lower(), status=code)
+
+
+def _rpc_error(exc: grpc.RpcError) -> NhumanError:
+    code = exc.code() if hasattr(exc, "code") else None
+    details = exc.details() if hasattr(exc, "details") else None
+    name = code.name if code is not None else "UNKNOWN"
+    return error_for(name, details or name)
+
+
+def _retryable(error: NhumanError) -> bool:
+    # RESOURCE_EXHAUSTED also means "message too large", which no retry cures.
+    return error.status in _RETRY_CODES and "larger than" not in error.message
+
+
+def _stream_messages(items: Iterable[StreamItem]) -> Iterator[pb.StreamPredictRequest]:
+    for n, item in enumerate(items):
+        request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
+        yield pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot))
+
+
+def _reply(message: pb.StreamPredictResponse) -> StreamReply:
+    if message.WhichOneof("result") == "error":
+        return StreamReply(message.request_id, error=error_for(message.error.code, message.error.message))
+    return StreamReply(message.request_id, prediction=from_response(message.prediction, request_id=message.request_id))
+
+
+def _options(options: Sequence[tuple[str, Any]] | None) -> list[tuple[str, Any]]:
+    merged = dict(DEFAULT_OPTIONS)
+    merged.update(dict(options or ()))
+    return list(merged.items())
+
+
+# Clients -----------------------------------------------------------------------------
+
+
+class GrpcClient:
+    """Blocking gRPC client; ``with GrpcClient(target) as c:`` closes its channel on exit."""
+
+    def __init__(
+        self,
+        target: str = DEFAULT_TARGET,
+        *,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        retry: Retry | None = None,
+        options: Sequence[tuple[str, Any]] | None = None,
+        channel: grpc.Channel | None = None,
+    ) -> None:
+        self.target = target
+        self.timeout = timeout
+        self.retry = Retry() if retry is None else retry
+        self._owns_channel = channel is None
+        self._channel = grpc.insecure_channel(target, options=_options(options)) if channel is None else channel
+        self._stub = pb_grpc.PredictorStub(self._channel)
+
+    def __enter__(self) -> GrpcClient:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._owns_channel:
+            self._channel.close()
+
+    def _unary(self, method: Any, request: Any, timeout: float | None) -> Any:
+        for attempt in range(1, self.retry.attempts + 1):
+            try:
+                return method(request, timeout=self.timeout if timeout is None else timeout)
+            except grpc.RpcError as exc:
+                error = _rpc_error(exc)
+                if not _retryable(error) or attempt == self.retry.attempts:
+                    raise error from None
+            time.sleep(self.retry.delay(attempt))
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
+        """Unary ``Predict``: the futures of every agent of ``snapshot``."""
+        return from_response(self._unary(self._stub.Predict, to_request(snapshot), timeout))
+
+    def model(self, *, timeout: float | None = None) -> ModelInfo:
+        """``GetModel``: the served model and the request limits."""
+        return from_model_info(self._unary(self._stub.GetModel, pb.GetModelRequest(), timeout))
+
+    def stream(self, snapshots: Iterable[StreamItem], *, timeout: float | None = None) -> Iterator[StreamReply]:
+        """One ``StreamPredict`` call: a reply per snapshot, in order, as each is answered.
+
+        Items are snapshots (request ids "0", "1", ... by position) or ``(request_id,
+        snapshot)`` pairs. The iterator is read on gRPC's own thread, so it may block
+        (waiting for the next perception tick). A failure of the whole stream raises.
+        """
+        call = self._stub.StreamPredict(_stream_messages(snapshots), timeout=timeout)
+        try:
+            for message in call:
+                yield _reply(message)
+        except grpc.RpcError as exc:
+            raise _rpc_error(exc) from None
+        finally:
+            call.cancel()
+
+
+async def _aiter(items: Iterable[T] | AsyncIterable[T]) -> AsyncIterator[T]:
+    if isinstance(items, AsyncIterable):
+        async for item in items:
+            yield item
+    else:
+        for item in items:
+            yield item
+
+
+class AsyncGrpcClient:
+    """grpc.aio client, the calls of `GrpcClient` awaited; ``async with AsyncGrpcClient(target) as c:``."""
+
+    def __init__(
+        self,
+        target: str = DEFAULT_TARGET,
+        *,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        retry: Retry | None = None,
+        options: Sequence[tuple[str, Any]] | None = None,
+        channel: grpc.aio.Channel | None = None,
+    ) -> None:
+        self.target = target
+        self.timeout = timeout
+        self.retry = Retry() if retry is None else retry
+        self._owns_channel = channel is None
+        self._channel = grpc.aio.insecure_channel(target, options=_options(options)) if channel is None else channel
+        self._stub = pb_grpc.PredictorStub(self._channel)
+
+    async def __aenter__(self) -> AsyncGrpcClient:
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        if self._owns_channel:
+            await self._channel.close()
+
+    async def _unary(self, method: Any, request: Any, timeout: float | None) -> Any:
+        for attempt in range(1, self.retry.attempts + 1):
+            try:
+                return await method(request, timeout=self.timeout if timeout is None else timeout)
+            except grpc.RpcError as exc:
+                error = _rpc_error(exc)
+                if not _retryable(error) or attempt == self.retry.attempts:
+                    raise error from None
+            await asyncio.sleep(self.retry.delay(attempt))
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    async def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
+        """Unary ``Predict``: the futures of every agent of ``snapshot``."""
+        return from_response(await self._unary(self._stub.Predict, to_request(snapshot), timeout))
+
+    async def model(self, *, timeout: float | None = None) -> ModelInfo:
+        """``GetModel``: the served model and the request limits."""
+        return from_model_info(await self._unary(self._stub.GetModel, pb.GetModelRequest(), timeout))
+
+    async def stream(
+        self, snapshots: AsyncIterable[StreamItem] | Iterable[StreamItem], *, timeout: float | None = None
+    ) -> AsyncIterator[StreamReply]:
+        """One ``StreamPredict`` call: a reply per snapshot (an async or plain iterable), in order."""
+        counter = itertools.count()
+
+        async def messages() -> AsyncIterator[pb.StreamPredictRequest]:
+            async for item in _aiter(snapshots):
+                n = next(counter)
+                request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
+                yield pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot))
+
+        call = self._stub.StreamPredict(messages(), timeout=timeout)
+        try:
+            async for message in call:
+                yield _reply(message)
+        except grpc.RpcError as exc:
+            raise _rpc_error(exc) from None
+        finally:
+            call.cancel()
