@@ -136,7 +136,7 @@ def evaluate_split(
         network = model_from_checkpoint(ckpt)
         config = network.config
         train_info = {k: ckpt.get(k) for k in ("epoch", "step", "best_val_nll", "wall_s")}
-        train_info["checkpoint"] = str(checkpoint)
+        train_info["checkpoint"] = "/".join(Path(checkpoint).parts[-3:])  # runs/<split>/best.pt
     if dataset == "nba":
         if network is None:
             raise ValueError("NBA evaluation needs a checkpoint (its horizon and node types)")
