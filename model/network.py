@@ -322,6 +322,16 @@ class NHumanModel(nn.Module):
     def _velocity_scale(self) -> float:
         return float(self.state_scale[2])
 
+    def _spans(self, row_type: Tensor) -> list[tuple[int, int]]:
+        """(start, count) of each node type's contiguous slice of type-sorted rows."""
+        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        spans: list[tuple[int, int]] = []
+        start = 0
+        for n in counts:
+            spans.append((start, n))
+            start += n
+        return spans
+
     def encode_plan(self, plan: Tensor, plan_mask: Tensor) -> Tensor:
         """FCE on connected rows only: plan (B, S, D) scaled -> (B, 2 * FCE hidden)."""
         out = plan.new_zeros(plan.shape[0], 2 * self.plan_hidden)
@@ -346,11 +356,10 @@ class NHumanModel(nn.Module):
         scale = self.state_scale
         history_s = history / scale
         neighbors_s = neighbors / scale
-        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        spans = self._spans(row_type)
         parts: list[Tensor] = []
-        start = 0
         for i, node_model in enumerate(self.node_models.values()):
-            n = counts[i]
+            start, n = spans[i]
             if n > 0:
                 sl_h = history_s[start : start + n]
                 sl_m = history_mask[start : start + n]
@@ -363,20 +372,17 @@ class NHumanModel(nn.Module):
                     edge_mask[start : start + n],
                 )
                 parts.append(torch.cat([own, edges], dim=-1))
-            start += n
         plan_code = self.encode_plan(plan / scale, plan_mask)
         return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
 
     def prior_logits(self, x: Tensor, row_type: Tensor) -> Tensor:
         """p(z|x) per row: -> (B, N_K, K_z)."""
-        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        spans = self._spans(row_type)
         parts: list[Tensor] = []
-        start = 0
         for i, node_model in enumerate(self.node_models.values()):
-            n = counts[i]
+            start, n = spans[i]
             if n > 0:
                 parts.append(node_model.prior_logits(x[start : start + n]))
-            start += n
         return torch.cat(parts, dim=0)
 
     def joint_log_prior(self, logits: Tensor) -> Tensor:
@@ -398,14 +404,13 @@ class NHumanModel(nn.Module):
         mode: bool,
     ) -> Tensor:
         """Decoder rows (sorted by their row's type) through their type's decoder."""
-        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
-        dec_counts: list[int] = torch.bincount(row_type[rows], minlength=self.num_types).tolist()
+        spans = self._spans(row_type)
+        dec_spans = self._spans(row_type[rows])
         vs = self._velocity_scale()
         parts: list[Tensor] = []
-        start = 0
-        dstart = 0
         for i, node_model in enumerate(self.node_models.values()):
-            n, m = counts[i], dec_counts[i]
+            start, n = spans[i]
+            dstart, m = dec_spans[i]
             if m > 0:
                 parts.append(
                     node_model.decode(
@@ -420,8 +425,6 @@ class NHumanModel(nn.Module):
                         mode,
                     )
                 )
-            start += n
-            dstart += m
         return torch.cat(parts, dim=0)
 
     def _to_positions(self, actions: Tensor) -> Tensor:
@@ -493,17 +496,14 @@ class NHumanModel(nn.Module):
         """Encodings and teacher-forced log p(y|x,z) for all z.
 
         inputs = GraphBatch.network_inputs(), future (B, S, D) true future states.
-        Returns x (B, X), log p(y|x,z) over actions (B, Z), log p(z|x) (B, Z).
+        Returns x (B, X), log p(y|x,z) over actions (B, Z), p(z|x) logits (B, N_K, K_z).
         """
         x = self.encode(*inputs)
         row_type = inputs[5]
         history = inputs[0]
         target = future[..., 2:4]
-        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
         parts = []
-        start = 0
-        for i, node_model in enumerate(self.node_models.values()):
-            n = counts[i]
+        for (start, n), node_model in zip(self._spans(row_type), self.node_models.values(), strict=True):
             if n > 0:
                 sl = slice(start, start + n)
                 parts.append(
@@ -511,9 +511,8 @@ class NHumanModel(nn.Module):
                         x[sl], self.latent_onehots, history[sl, -1, 2:4], target[sl], self._velocity_scale()
                     )
                 )
-            start += n
-        log_prior = self.joint_log_prior(self.prior_logits(x, row_type))
-        return x, torch.cat(parts, dim=0), log_prior
+        prior = self.prior_logits(x, row_type)
+        return x, torch.cat(parts, dim=0), prior
 
     @torch.jit.unused
     def position_log_density_offset(self, horizon: int) -> float:
@@ -523,8 +522,8 @@ class NHumanModel(nn.Module):
     @torch.jit.unused
     def log_likelihood(self, inputs: tuple[Tensor, ...], future: Tensor) -> Tensor:
         """EXACT log p(y|x) of the true future positions, summing over all Z latents -> (B,)."""
-        _, log_lik, log_prior = self.latent_log_likelihoods(inputs, future)
-        exact = torch.logsumexp(log_prior + log_lik, dim=-1)
+        _, log_lik, prior = self.latent_log_likelihoods(inputs, future)
+        exact = torch.logsumexp(self.joint_log_prior(prior) + log_lik, dim=-1)
         return exact + self.position_log_density_offset(future.shape[1])
 
     @torch.jit.unused
@@ -535,22 +534,16 @@ class NHumanModel(nn.Module):
         ``kl_weight`` is the KL annealing hook (0 -> 1 over training). Values are means
         over rows; ``nll`` is per row, in nats of the future positions.
         """
-        x, log_lik, log_prior = self.latent_log_likelihoods(inputs, future)
-        row_type = inputs[5]
-        scale = self.state_scale
-        future_s = future / scale
-        counts: list[int] = torch.bincount(row_type, minlength=self.num_types).tolist()
+        x, log_lik, prior = self.latent_log_likelihoods(inputs, future)
+        log_prior = self.joint_log_prior(prior)
+        future_s = future / self.state_scale
         q_parts = []
-        start = 0
-        for i, node_model in enumerate(self.node_models.values()):
-            n = counts[i]
+        for (start, n), node_model in zip(self._spans(inputs[5]), self.node_models.values(), strict=True):
             if n > 0:
                 sl = slice(start, start + n)
                 q_parts.append(node_model.posterior_logits(x[sl], node_model.encode_future(future_s[sl])))
-            start += n
-        q_logits = torch.cat(q_parts, dim=0)  # (B, N_K, K_z)
-        log_q = torch.log_softmax(q_logits, dim=-1)
-        log_p = torch.log_softmax(self.prior_logits(x, row_type), dim=-1)
+        log_q = torch.log_softmax(torch.cat(q_parts, dim=0), dim=-1)  # (B, N_K, K_z)
+        log_p = torch.log_softmax(prior, dim=-1)
         kl = (log_q.exp() * (log_q - log_p)).sum(dim=(-1, -2))  # (B,)
         q_joint = (log_q.flatten(1) @ self.latent_onehots.t()).exp()  # (B, Z)
         expected = (q_joint * log_lik).sum(dim=-1)  # (B,)

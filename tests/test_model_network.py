@@ -87,7 +87,8 @@ def test_exact_log_likelihood_sums_over_every_latent_value():
     model = make_model()
     batch = training_batch(CFG, crowd(3))
     with torch.no_grad():
-        _, per_latent, log_prior = model.latent_log_likelihoods(batch.network_inputs(), batch.future)
+        _, per_latent, prior = model.latent_log_likelihoods(batch.network_inputs(), batch.future)
+        log_prior = model.joint_log_prior(prior)
         exact = model.log_likelihood(batch.network_inputs(), batch.future)
     assert per_latent.shape == (batch.num_rows, 25)
     assert torch.allclose(log_prior.exp().sum(dim=1), torch.ones(batch.num_rows), atol=1e-5)
