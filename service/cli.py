@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ctypes
 import logging
 import signal
 import sys
@@ -24,6 +25,21 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--grpc-port", type=int, help="gRPC port (NHUMAN_GRPC_PORT, default 50051)")
     serve.add_argument("--model", help="model artifact (NHUMAN_MODEL, default the shipped pedestrians.pt)")
     return parser
+
+
+def tune_malloc(settings: Settings) -> None:
+    """Cap glibc malloc arenas and fix the mmap threshold (see the settings); no-op elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_mmap_threshold, m_arena_max = -3, -8  # <malloc.h>
+    if settings.malloc_arena_max:
+        libc.mallopt(m_arena_max, settings.malloc_arena_max)
+    if settings.malloc_mmap_threshold:
+        libc.mallopt(m_mmap_threshold, settings.malloc_mmap_threshold)
 
 
 async def serve(settings: Settings) -> None:
@@ -54,5 +70,6 @@ def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
 def main(argv: Sequence[str] | None = None) -> None:
     settings = settings_from_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    tune_malloc(settings)
     asyncio.run(serve(settings))
     sys.exit(0)

@@ -69,13 +69,21 @@ class Settings(BaseSettings):
     # Gather concurrent requests into one model call; false: one request per call.
     batching: bool = True
     # Most rows x samples (predicted agents x plans x num_samples) in one model call.
-    batch_max_rows: int = Field(8192, ge=1)
+    # 4096 is about 20 standard scenes: past that, per-scene time hardly falls and peak memory grows.
+    batch_max_rows: int = Field(4096, ge=1)
     # Longest a request waits for others to join its batch, in milliseconds.
-    batch_max_wait_ms: float = Field(2.0, ge=0.0)
+    batch_max_wait_ms: float = Field(1.0, ge=0.0)
     # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
     queue_max: int = Field(256, ge=1)
     # Longest a request may take in the server, in seconds (504 / DEADLINE_EXCEEDED).
     request_timeout_s: float = Field(10.0, gt=0.0)
+
+    # Memory (glibc only; applied by `nhuman serve` at start) -------------------------
+    # malloc arenas: few threads allocate, and every arena keeps freed memory (0: glibc default).
+    malloc_arena_max: int = Field(2, ge=0)
+    # Allocations above this many bytes are mmapped and returned on free, so a large batch
+    # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold).
+    malloc_mmap_threshold: int = Field(256 * 1024, ge=0)
 
     # Lifecycle -------------------------------------------------------------------
     # On SIGTERM: seconds in-flight requests get to finish before the process exits.

@@ -35,7 +35,7 @@ def settings(artifact: Path, **changes: object) -> Settings:
 
 @pytest.fixture(scope="module")
 def batched(artifact: Path) -> Iterator[RunningServer]:
-    # A long wait makes batching certain in a test; the default is 2 ms.
+    # A long wait makes batching certain in a test; the default is 1 ms.
     with running_server(settings(artifact, batch_max_wait_ms=100.0)) as srv:
         yield srv
 

@@ -1,0 +1,257 @@
+"""End-to-end latency and throughput of `nhuman serve` over HTTP and gRPC.
+
+For the standard scene (10 people + a conditioning robot with one plan, 20 samples,
+horizon 12) it measures, with 1, 8 and 32 concurrent clients, with and without
+cross-request batching: p50 / p99 latency as the client sees it, throughput in scenes
+per second, the mean batch size, and the server's peak resident memory (VmHWM). The
+in-process model time of the same scene is measured first, for reference.
+
+The server runs as its own process (``python -m service serve``) so its memory is its
+own; the clients are one asyncio process on the same machine (on 2 cores they compete
+with the server: the numbers are what one box does, clients included).
+
+    .venv/bin/python benchmarks/service_bench.py [--seconds 5] [--model PATH]
+
+Writes benchmarks/results/service.md and benchmarks/results/service.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+import orjson
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
+from service.http_app import to_query  # noqa: E402
+from service.predictor import Predictor  # noqa: E402
+from service.settings import Settings, default_model_path  # noqa: E402
+from service.testing import export_test_model, grpc_request, scene_body  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+CLIENTS = (1, 8, 32)
+_LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
+
+
+def standard_scene(seed: int = 0) -> dict:
+    return scene_body(agents=10, plans=1, horizon=12, num_samples=20, seed=seed, rng_seed=0)
+
+
+def model_time(model: Path, n: int = 100) -> dict:
+    """In-process: validation + featurisation + network, no transport, no batching."""
+    predictor = Predictor(Settings(model=model))
+    predictor.load()
+    query = to_query(orjson.dumps(standard_scene()))
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        predictor.predict_now(query)
+        times.append(time.perf_counter() - t)
+    return {"p50_ms": 1000 * float(np.percentile(times, 50)), "p99_ms": 1000 * float(np.percentile(times, 99))}
+
+
+class ServerProcess:
+    def __init__(self, model: Path, batching: bool) -> None:
+        env = {
+            **os.environ,
+            "NHUMAN_HOST": "127.0.0.1",
+            "NHUMAN_BATCHING": "true" if batching else "false",
+            "NHUMAN_QUEUE_MAX": "1024",
+        }
+        cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(model)]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+        lines = []
+        while (match := _LISTENING.search("".join(lines))) is None:
+            line = self.proc.stderr.readline()
+            if not line:
+                raise RuntimeError("server exited:\n" + "".join(lines))
+            lines.append(line)
+        self._drain = threading.Thread(target=self.proc.stderr.read, daemon=True)
+        self._drain.start()
+        self.http = f"http://127.0.0.1:{match.group(1)}"
+        self.grpc = f"127.0.0.1:{match.group(2)}"
+        for _ in range(600):
+            if httpx.get(f"{self.http}/readyz").status_code == 200:
+                return
+            time.sleep(0.05)
+        raise RuntimeError("server never became ready")
+
+    def peak_rss_mb(self) -> float:
+        status = Path(f"/proc/{self.proc.pid}/status").read_text()
+        return int(re.search(r"^VmHWM:\s+(\d+) kB", status, re.M).group(1)) / 1024
+
+    def stop(self) -> int:
+        self.proc.terminate()
+        code = self.proc.wait(60)
+        self._drain.join(5)
+        self.proc.stderr.close()
+        return code
+
+
+async def _http_worker(client: httpx.AsyncClient, body: bytes, until: float, out: list, batches: list) -> None:
+    headers = {"content-type": "application/json"}
+    while time.perf_counter() < until:
+        t = time.perf_counter()
+        r = await client.post("/predict", content=body, headers=headers)
+        out.append(time.perf_counter() - t)
+        if r.status_code != 200:
+            raise RuntimeError(f"HTTP {r.status_code}: {r.text[:200]}")
+        batches.append(orjson.loads(r.content)["timing"]["batch_size"])
+
+
+async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: list, batches: list) -> None:
+    while time.perf_counter() < until:
+        t = time.perf_counter()
+        response = await stub.Predict(request, timeout=30)
+        out.append(time.perf_counter() - t)
+        batches.append(response.timing.batch_size)
+
+
+async def load(server: ServerProcess, transport: str, clients: int, seconds: float) -> dict:
+    body = standard_scene(seed=1)
+    latencies: list[float] = []
+    batches: list[int] = []
+    if transport == "http":
+        limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+        async with httpx.AsyncClient(base_url=server.http, limits=limits, timeout=30) as client:
+            raw = orjson.dumps(body)
+            warm: list = []
+            await asyncio.gather(
+                *(_http_worker(client, raw, time.perf_counter() + 0.5, warm, []) for _ in range(clients))
+            )
+            start = time.perf_counter()
+            until = start + seconds
+            await asyncio.gather(*(_http_worker(client, raw, until, latencies, batches) for _ in range(clients)))
+            elapsed = time.perf_counter() - start
+    else:
+        async with grpc.aio.insecure_channel(server.grpc) as channel:
+            stub = pb_grpc.PredictorStub(channel)
+            request = grpc_request(body)
+            warm = []
+            await asyncio.gather(
+                *(_grpc_worker(stub, request, time.perf_counter() + 0.5, warm, []) for _ in range(clients))
+            )
+            start = time.perf_counter()
+            until = start + seconds
+            await asyncio.gather(*(_grpc_worker(stub, request, until, latencies, batches) for _ in range(clients)))
+            elapsed = time.perf_counter() - start
+    ms = np.asarray(latencies) * 1000
+    return {
+        "transport": transport,
+        "clients": clients,
+        "requests": len(latencies),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "scenes_per_s": len(latencies) / elapsed,
+        "mean_batch": float(statistics.fmean(batches)) if batches else 0.0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0, help="measured seconds per configuration")
+    parser.add_argument(
+        "--model", type=Path, default=None, help="artifact (default: the shipped one, else random weights)"
+    )
+    args = parser.parse_args()
+    model = args.model or default_model_path()
+    tmp = None
+    if not model.is_file():  # timing does not depend on the weights
+        tmp = tempfile.TemporaryDirectory()
+        model = export_test_model(Path(tmp.name) / "random.pt")
+    print(f"model: {model}")
+    reference = model_time(model)
+    print(f"in-process model time (standard scene): p50 {reference['p50_ms']:.2f} ms, p99 {reference['p99_ms']:.2f} ms")
+
+    rows = []
+    memory = {}
+    for batching in (True, False):
+        server = ServerProcess(model, batching)
+        try:
+            for transport in ("http", "grpc"):
+                for clients in CLIENTS:
+                    row = asyncio.run(load(server, transport, clients, args.seconds))
+                    row["batching"] = batching
+                    rows.append(row)
+                    print(
+                        f"{transport:5} batching={'on ' if batching else 'off'} clients={clients:3d} "
+                        f"p50={row['p50_ms']:7.2f} ms p99={row['p99_ms']:7.2f} ms "
+                        f"{row['scenes_per_s']:7.1f} scenes/s batch={row['mean_batch']:.1f}",
+                        flush=True,
+                    )
+            memory["batching" if batching else "no_batching"] = server.peak_rss_mb()
+        finally:
+            exit_code = server.stop()
+        label = "batching" if batching else "no_batching"
+        print(f"server peak RSS ({label}): {memory.get(label, 0):.0f} MB, exit code {exit_code}")
+
+    def find(transport: str, batching: bool, clients: int) -> dict:
+        return next(r for r in rows if (r["transport"], r["batching"], r["clients"]) == (transport, batching, clients))
+
+    gains = {t: find(t, True, 32)["scenes_per_s"] / find(t, False, 32)["scenes_per_s"] for t in ("http", "grpc")}
+    summary = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "scene": "10 agents + conditioning agent with 1 plan, 20 samples, horizon 12",
+        "seconds_per_config": args.seconds,
+        "model_time": reference,
+        "rows": rows,
+        "server_peak_rss_mb": memory,
+        "batching_gain_at_32_clients": gains,
+        "goals": {
+            "single_client_http_p50_ms<=10": find("http", True, 1)["p50_ms"] <= 10.0,
+            "batching_gain_at_32>=2": min(gains.values()) >= 2.0,
+            "peak_rss_mb<400": max(memory.values()) < 400.0,
+        },
+    }
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "service.json").write_text(json.dumps(summary, indent=1) + "\n")
+    lines = [
+        "# Service benchmark (`benchmarks/service_bench.py`)",
+        "",
+        f"Machine: {summary['machine']}. Scene: {summary['scene']}. {args.seconds:g} s per configuration; "
+        "server = `python -m service serve` (1 torch thread), clients = one asyncio process on the same machine.",
+        "",
+        f"In-process model time (validation + featurisation + network): p50 {reference['p50_ms']:.2f} ms, "
+        f"p99 {reference['p99_ms']:.2f} ms.",
+        "",
+        "| transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['transport']} | {'on' if r['batching'] else 'off'} | {r['clients']} | {r['p50_ms']:.2f} | "
+            f"{r['p99_ms']:.2f} | {r['scenes_per_s']:.1f} | {r['mean_batch']:.1f} |"
+        )
+    lines += [
+        "",
+        f"Batching gain at 32 clients: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}.",
+        f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
+        "",
+        "Goals: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in summary["goals"].items()) + ".",
+        "",
+    ]
+    (RESULTS / "service.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
