@@ -14,6 +14,7 @@ from training import metrics as M
 from training.evaluate import evaluate_split, evaluation_snapshots, markdown_table, model_errors
 
 ETH = Path(__file__).parent / "data" / "eth_ucy"
+DATA_NBA = Path(__file__).parent / "data" / "nba"
 
 
 @pytest.fixture(autouse=True)
@@ -157,3 +158,20 @@ def test_ablation_variants_cover_the_papers_tables_and_tabulate():
         ModelConfig(**changes)  # every variant is a valid config
     fake = {"v": {"group": "Table I", "paper_val_nll": -19.0, "runs": {"0": {"best_val_nll": -3.0, "epochs": 2}}}}
     assert "| Table I | v | -3.00 | 2 |  | -19.00 |" in markdown(fake, 2.0, TrainConfig())
+
+
+def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_path):
+    from model.network import NHumanModel
+    from training.evaluate import evaluate_nba
+    from training.train import save_checkpoint
+
+    types = D.nba_node_types()
+    tiny = ModelConfig(node_types=types, dt=0.2, horizon=15, decoder_hidden=16, mixture_components=2)
+    net = NHumanModel(tiny)
+    train_cfg = {"dataset": "nba", "nba_types": "team_role"}
+    save_checkpoint(tmp_path / "best.pt", net, torch.optim.Adam(net.parameters()), train_config=train_cfg, epoch=1)
+    result = evaluate_nba(DATA_NBA, tmp_path / "best.pt", tmp_path, samples=20, stride=20)
+    # one usable example of 144 steps: frames 7 .. 128 have the full 8 + 15 window; every 20th from 0
+    assert result["model"]["count"] == 10 * len([t for t in range(0, 144, 20) if 7 <= t <= 128])
+    assert (tmp_path / "nba.json").is_file()
+    assert "constant velocity" in (tmp_path / "nba.md").read_text()
