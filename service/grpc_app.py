@@ -9,6 +9,7 @@ limit come from the settings; a call's deadline caps its wait in the batcher.
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections.abc import AsyncIterator
 from typing import Any
@@ -30,8 +31,10 @@ from service.errors import (
 )
 from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
-from service.predictor import Prediction, Predictor, Query
+from service.predictor import LARGE_ANSWER, Prediction, Predictor, Query
 from service.settings import Settings
+
+log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Predictor"].full_name  # "nhuman.v1.Predictor"
 
@@ -52,6 +55,14 @@ def grpc_code(error: ServiceError) -> grpc.StatusCode:
         if cls in GRPC_CODE:
             return GRPC_CODE[cls]
     return grpc.StatusCode.INTERNAL
+
+
+def _service_error(exc: Exception) -> ServiceError:
+    """Anything a handler raised, as a ServiceError (unexpected ones become INTERNAL, logged)."""
+    if isinstance(exc, ServiceError):
+        return exc
+    log.exception("unexpected error in a gRPC handler")
+    return ServiceError(f"internal error: {type(exc).__name__}")
 
 
 # Conversion --------------------------------------------------------------------------
@@ -122,16 +133,19 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         if remaining is not None and remaining <= 0:
             raise DeadlineExceeded("deadline exceeded before the request was queued")
         prediction = await self.predictor.predict(to_query(request), timeout=remaining, received=received)
+        if prediction.values > LARGE_ANSWER:
+            return await asyncio.to_thread(from_prediction, prediction, self.predictor.model_ref())
         return from_prediction(prediction, self.predictor.model_ref())
 
     async def Predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext) -> pb.PredictResponse:
         started = time.monotonic()
         try:
             response = await self._predict(request, context)
-        except ServiceError as exc:
-            code = grpc_code(exc)
+        except Exception as exc:
+            error = _service_error(exc)
+            code = grpc_code(error)
             self.metrics.observe_request("grpc", code.name, time.monotonic() - started)
-            await context.abort(code, exc.message)
+            await context.abort(code, error.message)
         self.metrics.observe_request("grpc", "OK", time.monotonic() - started)
         return response
 
@@ -141,11 +155,12 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         started = time.monotonic()
         try:
             response = await self._predict(message.request, context)
-        except ServiceError as exc:
-            code = grpc_code(exc)
+        except Exception as exc:
+            error = _service_error(exc)
+            code = grpc_code(error)
             self.metrics.observe_request("grpc_stream", code.name, time.monotonic() - started)
-            error = pb.Error(code=code.name, message=exc.message)
-            return pb.StreamPredictResponse(request_id=message.request_id, error=error)
+            answer = pb.Error(code=code.name, message=error.message)
+            return pb.StreamPredictResponse(request_id=message.request_id, error=answer)
         self.metrics.observe_request("grpc_stream", "OK", time.monotonic() - started)
         return pb.StreamPredictResponse(request_id=message.request_id, prediction=response)
 
@@ -154,24 +169,28 @@ class PredictorServicer(pb_grpc.PredictorServicer):
     ) -> AsyncIterator[pb.StreamPredictResponse]:
         """Requests are read ahead (up to stream_max_in_flight) so one stream's snapshots can
         share a batch; answers go out strictly in request order."""
-        in_flight: asyncio.Queue[asyncio.Task | None] = asyncio.Queue(maxsize=self.settings.stream_max_in_flight)
+        window = asyncio.Semaphore(self.settings.stream_max_in_flight)
+        answers: asyncio.Queue[asyncio.Task | None] = asyncio.Queue()
 
         async def read() -> None:
             try:
                 async for message in request_iterator:
-                    await in_flight.put(asyncio.ensure_future(self._answer(message, context)))
+                    await window.acquire()
+                    answers.put_nowait(asyncio.ensure_future(self._answer(message, context)))
             finally:
-                await in_flight.put(None)
+                answers.put_nowait(None)
 
         reader = asyncio.ensure_future(read())
         try:
-            while (task := await in_flight.get()) is not None:
-                yield await task
+            while (task := await answers.get()) is not None:
+                response = await task
+                window.release()
+                yield response
             await reader  # re-raises a failed read
         finally:
             reader.cancel()
-            while not in_flight.empty():
-                task = in_flight.get_nowait()
+            while not answers.empty():
+                task = answers.get_nowait()
                 if task is not None:
                     task.cancel()
 

@@ -8,6 +8,7 @@ responses are encoded by orjson straight from numpy arrays.
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -33,7 +34,7 @@ from service.errors import (
     Unavailable,
 )
 from service.metrics import CONTENT_TYPE
-from service.predictor import Prediction, Predictor, Query
+from service.predictor import LARGE_ANSWER, Prediction, Predictor, Query
 from service.settings import Settings
 
 # The one mapping of the error tree to HTTP (most specific class first).
@@ -213,7 +214,11 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         try:
             body = await _read_body(request, settings.max_body_bytes)
             prediction = await predictor.predict(to_query(body), received=received)
-            response = _json(from_prediction(prediction, predictor.model_ref()))
+            content = from_prediction(prediction, predictor.model_ref())
+            if prediction.values > LARGE_ANSWER:
+                response = await asyncio.to_thread(_json, content)
+            else:
+                response = _json(content)
         except ServiceError as exc:
             response = error_response(exc)
         except Exception as exc:

@@ -38,6 +38,8 @@ from service.settings import Settings
 log = logging.getLogger(__name__)
 
 MAX_SEED = 2**63 - 1
+# Answers with more sample values than this are encoded in a thread, not on the event loop.
+LARGE_ANSWER = 200_000
 _SERVER_SEED_BITS = 53  # seeds the server draws fit a JSON number exactly (JavaScript clients)
 
 
@@ -85,6 +87,11 @@ class Prediction:
     seed: int
     horizon: int
     timing: Timing = field(default_factory=lambda: Timing(0.0, 0.0, 1, 0.0))
+
+    @property
+    def values(self) -> int:
+        """Numbers in the answer's samples: adapters encode big answers off the event loop."""
+        return sum(p.samples.size for p in self.scene.predictions)
 
 
 def _warmup_queries(config: ModelConfig) -> list[Query]:

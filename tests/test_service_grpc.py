@@ -158,3 +158,10 @@ def test_requests_are_counted_by_status_code(server: RunningServer, stub: pb_grp
     text = httpx.get(f"{server.http_url}/metrics").text
     assert 'nhuman_requests_total{code="OK",transport="grpc"}' in text
     assert 'nhuman_requests_total{code="INVALID_ARGUMENT",transport="grpc"}' in text
+
+
+def test_a_large_answer_comes_back_whole(stub: pb_grpc.PredictorStub) -> None:
+    body = scene_body(agents=10, plans=2, horizon=12, num_samples=500)  # 240,000 values: converted in a thread
+    response = stub.Predict(grpc_request(body), timeout=60)
+    assert len(response.predictions) == 20
+    assert samples(response.predictions[-1]).shape == (500, 12, 2)

@@ -231,3 +231,11 @@ def test_unknown_route_and_method_get_json_errors(client: httpx.Client) -> None:
     assert client.get("/nope").status_code == 404
     r = client.get("/predict")
     assert r.status_code == 405 and r.json()["code"] == "http_error"
+
+
+def test_a_large_answer_is_encoded_and_returned_whole(client: httpx.Client) -> None:
+    body = scene_body(agents=10, plans=2, horizon=12, num_samples=500)  # 240,000 values: encoded in a thread
+    r = client.post("/predict", json=body)
+    assert r.status_code == 200
+    preds = r.json()["predictions"]
+    assert len(preds) == 20 and np.asarray(preds[-1]["samples"]).shape == (500, 12, 2)
