@@ -1,0 +1,166 @@
+"""``nhuman predict SCENE.json [--grpc] [--plot OUT.png]``: send one snapshot, print a summary or draw it.
+
+SCENE.json is a ``POST /predict`` body (see ``examples/*.json``). The summary names the
+model, the graph, the server's timings and, for each predicted agent and plan, where
+its sampled futures end and how far they spread; with a conditioning agent, the
+closest any sample comes to each of its plans. ``--plot`` draws the histories, the
+plans (dashed) and every sampled future coloured by its latent mode, to a PNG.
+
+`main` takes the words after the program name (``["predict", "scene.json", ...]``);
+`predict_main` takes those after ``predict``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from clients.errors import NhumanError
+from clients.grpc import DEFAULT_TARGET, GrpcClient
+from clients.http import DEFAULT_URL, Client
+from clients.types import Prediction, Snapshot
+
+
+def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("scene", type=Path, help="a POST /predict JSON body, e.g. examples/pedestrians.json")
+    parser.add_argument("--grpc", action="store_true", help="send it over gRPC instead of HTTP")
+    parser.add_argument("--url", default=DEFAULT_URL, help=f"HTTP base URL (default {DEFAULT_URL})")
+    parser.add_argument("--target", default=DEFAULT_TARGET, help=f"gRPC host:port (default {DEFAULT_TARGET})")
+    parser.add_argument("--plot", type=Path, metavar="OUT.png", help="draw the scene and its sampled futures")
+    parser.add_argument("--plan", type=int, default=0, help="plan index to draw (default 0)")
+    parser.add_argument("--samples", type=int, help="num_samples (overrides the scene's)")
+    parser.add_argument("--seed", type=int, help="seed (overrides the scene's)")
+    parser.add_argument("--timeout", type=float, default=10.0, help="seconds per call (default 10)")
+    return parser
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nhuman", description="nhuman client commands")
+    commands = parser.add_subparsers(dest="command", required=True)
+    add_predict_arguments(commands.add_parser("predict", help="send a scene snapshot, print or plot the answer"))
+    return parser
+
+
+def load_scene(path: Path) -> Snapshot:
+    try:
+        return Snapshot.from_json(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SystemExit(f"nhuman predict: {path}: not a /predict JSON body ({type(exc).__name__}: {exc})") from None
+
+
+def summary(snapshot: Snapshot, prediction: Prediction, *, plan_index: int | None = 0) -> str:
+    """A few lines a person reads: the model, the graph, the timings, each agent's futures under one plan."""
+    if snapshot.conditioning_agent is None:
+        plan_index = None
+    m, t = prediction.model, prediction.timing
+    first = prediction.predictions[0]
+    lines = [
+        f"model {m.name} {m.version}: dt {m.dt:g} s, node types {', '.join(m.node_types)}",
+        f"{len(snapshot.agents)} agents, {len(prediction.edges)} edges, "
+        f"{len(prediction.predictions)} predictions of {first.samples.shape[0]} samples"
+        f" x {first.samples.shape[1]} steps (seed {prediction.seed})",
+        f"server: {t.total_ms:.1f} ms (model {t.model_ms:.1f} ms, queue {t.queue_ms:.1f} ms, batch of {t.batch_size})",
+        "",
+        "" if plan_index is None else f"under plan {plan_index} of {snapshot.conditioning_agent}:",
+        f"{'agent':<12} {'mean end (x, y) m':>20}  {'spread m':>8}  {'modes':>5}",
+    ]
+    for p in prediction.for_plan(plan_index).values():
+        ends = p.samples[:, -1, :]  # (S, 2)
+        spread = float(np.sqrt(ends.var(axis=0).sum()))
+        mean = ends.mean(axis=0)
+        lines.append(
+            f"{p.agent_id:<12} {f'({mean[0]:.2f}, {mean[1]:.2f})':>20}  {spread:8.2f}  {len(set(p.latent.tolist())):5d}"
+        )
+    if snapshot.conditioning_agent is not None:
+        lines.append("")
+        for k, plan in enumerate(snapshot.plans):
+            samples = prediction.samples(k)  # (A, S, H, 2)
+            gaps = np.linalg.norm(samples - plan[None, None, : samples.shape[2]], axis=-1)  # (A, S, H)
+            lines.append(
+                f"plan {k}: closest sampled approach to {snapshot.conditioning_agent} {gaps.min():.2f} m, "
+                f"median over samples {np.median(gaps.min(axis=(0, 2))):.2f} m"
+            )
+    return "\n".join(lines)
+
+
+def plot(snapshot: Snapshot, prediction: Prediction, out: Path, *, plan_index: int | None = 0) -> Path:
+    """The scene and its sampled futures under one plan, coloured by latent mode, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    if snapshot.conditioning_agent is None:
+        plan_index = None
+    cmap = plt.get_cmap("turbo")
+    modes = max(25, int(max(int(p.latent.max(initial=0)) for p in prediction.predictions)) + 1)
+    fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
+    for p in prediction.for_plan(plan_index).values():
+        for sample, z in zip(p.samples, p.latent):
+            ax.plot(sample[:, 0], sample[:, 1], color=cmap(z / (modes - 1)), alpha=0.45, linewidth=0.9)
+    for agent in snapshot.agents:
+        robot = agent.id == snapshot.conditioning_agent
+        ax.plot(agent.history[:, 0], agent.history[:, 1], color="crimson" if robot else "black", linewidth=2)
+        ax.plot(*agent.history[-1], "o", color="crimson" if robot else "black", markersize=5)
+        ax.annotate(agent.id, agent.history[-1], textcoords="offset points", xytext=(4, 4), fontsize=7)
+    for k, plan in enumerate(snapshot.plans):
+        chosen = k == plan_index
+        ax.plot(plan[:, 0], plan[:, 1], "--", color="crimson", alpha=1.0 if chosen else 0.3, linewidth=1.5)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, modes - 1))
+    fig.colorbar(sm, ax=ax, label="latent mode z", shrink=0.8)
+    under = "" if plan_index is None else f", under plan {plan_index} of {snapshot.conditioning_agent} (dashed)"
+    ax.set_title(f"{prediction.model.name} {prediction.model.version}: sampled futures{under}", fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.2)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    snapshot = load_scene(args.scene)
+    if args.samples is not None:
+        snapshot = snapshot.replace(num_samples=args.samples)
+    if args.seed is not None:
+        snapshot = snapshot.replace(seed=args.seed)
+    try:
+        if args.grpc:
+            with GrpcClient(args.target, timeout=args.timeout) as grpc_client:
+                prediction = grpc_client.predict(snapshot)
+        else:
+            with Client(args.url, timeout=args.timeout) as http_client:
+                prediction = http_client.predict(snapshot)
+    except NhumanError as exc:
+        print(f"nhuman predict: {exc.message}", file=sys.stderr)
+        return 1
+    if snapshot.plans and not 0 <= args.plan < len(snapshot.plans):
+        print(f"nhuman predict: --plan {args.plan}: the scene has {len(snapshot.plans)} plans", file=sys.stderr)
+        return 2
+    print(summary(snapshot, prediction, plan_index=args.plan))
+    if args.plot is not None:
+        print(f"wrote {plot(snapshot, prediction, args.plot, plan_index=args.plan)}")
+    return 0
+
+
+def predict_main(argv: Sequence[str] | None = None) -> int:
+    """``nhuman predict`` with the words after ``predict``."""
+    parser = add_predict_arguments(argparse.ArgumentParser(prog="nhuman predict", description=__doc__.split("\n")[0]))
+    return run_predict(parser.parse_args(argv))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The client command line, ``argv`` starting with the command (``predict ...``)."""
+    return run_predict(_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

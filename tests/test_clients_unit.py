@@ -1,0 +1,309 @@
+"""The clients without a network: httpx.MockTransport at the transport seam, conversions, retry, API surface."""
+
+from __future__ import annotations
+
+import ast
+import asyncio
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+import clients
+from clients import (
+    Agent,
+    AsyncClient,
+    Client,
+    InvalidRequest,
+    Prediction,
+    Retry,
+    ServerError,
+    Snapshot,
+    Timeout,
+    Unavailable,
+)
+from clients.grpc import error_for, from_response, to_request
+
+ROOT = Path(__file__).resolve().parent.parent
+FAST = Retry(attempts=3, backoff=0.0, jitter=0.0)
+
+
+def snapshot(**changes: object) -> Snapshot:
+    base = Snapshot(
+        agents=[
+            Agent("p1", "PEDESTRIAN", [[1.0, 2.0], [1.2, 2.1], [1.4, 2.2]]),
+            Agent("robot", "PEDESTRIAN", [[3.0, 2.0], [3.0, 2.3], [3.0, 2.6]]),
+        ],
+        dt=0.4,
+        conditioning_agent="robot",
+        plans=[[[3.0, 2.9], [3.0, 3.2]], [[3.3, 2.6], [3.6, 2.6]]],
+        horizon=2,
+        num_samples=3,
+        seed=7,
+    )
+    return base.replace(**changes)
+
+
+def answer(samples: int = 3, horizon: int = 2) -> dict:
+    """A /predict answer in the wire contract's shape, for agent p1 under two plans."""
+    rng = np.random.default_rng(0)
+    return {
+        "model": {"name": "m", "version": "1", "dt": 0.4, "horizon": 12, "node_types": ["PEDESTRIAN"]},
+        "edges": [["p1", "robot"]],
+        "predictions": [
+            {
+                "agent_id": "p1",
+                "plan_index": k,
+                "samples": rng.normal(size=(samples, horizon, 2)).tolist(),
+                "latent": list(range(samples)),
+            }
+            for k in range(2)
+        ],
+        "seed": 7,
+        "timing": {"queue_ms": 0.1, "model_ms": 2.0, "batch_size": 1, "total_ms": 2.5},
+    }
+
+
+def mock(handler: Callable[[httpx.Request], httpx.Response]) -> Client:
+    return Client("http://nhuman.test", retry=FAST, transport=httpx.MockTransport(handler))
+
+
+# Surface -----------------------------------------------------------------------------
+
+
+def test_all_names_exactly_the_public_api() -> None:
+    assert sorted(clients.__all__) == sorted(set(clients.__all__))
+    for name in clients.__all__:
+        assert getattr(clients, name) is not None
+    public = {n for n in vars(clients) if not n.startswith("_") and n[0].isupper()}
+    assert public == set(clients.__all__)
+
+
+def test_clients_import_no_first_party_package_but_clients_and_no_torch() -> None:
+    first_party = {p.name for p in ROOT.iterdir() if p.is_dir() and (p / "__init__.py").exists()} | {"examples"}
+    forbidden = (first_party - {"clients"}) | {"torch"}
+    assert {"model", "service", "training"} <= forbidden
+    offenders = []
+    for path in sorted((ROOT / "clients").rglob("*.py")):  # the generated gRPC code included
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            offenders += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in forbidden]
+    assert offenders == []
+
+
+def test_every_option_of_the_clients_is_keyword_only() -> None:
+    import inspect
+
+    for cls in (clients.Client, clients.AsyncClient, clients.GrpcClient, clients.AsyncGrpcClient):
+        params = list(inspect.signature(cls.__init__).parameters.values())[2:]  # self, url/target
+        assert params and all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in params), cls
+
+
+# Conversions -------------------------------------------------------------------------
+
+
+def test_snapshot_json_uses_the_wire_contract_field_names() -> None:
+    body = snapshot().to_json()
+    assert set(body) == {"dt", "agents", "conditioning", "horizon", "num_samples", "output", "seed"}
+    assert body["agents"][0] == {"id": "p1", "type": "PEDESTRIAN", "history": [[1.0, 2.0], [1.2, 2.1], [1.4, 2.2]]}
+    assert body["conditioning"] == {"agent_id": "robot", "plans": [[[3.0, 2.9], [3.0, 3.2]], [[3.3, 2.6], [3.6, 2.6]]]}
+    assert Snapshot.from_json(body).to_json() == body
+
+
+def test_snapshot_leaves_unset_options_to_the_server() -> None:
+    body = snapshot(conditioning_agent=None, plans=(), horizon=None, num_samples=None, seed=None).to_json()
+    assert set(body) == {"dt", "agents", "output"}
+
+
+def test_snapshot_rejects_positions_that_are_not_pairs() -> None:
+    with pytest.raises(ValueError, match="history"):
+        Agent("p", "PEDESTRIAN", [[1.0, 2.0, 3.0]])
+
+
+def test_prediction_from_json_gives_samples_shaped_samples_by_horizon_by_two() -> None:
+    p = Prediction.from_json(answer(samples=3, horizon=2))
+    assert [x.samples.shape for x in p.predictions] == [(3, 2, 2), (3, 2, 2)]
+    assert p.predictions[0].latent.dtype == np.int64
+    assert p.samples(plan_index=1).shape == (1, 3, 2, 2)
+    assert p.plan_indices == [0, 1]
+    assert p.edges == (("p1", "robot"),)
+
+
+def test_grpc_conversion_round_trips_the_same_prediction_as_json() -> None:
+    from clients._proto.nhuman.v1 import predictor_pb2 as pb
+
+    body = answer()
+    response = pb.PredictResponse(
+        model=pb.ModelRef(**body["model"]),
+        edges=[pb.Edge(a=a, b=b) for a, b in body["edges"]],
+        seed=7,
+        timing=pb.Timing(**body["timing"]),
+    )
+    for p in body["predictions"]:
+        response.predictions.add(
+            agent_id=p["agent_id"],
+            plan_index=p["plan_index"],
+            num_samples=3,
+            horizon=2,
+            samples=np.ravel(p["samples"]).tolist(),
+            latent=p["latent"],
+        )
+    from_grpc, from_json = from_response(response), Prediction.from_json(body)
+    np.testing.assert_allclose(from_grpc.samples(0), from_json.samples(0), atol=1e-6)  # float32 on the wire
+    assert from_grpc.edges == from_json.edges and from_grpc.plan_indices == [0, 1]
+
+
+def test_grpc_request_carries_every_field_of_the_snapshot() -> None:
+    request = to_request(snapshot())
+    assert [a.id for a in request.agents] == ["p1", "robot"]
+    assert (request.dt, request.horizon, request.num_samples, request.seed) == (0.4, 2, 3, 7)
+    assert [(q.x, q.y) for q in request.conditioning.plans[1].points] == [(3.3, 2.6), (3.6, 2.6)]
+    assert not to_request(snapshot(seed=None)).HasField("seed")
+
+
+def test_grpc_status_names_map_onto_the_error_tree() -> None:
+    invalid = error_for("INVALID_ARGUMENT", "agents[0].type: unknown type 'CAR'")
+    assert isinstance(invalid, InvalidRequest) and invalid.field == "agents[0].type"
+    assert isinstance(error_for("RESOURCE_EXHAUSTED", "queue full"), Unavailable)
+    assert isinstance(error_for("DEADLINE_EXCEEDED", "late"), Timeout)
+    assert isinstance(error_for("INTERNAL", "boom"), ServerError)
+
+
+# HTTP over the mock transport --------------------------------------------------------
+
+
+def test_predict_posts_the_snapshot_json_and_parses_the_answer() -> None:
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return httpx.Response(200, json=answer())
+
+    with mock(handler) as client:
+        prediction = client.predict(snapshot())
+    assert seen[0].method == "POST" and seen[0].url.path == "/predict"
+    assert json.loads(seen[0].content) == snapshot().to_json()
+    assert prediction.seed == 7 and prediction.timing.batch_size == 1
+
+
+def test_predict_accepts_a_plain_json_body() -> None:
+    with mock(lambda r: httpx.Response(200, json=answer())) as client:
+        assert client.predict(snapshot().to_json()).model.name == "m"
+
+
+def test_predict_retries_503_with_backoff_then_succeeds() -> None:
+    statuses = iter([503, 503, 200])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        status = next(statuses)
+        return httpx.Response(status, json=answer() if status == 200 else {"code": "overloaded", "message": "busy"})
+
+    with mock(handler) as client:
+        assert client.predict(snapshot()).seed == 7
+    assert next(statuses, None) is None
+
+
+def test_predict_raises_unavailable_when_503_outlasts_the_retries() -> None:
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(1)
+        return httpx.Response(503, json={"code": "overloaded", "message": "queue full"}, headers={"Retry-After": "0"})
+
+    with mock(handler) as client, pytest.raises(Unavailable, match="queue full") as info:
+        client.predict(snapshot())
+    assert len(calls) == FAST.attempts and info.value.status == 503
+
+
+def test_predict_does_not_retry_a_rejected_snapshot() -> None:
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(1)
+        body = {"code": "invalid_argument", "message": "dt: must be 0.4", "field": "dt", "reason": "must be 0.4"}
+        return httpx.Response(422, json=body)
+
+    with mock(handler) as client, pytest.raises(InvalidRequest) as info:
+        client.predict(snapshot())
+    assert (info.value.field, info.value.reason, len(calls)) == ("dt", "must be 0.4", 1)
+
+
+def test_predict_turns_a_client_timeout_into_timeout() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        raise httpx.ReadTimeout("slow", request=request)
+
+    with mock(handler) as client, pytest.raises(Timeout):
+        client.predict(snapshot())
+
+
+def test_predict_retries_refused_connections_then_raises_unavailable() -> None:
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(1)
+        raise httpx.ConnectError("refused", request=request)
+
+    with mock(handler) as client, pytest.raises(Unavailable):
+        client.predict(snapshot())
+    assert len(calls) == FAST.attempts
+
+
+def test_a_500_or_a_non_json_answer_is_a_server_error() -> None:
+    with mock(lambda r: httpx.Response(500, text="oops")) as client, pytest.raises(ServerError):
+        client.predict(snapshot())
+    with mock(lambda r: httpx.Response(200, text="<html>")) as client, pytest.raises(ServerError):
+        client.predict(snapshot())
+
+
+def test_probes_report_status_without_raising() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200 if request.url.path == "/healthz" else 503, json={"status": "x"})
+
+    with mock(handler) as client:
+        assert client.healthy() and not client.ready()
+        with pytest.raises(Unavailable, match="not ready"):
+            client.wait_ready(timeout=0.05, interval=0.01)
+
+
+def test_async_client_predicts_and_retries_like_the_sync_one() -> None:
+    statuses = iter([503, 200])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(next(statuses), json=answer())
+
+    async def run() -> Prediction:
+        async with AsyncClient("http://nhuman.test", retry=FAST, transport=httpx.MockTransport(handler)) as client:
+            return await client.predict(snapshot())
+
+    assert asyncio.run(run()).samples(0).shape == (1, 3, 2, 2)
+
+
+# Retry policy -------------------------------------------------------------------------
+
+
+def test_retry_delays_double_and_stop_at_the_cap() -> None:
+    retry = Retry(attempts=6, backoff=0.1, multiplier=2.0, max_backoff=0.5, jitter=0.0)
+    assert [retry.delay(n) for n in range(1, 6)] == pytest.approx([0.1, 0.2, 0.4, 0.5, 0.5])
+
+
+def test_retry_after_lengthens_a_wait_but_never_past_the_cap() -> None:
+    retry = Retry(backoff=0.1, max_backoff=0.5, jitter=0.0)
+    assert retry.delay(1, retry_after=0.3) == pytest.approx(0.3)
+    assert retry.delay(1, retry_after=30) == pytest.approx(0.5)
+
+
+def test_retry_jitter_only_shortens_a_wait() -> None:
+    retry = Retry(backoff=0.2, jitter=0.5)
+    assert all(0.1 <= retry.delay(1) <= 0.2 for _ in range(50))
+
+
+def test_retry_refuses_fewer_than_one_attempt() -> None:
+    with pytest.raises(ValueError, match="attempts"):
+        Retry(attempts=0)
