@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint bench proto clean
+.PHONY: install run test lint bench proto clean image-test
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,3 +33,8 @@ proto: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
+
+# Build the container image with podman for real, run it, call /readyz and /predict, stop it
+# (root, Debian's podman; slow: not part of `make test`). See deploy/image-test.sh and docs/deploy.md.
+image-test: $(STAMP)
+	bash deploy/image-test.sh

@@ -1,0 +1,43 @@
+# nhuman prediction service: HTTP on 8000, gRPC on 50051, the shipped default model inside.
+#
+#   podman build -t nhuman .                    # or docker build; python:3.11-slim base
+#   podman run --init -p 8000:8000 -p 50051:50051 nhuman
+#
+# BASE_IMAGE may be any Debian-like image with python3 (3.11) and its venv module;
+# `make image-test` builds on a debootstrap'd bookworm. Wheels are taken from
+# build/wheelhouse/ when it exists (an offline, reproducible build: `pip download` on the
+# host fills it), else from PyPI, with torch 2.13.0 from the PyTorch CPU index.
+ARG BASE_IMAGE=python:3.11-slim
+
+# --- build: a virtual environment with the project and its dependencies -----------------
+FROM ${BASE_IMAGE} AS build
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PYTHONDONTWRITEBYTECODE=1
+WORKDIR /src
+RUN python3 -m venv /opt/nhuman
+COPY . /src
+SHELL ["/bin/bash", "-o", "pipefail", "-c"]
+RUN if [ -d build/wheelhouse ]; then \
+      /opt/nhuman/bin/pip install --no-index --find-links build/wheelhouse -c constraints.txt . ; \
+    else \
+      /opt/nhuman/bin/pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0 \
+      && /opt/nhuman/bin/pip install -c constraints.txt . ; \
+    fi \
+    && /opt/nhuman/bin/python -c "import torch, service.settings as s; assert torch.__version__.startswith('2.13.0'); print(s.default_model_path())"
+
+# --- runtime: the environment only, as a non-root user ---------------------------------
+FROM ${BASE_IMAGE} AS runtime
+ENV PATH=/opt/nhuman/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    NHUMAN_HOST=0.0.0.0 \
+    NHUMAN_HTTP_PORT=8000 \
+    NHUMAN_GRPC_PORT=50051
+RUN groupadd --system --gid 10001 nhuman \
+    && useradd --system --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin nhuman
+COPY --from=build /opt/nhuman /opt/nhuman
+USER 10001:10001
+WORKDIR /tmp
+EXPOSE 8000 50051
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+CMD ["nhuman", "serve"]
