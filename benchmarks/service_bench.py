@@ -113,7 +113,8 @@ async def _http_worker(client: httpx.AsyncClient, body: bytes, until: float, out
         out.append(time.perf_counter() - t)
         if r.status_code != 200:
             raise RuntimeError(f"HTTP {r.status_code}: {r.text[:200]}")
-        batches.append(orjson.loads(r.content)["timing"]["batch_size"])
+        timing = orjson.loads(r.content)["timing"]
+        batches.append((timing["batch_size"], timing["total_ms"]))
 
 
 async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: list, batches: list) -> None:
@@ -121,7 +122,7 @@ async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: 
         t = time.perf_counter()
         response = await stub.Predict(request, timeout=30)
         out.append(time.perf_counter() - t)
-        batches.append(response.timing.batch_size)
+        batches.append((response.timing.batch_size, response.timing.total_ms))
 
 
 async def load(server: ServerProcess, transport: str, clients: int, seconds: float) -> dict:
@@ -160,7 +161,8 @@ async def load(server: ServerProcess, transport: str, clients: int, seconds: flo
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),
         "scenes_per_s": len(latencies) / elapsed,
-        "mean_batch": float(statistics.fmean(batches)) if batches else 0.0,
+        "mean_batch": float(statistics.fmean(b for b, _ in batches)),
+        "server_p50_ms": float(np.percentile([t for _, t in batches], 50)),
     }
 
 
@@ -193,7 +195,8 @@ def main() -> None:
                     print(
                         f"{transport:5} batching={'on ' if batching else 'off'} clients={clients:3d} "
                         f"p50={row['p50_ms']:7.2f} ms p99={row['p99_ms']:7.2f} ms "
-                        f"{row['scenes_per_s']:7.1f} scenes/s batch={row['mean_batch']:.1f}",
+                        f"{row['scenes_per_s']:7.1f} scenes/s batch={row['mean_batch']:.1f} "
+                        f"server p50={row['server_p50_ms']:.2f} ms",
                         flush=True,
                     )
             memory["batching" if batching else "no_batching"] = server.peak_rss_mb()
@@ -231,18 +234,20 @@ def main() -> None:
         f"In-process model time (validation + featurisation + network): p50 {reference['p50_ms']:.2f} ms, "
         f"p99 {reference['p99_ms']:.2f} ms.",
         "",
-        "| transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch | server p50 ms |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['transport']} | {'on' if r['batching'] else 'off'} | {r['clients']} | {r['p50_ms']:.2f} | "
-            f"{r['p99_ms']:.2f} | {r['scenes_per_s']:.1f} | {r['mean_batch']:.1f} |"
+            f"{r['p99_ms']:.2f} | {r['scenes_per_s']:.1f} | {r['mean_batch']:.1f} | {r['server_p50_ms']:.2f} |"
         )
     lines += [
         "",
         f"Batching gain at 32 clients: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}.",
         f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
+        "",
+        "p50/p99: latency the client measures; server p50: receipt to answer inside the server (`timing.total_ms`).",
         "",
         "Goals: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in summary["goals"].items()) + ".",
         "",

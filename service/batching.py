@@ -206,11 +206,14 @@ class Batcher(Generic[T, R]):
                     self._idle.set()
                 self._arrived.clear()
                 await self._arrived.wait()
-            batch = await self._gather()
-            batch = [p for p in batch if not p.future.done()]
-            if not batch:
-                continue
-            await self._execute(loop, batch)
+            try:
+                batch = await self._gather()
+                batch = [p for p in batch if not p.future.done()]
+                if batch:
+                    await self._execute(loop, batch)
+            except Exception:  # a bug here must not stop the batcher for good
+                log.exception("batcher loop error")
+                await asyncio.sleep(0.01)
 
     async def _execute(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
         rows = sum(p.cost for p in batch)

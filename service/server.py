@@ -91,7 +91,6 @@ class Server:
                 raise RuntimeError("HTTP server stopped during start-up")
             await asyncio.sleep(0.01)
         self._watch_task = asyncio.create_task(self._watch_readiness(), name="nhuman-health")
-        log.info("nhuman: HTTP on http://%s:%d, gRPC on %s:%d", s.host, self.http_port, s.host, self.grpc_port)
 
     async def _watch_readiness(self) -> None:
         """gRPC health follows the predictor: SERVING once loaded (and until draining)."""
