@@ -4,8 +4,8 @@
 
 - ``pedestrians.json``: ETH/UCY zara1 (crowds_zara01.txt), the frame of that recording
   with the most people whose last 8 positions (3.2 s at 2.5 Hz) are all known; one of
-  them plays the robot, with three candidate plans of 12 steps (straight on at its
-  present velocity, and 30 degrees to either side).
+  them (the walker with the most room around it) plays the robot, with three candidate
+  plans of 12 steps (straight on at its present velocity, and 30 degrees to either side).
 - ``basketball.json``: NBA SportVU (Cleveland starters, validation games), 10 players
   at one time step with their last 8 positions at 5 Hz, in metres (x * 28.65, y * 15.24),
   node types by team and role (as training/data.py names them); no conditioning agent.
@@ -47,7 +47,11 @@ def pedestrians(data: Path) -> dict:
         if all(now - k in tr for k in range(HISTORY)):
             history = np.array([tr[now - k] for k in reversed(range(HISTORY))])
             agents.append({"id": f"ped{t}", "type": "PEDESTRIAN", "history": _round(history)})
-    robot = agents[-1]
+    # The robot: the walker (over 0.5 m/s) with the most room around it at the present.
+    present = np.array([a["history"][-1] for a in agents])
+    speed = np.array([np.linalg.norm(np.subtract(a["history"][-1], a["history"][-2])) / 0.4 for a in agents])
+    room = np.sort(np.linalg.norm(present[:, None] - present[None], axis=-1), axis=1)[:, 1]
+    robot = agents[int(np.argmax(np.where(speed > 0.5, room, -1.0)))]
     robot["id"] = "robot"
     track = np.array(robot["history"])
     velocity = (track[-1] - track[-2]) / 0.4
