@@ -27,6 +27,7 @@ from service.errors import (
     Overloaded,
     PayloadTooLarge,
     ServiceError,
+    ShuttingDown,
     Unavailable,
 )
 from service.gen.nhuman.v1 import predictor_pb2 as pb
@@ -159,6 +160,8 @@ class PredictorServicer(pb_grpc.PredictorServicer):
             error = _service_error(exc)
             code = grpc_code(error)
             self.metrics.observe_request("grpc_stream", code.name, time.monotonic() - started)
+            if isinstance(error, ShuttingDown):
+                raise error from None  # ends the stream: the client reconnects elsewhere
             answer = pb.Error(code=code.name, message=error.message)
             return pb.StreamPredictResponse(request_id=message.request_id, error=answer)
         self.metrics.observe_request("grpc_stream", "OK", time.monotonic() - started)
@@ -168,7 +171,9 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         self, request_iterator: AsyncIterator[pb.StreamPredictRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamPredictResponse]:
         """Requests are read ahead (up to stream_max_in_flight) so one stream's snapshots can
-        share a batch; answers go out strictly in request order."""
+        share a batch; answers go out strictly in request order. A bad snapshot gets an error
+        answer and the stream goes on; once the server drains (SIGTERM), the next snapshot
+        ends the stream with UNAVAILABLE, after the answers already being computed."""
         window = asyncio.Semaphore(self.settings.stream_max_in_flight)
         answers: asyncio.Queue[asyncio.Task | None] = asyncio.Queue()
 
@@ -183,7 +188,10 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         reader = asyncio.ensure_future(read())
         try:
             while (task := await answers.get()) is not None:
-                response = await task
+                try:
+                    response = await task
+                except ShuttingDown as exc:
+                    await context.abort(grpc.StatusCode.UNAVAILABLE, exc.message)
                 window.release()
                 yield response
             await reader  # re-raises a failed read

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import queue
 import re
 import signal
 import subprocess
@@ -18,6 +19,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from model.export import load
 from service.cli import settings_from_args
+from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.predictor import Predictor
 from service.settings import Settings, default_model_path
@@ -145,7 +147,13 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
         for t in threads:
             t.start()
         with grpc.insecure_channel(grpc_target) as channel:
-            in_flight_grpc = pb_grpc.PredictorStub(channel).Predict.future(grpc_request(heavy), timeout=60)
+            stub = pb_grpc.PredictorStub(channel)
+            ticks: queue.Queue = queue.Queue()
+            stream = stub.StreamPredict(iter(ticks.get, None), timeout=60)
+            tick = pb.StreamPredictRequest(request_id="t0", request=grpc_request(scene_body(agents=2)))
+            ticks.put(tick)
+            assert next(stream).request_id == "t0"  # a robot's stream, open across the SIGTERM
+            in_flight_grpc = stub.Predict.future(grpc_request(heavy), timeout=60)
             for _ in range(200):  # until the server holds the requests
                 metrics = httpx.get(f"{http}/metrics").text
                 if re.search(r"^nhuman_in_flight 5\.0$", metrics, re.M):
@@ -159,6 +167,11 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
             assert refused.status_code == 503 and refused.json()["code"] == "shutting_down"
             assert httpx.get(f"{http}/readyz").status_code == 503
             assert _health(grpc_target) == health_pb2.HealthCheckResponse.NOT_SERVING
+            ticks.put(tick)  # the next tick ends the stream: reconnect elsewhere
+            with pytest.raises(grpc.RpcError) as ended:
+                next(stream)
+            assert ended.value.code() == grpc.StatusCode.UNAVAILABLE
+            ticks.put(None)
             assert in_flight_grpc.result(timeout=60).seed == 7
         for t in threads:
             t.join(60)
@@ -170,3 +183,35 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
             proc.kill()
             proc.wait()
         proc.stderr.close()
+
+
+def test_the_http_app_alone_starts_and_stops_its_predictor(artifact: Path) -> None:
+    import asyncio
+
+    import uvicorn
+
+    from service.http_app import create_app
+
+    s = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False)
+    predictor = Predictor(s)
+    server = uvicorn.Server(uvicorn.Config(create_app(s, predictor), host="127.0.0.1", port=0, log_level="warning"))
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_until_complete, args=(server.serve(),), daemon=True)
+    thread.start()
+    try:
+        for _ in range(500):
+            if server.started:
+                break
+            time.sleep(0.01)
+        port = server.servers[0].sockets[0].getsockname()[1]
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(500):
+            if httpx.get(f"{url}/readyz").status_code == 200:
+                break
+            time.sleep(0.02)
+        assert httpx.post(f"{url}/predict", json=scene_body(agents=2, num_samples=2)).status_code == 200
+    finally:
+        server.should_exit = True
+        thread.join(30)
+        loop.close()
+    assert not predictor.started and predictor.state == "draining"
