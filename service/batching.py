@@ -1,7 +1,8 @@
 """Dynamic batching across requests: one queue of (item, future), one task, one worker thread.
 
 Requests that arrive while the model is busy, or within ``max_wait`` of the first one
-waiting, go through the model in ONE call, up to ``max_rows`` rows x samples; each
+waiting (that wait is only spent while arrivals come closer together than it), go
+through the model in ONE call, up to ``max_rows`` rows x samples; each
 request's result (or the call's exception) is fanned back to its own future. Only
 requests with the same key (horizon, output mode) share a call; others wait in order
 for the next one. The model runs in a single worker thread, so the event loop never
@@ -81,6 +82,8 @@ class Batcher(Generic[T, R]):
         self._running: list[_Pending[T]] = []  # items in the model call now
         self._accepting = True
         self._task: asyncio.Task | None = None
+        self._last_arrival = -float("inf")
+        self._last_gap = float("inf")  # seconds between the last two arrivals
 
     # Lifecycle ---------------------------------------------------------------------
 
@@ -133,7 +136,9 @@ class Batcher(Generic[T, R]):
         if timeout is not None and timeout <= 0:
             raise DeadlineExceeded("deadline exceeded before the request was queued")
         loop = asyncio.get_running_loop()
-        pending = _Pending(item, key, max(1, cost), loop.create_future(), time.monotonic())
+        now = time.monotonic()
+        self._last_gap, self._last_arrival = now - self._last_arrival, now
+        pending = _Pending(item, key, max(1, cost), loop.create_future(), now)
         self._queue.append(pending)
         self._idle.clear()
         self._update_depth()
@@ -143,6 +148,16 @@ class Batcher(Generic[T, R]):
                 return await pending.future
         except TimeoutError:
             raise DeadlineExceeded(f"no answer within {timeout:.3f} s") from None
+        finally:
+            if not pending.future.done() or pending.future.cancelled():
+                self._forget(pending)
+
+    def _forget(self, pending: _Pending[T]) -> None:
+        """A caller gave up (timeout, deadline, disconnect): free its place in the queue."""
+        pending.future.cancel()
+        with contextlib.suppress(ValueError):
+            self._queue.remove(pending)
+            self._update_depth()
 
     # The task ----------------------------------------------------------------------
 
@@ -163,7 +178,9 @@ class Batcher(Generic[T, R]):
         if not self._queue:
             return []
         head = self._queue[0]
-        if self.enabled and self.max_wait_s > 0:
+        # Wait for companions only while requests come closer together than the wait: a lone
+        # client (one request every few ms) never pays it, busy traffic fills the batch.
+        if self.enabled and self._last_gap < self.max_wait_s:
             deadline = head.enqueued + self.max_wait_s
             while self._same_key_cost(head.key) < self.max_rows:
                 left = deadline - time.monotonic()

@@ -1,0 +1,149 @@
+"""The batcher on its own, with a fake model at its seam (the `run` callable)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from service.batching import Batcher
+from service.errors import DeadlineExceeded, ModelFailure, Overloaded, ShuttingDown
+
+
+class FakeModel:
+    """Records each call; answers item -> item * 10; optionally blocks or fails."""
+
+    def __init__(self) -> None:
+        self.calls: list[list[int]] = []
+        self.gate = threading.Event()
+        self.gate.set()
+        self.fail = False
+
+    def __call__(self, items: list[int]) -> list[int]:
+        self.gate.wait(10)
+        self.calls.append(list(items))
+        if self.fail:
+            raise RuntimeError("boom")
+        return [i * 10 for i in items]
+
+
+def run(coroutine):
+    return asyncio.run(asyncio.wait_for(coroutine, 20))
+
+
+def make(model: FakeModel, **options) -> tuple[Batcher, ThreadPoolExecutor]:
+    executor = ThreadPoolExecutor(1)
+    values = {"max_rows": 100, "max_wait_s": 0.05, "max_queue": 100, **options}
+    return Batcher(model, executor, **values), executor
+
+
+def test_concurrent_items_share_one_call_and_get_their_own_results() -> None:
+    model = FakeModel()
+
+    async def main() -> list:
+        batcher, executor = make(model)
+        batcher.start()
+        out = await asyncio.gather(*(batcher.submit(i, key="k", cost=1, timeout=5) for i in range(5)))
+        await batcher.stop()
+        executor.shutdown()
+        return out
+
+    out = run(main())
+    assert [r for r, _ in out] == [0, 10, 20, 30, 40]
+    assert model.calls == [[0, 1, 2, 3, 4]]
+    assert all(info.size == 5 for _, info in out)
+
+
+def test_a_batch_never_exceeds_max_rows_and_keeps_arrival_order() -> None:
+    model = FakeModel()
+
+    async def main() -> None:
+        batcher, executor = make(model, max_rows=10)
+        batcher.start()
+        await asyncio.gather(*(batcher.submit(i, key="k", cost=4, timeout=5) for i in range(5)))
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert model.calls == [[0, 1], [2, 3], [4]]
+
+
+def test_items_with_different_keys_never_share_a_call() -> None:
+    model = FakeModel()
+
+    async def main() -> None:
+        batcher, executor = make(model)
+        batcher.start()
+        keys = ["a", "b", "a", "b"]
+        await asyncio.gather(*(batcher.submit(i, key=k, cost=1, timeout=5) for i, k in enumerate(keys)))
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert sorted(model.calls) == [[0, 2], [1, 3]]
+
+
+def test_disabled_batching_runs_one_item_per_call() -> None:
+    model = FakeModel()
+
+    async def main() -> None:
+        batcher, executor = make(model, enabled=False)
+        batcher.start()
+        await asyncio.gather(*(batcher.submit(i, key="k", cost=1, timeout=5) for i in range(3)))
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert model.calls == [[0], [1], [2]]
+
+
+def test_a_full_queue_refuses_at_once_and_a_timeout_drops_the_item() -> None:
+    model = FakeModel()
+    model.gate.clear()
+
+    async def main() -> None:
+        batcher, executor = make(model, max_queue=2, max_wait_s=0.0)
+        batcher.start()
+        first = asyncio.ensure_future(batcher.submit(0, key="k", cost=1, timeout=5))
+        while not batcher._running:  # the model holds item 0
+            await asyncio.sleep(0.001)
+        queued = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=5)) for i in (1, 2)]
+        await asyncio.sleep(0.01)
+        with pytest.raises(Overloaded):
+            await batcher.submit(3, key="k", cost=1, timeout=5)
+        queued[0].cancel()  # a caller gives up (disconnect): its item never reaches the model
+        await asyncio.sleep(0.01)
+        assert batcher.depth == 1  # and its place in the queue is free at once
+        with pytest.raises(DeadlineExceeded):
+            await batcher.submit(4, key="k", cost=1, timeout=0.0)
+        model.gate.set()
+        assert (await first)[0] == 0
+        assert (await queued[1])[0] == 20
+        assert await batcher.wait_idle(5)
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert [0] in model.calls and all(1 not in c for c in model.calls)
+
+
+def test_a_failing_call_fails_its_items_only_and_the_next_call_works() -> None:
+    model = FakeModel()
+
+    async def main() -> None:
+        batcher, executor = make(model)
+        batcher.start()
+        model.fail = True
+        with pytest.raises(ModelFailure, match="boom"):
+            await batcher.submit(1, key="k", cost=1, timeout=5)
+        model.fail = False
+        assert (await batcher.submit(2, key="k", cost=1, timeout=5))[0] == 20
+        batcher.close_intake()
+        with pytest.raises(ShuttingDown):
+            await batcher.submit(3, key="k", cost=1, timeout=5)
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
