@@ -82,11 +82,18 @@ say "/readyz: $(curl -sS "http://127.0.0.1:$PORT/readyz")"
 curl -fsS "http://127.0.0.1:$PORT/readyz" >/dev/null
 answer=$(curl -fsS -X POST "http://127.0.0.1:$PORT/predict" -H 'content-type: application/json' \
   -d @examples/pedestrians.json)
-echo "$answer" | "$PY" -c 'import json, sys; b = json.load(sys.stdin); p = b["predictions"]
-print(f"/predict: model {b[\"model\"][\"name\"]} {b[\"model\"][\"version\"]}, {len(p)} predictions, "
-      f"samples {len(p[0][\"samples\"])}x{len(p[0][\"samples\"][0])}x2, {b[\"timing\"][\"total_ms\"]:.1f} ms")'
-health=$(podman inspect "$NAME" --format '{{.Config.Healthcheck.Test}}' 2>/dev/null || true)
-say "healthcheck in the image: $health"
+echo "$answer" | "$PY" -c '
+import json, sys
+body = json.load(sys.stdin)
+preds, model = body["predictions"], body["model"]
+samples = preds[0]["samples"]
+name, version, ms = model["name"], model["version"], body["timing"]["total_ms"]
+print(f"/predict: model {name} {version}, {len(preds)} predictions of {len(samples)}x{len(samples[0])}x2, {ms:.1f} ms")
+'
+# No systemd here, so podman cannot schedule the image's HEALTHCHECK (it says so on run);
+# run it once by hand instead: the same command a Docker engine would run.
+podman healthcheck run "$NAME" >/dev/null
+say "HEALTHCHECK (GET /healthz from inside the container): healthy"
 stop_started=$(date +%s)
 podman stop -t 15 "$NAME" >/dev/null
 trap - EXIT
