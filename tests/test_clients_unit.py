@@ -307,3 +307,16 @@ def test_retry_jitter_only_shortens_a_wait() -> None:
 def test_retry_refuses_fewer_than_one_attempt() -> None:
     with pytest.raises(ValueError, match="attempts"):
         Retry(attempts=0)
+
+
+def test_importing_the_clients_and_their_command_line_loads_no_torch_model_or_service() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, clients, clients.cli; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'model', 'service', 'training'}))"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
