@@ -66,7 +66,9 @@ def summary(snapshot: Snapshot, prediction: Prediction, *, plan_index: int | Non
         f" x {first.samples.shape[1]} steps (seed {prediction.seed})",
         f"server: {t.total_ms:.1f} ms (model {t.model_ms:.1f} ms, queue {t.queue_ms:.1f} ms, batch of {t.batch_size})",
         "",
-        "" if plan_index is None else f"under plan {plan_index} of {snapshot.conditioning_agent}:",
+        "all agents, unconditioned:"
+        if plan_index is None
+        else f"under plan {plan_index} of {snapshot.conditioning_agent}:",
         f"{'agent':<12} {'mean end (x, y) m':>20}  {'spread m':>8}  {'modes':>5}",
     ]
     for p in prediction.for_plan(plan_index).values():
@@ -99,7 +101,13 @@ def plot(snapshot: Snapshot, prediction: Prediction, out: Path, *, plan_index: i
         plan_index = None
     cmap = plt.get_cmap("turbo")
     modes = max(25, int(max(int(p.latent.max(initial=0)) for p in prediction.predictions)) + 1)
-    fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
+    # Frame the people and the bulk of their futures (a few far-flung samples may leave it).
+    futures = [p.samples.reshape(-1, 2) for p in prediction.for_plan(plan_index).values()]
+    known = np.concatenate([a.history for a in snapshot.agents] + list(snapshot.plans))
+    spread = np.concatenate([known, *(np.percentile(f, [2, 98], axis=0) for f in futures)])
+    low, high = spread.min(axis=0) - 1.0, spread.max(axis=0) + 1.0
+    width, height = high - low
+    fig, ax = plt.subplots(figsize=(9.0, float(np.clip(7.5 * height / width, 3.5, 9.0)) + 1.0), dpi=110)
     for p in prediction.for_plan(plan_index).values():
         for sample, z in zip(p.samples, p.latent):
             ax.plot(sample[:, 0], sample[:, 1], color=cmap(z / (modes - 1)), alpha=0.45, linewidth=0.9)
@@ -117,7 +125,9 @@ def plot(snapshot: Snapshot, prediction: Prediction, out: Path, *, plan_index: i
     ax.set_title(f"{prediction.model.name} {prediction.model.version}: sampled futures{under}", fontsize=10)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlim(low[0], high[0])
+    ax.set_ylim(low[1], high[1])
+    ax.set_aspect("equal", adjustable="box")
     ax.grid(alpha=0.2)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)

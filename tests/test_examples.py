@@ -52,6 +52,26 @@ def test_pedestrian_scene_is_accepted_by_the_service_as_is(server: RunningServer
     assert prediction.plan_indices == [0, 1, 2] and len(prediction.predictions) == 3 * (len(body["agents"]) - 1)
 
 
+def test_basketball_scene_is_accepted_by_a_model_with_the_nba_node_types(tmp_path: Path) -> None:
+    """No trained NBA model ships yet: a random-weight one with training's NBA types, dt and horizon stands in."""
+    import torch
+
+    from model.config import ModelConfig
+    from model.export import export
+    from model.network import NHumanModel
+    from training.data import NBA_DT, nba_node_types
+
+    torch.manual_seed(0)
+    config = ModelConfig(node_types=nba_node_types(), dt=NBA_DT, horizon=15)
+    export(NHumanModel(config), tmp_path / "nba.pt", name="nba-test", version="0")
+    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=tmp_path / "nba.pt", warmup=False)
+    body = json.loads((EXAMPLES / "basketball.json").read_text())
+    with running_server(settings) as srv, Client(srv.http_url) as client:
+        prediction = client.predict(body)
+    assert len(prediction.predictions) == 10 and prediction.predictions[0].samples.shape == (20, 15, 2)
+    assert set(prediction.model.node_types) == {a["type"] for a in body["agents"]}
+
+
 def test_planner_sends_k_plans_per_tick_and_explains_its_choice(server: RunningServer) -> None:
     args = ["--url", server.http_url, "--ticks", "2", "--candidates", "4", "--samples", "4"]
     run = subprocess.run(
