@@ -29,7 +29,7 @@ from model.inference import Request, ScenePredictor
 from model.network import NHumanModel
 from training import data as D
 from training import metrics as M
-from training.train import load_checkpoint
+from training.train import load_checkpoint, read_log
 
 # Published best-of-20 ADE/FDE (metres) on the same protocol, as quoted in issue 3.
 PUBLISHED = {
@@ -137,6 +137,13 @@ def evaluate_split(
         config = network.config
         train_info = {k: ckpt.get(k) for k in ("epoch", "step", "best_val_nll", "wall_s")}
         train_info["checkpoint"] = "/".join(Path(checkpoint).parts[-3:])  # runs/<split>/best.pt
+        log = Path(checkpoint).parent / "metrics.jsonl"
+        if log.is_file():
+            ends = [r for r in read_log(log) if r.get("kind") == "end"]
+            if ends:
+                train_info["run_wall_s"] = ends[-1]["wall_s"]
+                train_info["run_epochs"] = ends[-1]["epochs"]
+                train_info["stop_reason"] = ends[-1]["stop_reason"]
     if dataset == "nba":
         if network is None:
             raise ValueError("NBA evaluation needs a checkpoint (its horizon and node types)")
@@ -231,19 +238,20 @@ def markdown_table(results: dict[str, Any]) -> str:
         lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
     lines += [
         "\n## Exact NLL of the true future positions (nats per agent, lower is better) and counts\n\n",
-        "| scene | NLL | evaluated agent-times | training wall time (s) | epochs | checkpoint |\n",
-        "|---|---|---|---|---|---|\n",
+        "| scene | NLL | evaluated agent-times | training wall time (s) | epochs run | stopped by | best epoch |\n",
+        "|---|---|---|---|---|---|---|\n",
     ]
     for s in scenes:
         r = results[s]
         if "model" in r:
             t = r["training"]
+            wall = t.get("run_wall_s", t.get("wall_s")) or 0
             lines.append(
-                f"| {s} | {r['model']['nll']:.2f} | {r['model']['count']} | {t.get('wall_s') or 0:.0f} | "
-                f"{t.get('epoch')} | `{t.get('checkpoint')}` |\n"
+                f"| {s} | {r['model']['nll']:.2f} | {r['model']['count']} | {wall:.0f} | "
+                f"{t.get('run_epochs', '')} | {t.get('stop_reason', '')} | {t.get('epoch')} |\n"
             )
         else:
-            lines.append(f"| {s} | not trained | {r['baselines']['linear']['count']} | – | – | – |\n")
+            lines.append(f"| {s} | not trained | {r['baselines']['linear']['count']} | – | – | – | – |\n")
     return "".join(lines)
 
 
