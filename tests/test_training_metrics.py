@@ -157,7 +157,7 @@ def test_ablation_variants_cover_the_papers_tables_and_tabulate():
     for _, changes, _ in VARIANTS.values():
         ModelConfig(**changes)  # every variant is a valid config
     fake = {"v": {"group": "Table I", "paper_val_nll": -19.0, "runs": {"0": {"best_val_nll": -3.0, "epochs": 2}}}}
-    assert "| Table I | v | -3.00 | 2 |  | -19.00 |" in markdown(fake, 2.0, TrainConfig())
+    assert "| Table I | v | -3.00 | 2 |  | 0 |  | -19.00 |" in markdown(fake, 2.0, TrainConfig(max_steps=5))
 
 
 def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_path):

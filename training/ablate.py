@@ -1,12 +1,12 @@
 """The paper's ablations, rerun: every variant with the same (short) budget and seed.
 
-    python -m training ablate --data DATA/nba/cle_starters_5hz --out training/results --minutes 2
+    python -m training ablate --data DATA/nba/cle_starters_5hz --out training/results --steps 120
 
 Variants (model config changes from the defaults): N_K / K_z / N_GMM as in Table I, the
 edge radius 1-5 m (Table II), sum vs mean edge combination, and bi-LSTM / sum / max edge
-influence. Each is trained on the NBA training games for the same wall-clock budget
-and scored by its best validation NLL (exact, nats per row, on the same fixed subset of
-the validation games). Results are written after every variant, so a cut run keeps
+influence. Each is trained on the NBA training games for the same number of optimiser steps
+(a wall-clock cap guards the total) and scored by its best validation NLL (exact, nats
+per row, on the same fixed subset of the validation games). Results are written after every variant, so a cut run keeps
 what it finished.
 """
 
@@ -52,6 +52,7 @@ def ablate(
     runs_dir: str | Path,
     *,
     minutes: float,
+    steps: int,
     seeds: list[int],
     base: TrainConfig,
     only: list[str] | None = None,
@@ -70,7 +71,7 @@ def ablate(
             cache = f"{key}|{seed}"
             if cache not in trained:
                 model_cfg = default_model_config(base, **changes)
-                cfg = base.replace(seed=seed, max_minutes=minutes)
+                cfg = base.replace(seed=seed, max_minutes=minutes, max_steps=steps)
                 run = runs_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:10]}_seed{seed}"
                 summary = train(cfg, data_dir, run, model_cfg=model_cfg, progress=False)
                 torch.manual_seed(0)
@@ -80,20 +81,22 @@ def ablate(
             entry = results.setdefault(name, {"group": group, "changes": changes, "paper_val_nll": paper, "runs": {}})
             entry["runs"][str(seed)] = trained[cache]
         results_path.write_text(json.dumps(results, indent=1) + "\n")
-        (out_dir / "ablations.md").write_text(markdown(results, minutes, base))
+        (out_dir / "ablations.md").write_text(markdown(results, minutes, base.replace(max_steps=steps)))
     return results
 
 
 def markdown(results: dict[str, Any], minutes: float, base: TrainConfig) -> str:
     lines = [
         "# Ablations (NBA validation games)\n\n",
-        f"Every variant: same seed(s), {minutes:g} minutes of training on the 5 NBA training games ",
+        f"Every variant: same seed(s), the same {base.max_steps} optimiser steps of about {base.batch_rows} rows "
+        f"(with a {minutes:g}-minute cap per variant: see 'stopped by') on the 5 NBA training games ",
         f"(every {base.frame_stride}th frame), 1 CPU thread, everything else at the defaults; score = best exact ",
         f"validation NLL (nats per row, {base.max_val_rows} fixed validation rows) of the future positions at 5 Hz. ",
         "The paper's numbers are on its own 25 Hz data with its own budget, so only the ORDER within a group is ",
         "comparable, not the values. Rerun: `python -m training ablate` (see training/ablate.py).\n\n",
-        "| group | variant | ours: val NLL (mean over seeds) | epochs | parameters | paper: val NLL |\n",
-        "|---|---|---|---|---|---|\n",
+        "| group | variant | ours: val NLL (mean over seeds) | epochs | stopped by | wall (s) | parameters "
+        "| paper: val NLL |\n",
+        "|---|---|---|---|---|---|---|---|\n",
     ]
     for name, entry in results.items():
         runs = list(entry["runs"].values())
@@ -101,5 +104,7 @@ def markdown(results: dict[str, Any], minutes: float, base: TrainConfig) -> str:
         epochs = "/".join(str(r["epochs"]) for r in runs)
         paper = "–" if entry["paper_val_nll"] is None else f"{entry['paper_val_nll']:.2f}"
         params = runs[0].get("parameters", "")
-        lines.append(f"| {entry['group']} | {name} | {nll:.2f} | {epochs} | {params} | {paper} |\n")
+        stop = "/".join(str(r.get("stop_reason", "")) for r in runs)
+        wall = "/".join(f"{r.get('wall_s', 0):.0f}" for r in runs)
+        lines.append(f"| {entry['group']} | {name} | {nll:.2f} | {epochs} | {stop} | {wall} | {params} | {paper} |\n")
     return "".join(lines)
