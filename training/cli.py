@@ -231,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
             args.out,
             args.runs,
             minutes=args.minutes,
+            steps=args.steps,
             seeds=[int(s) for s in args.seeds.split(",")],
             base=base,
             only=[s for s in args.only.split(",") if s] or None,
