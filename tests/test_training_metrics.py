@@ -175,3 +175,17 @@ def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_p
     assert result["model"]["count"] == 10 * len([t for t in range(0, 144, 20) if 7 <= t <= 128])
     assert (tmp_path / "nba.json").is_file()
     assert "constant velocity" in (tmp_path / "nba.md").read_text()
+
+
+def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):
+    import json
+
+    from training.cli import main
+
+    args = ["ablate", "--data", str(DATA_NBA), "--out", str(tmp_path), "--runs", str(tmp_path / "runs")]
+    args += ["--steps", "1", "--only", "edge combination", "--frame-stride", "5", "--max-val-rows", "50"]
+    assert main(args) == 0
+    results = json.loads((tmp_path / "ablations.json").read_text())
+    assert set(results) == {"edge combine sum (default)", "edge combine mean"}
+    assert all(r["runs"]["0"]["steps"] == 1 for r in results.values())
+    assert "edge combine mean" in (tmp_path / "ablations.md").read_text()
