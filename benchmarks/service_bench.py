@@ -55,7 +55,8 @@ def standard_scene(seed: int = 0) -> dict:
 
 
 def model_time(model: Path, n: int = 100) -> dict:
-    """In-process: validation + featurisation + network, no transport, no batching."""
+    """In-process: validation + featurisation + network, no transport; then per-scene time of
+    one model call over 1, 8 and 32 scenes (what batching can gain at best)."""
     predictor = Predictor(Settings(model=model))
     predictor.load()
     query = to_query(orjson.dumps(standard_scene()))
@@ -64,13 +65,27 @@ def model_time(model: Path, n: int = 100) -> dict:
         t = time.perf_counter()
         predictor.predict_now(query)
         times.append(time.perf_counter() - t)
-    return {"p50_ms": 1000 * float(np.percentile(times, 50)), "p99_ms": 1000 * float(np.percentile(times, 99))}
+    jobs = [predictor.prepare(to_query(orjson.dumps(standard_scene(seed=i)))) for i in range(32)]
+    per_scene = {}
+    for size in (1, 8, 32):
+        calls = []
+        for _ in range(max(3, 64 // size)):
+            t = time.perf_counter()
+            predictor._run(jobs[:size])
+            calls.append(time.perf_counter() - t)
+        per_scene[size] = 1000 * float(np.median(calls)) / size
+    return {
+        "p50_ms": 1000 * float(np.percentile(times, 50)),
+        "p99_ms": 1000 * float(np.percentile(times, 99)),
+        "ms_per_scene_by_batch": per_scene,
+    }
 
 
 class ServerProcess:
-    def __init__(self, model: Path, batching: bool) -> None:
+    def __init__(self, model: Path, batching: bool, extra_env: dict[str, str] | None = None) -> None:
         env = {
             **os.environ,
+            **(extra_env or {}),
             "NHUMAN_HOST": "127.0.0.1",
             "NHUMAN_BATCHING": "true" if batching else "false",
             "NHUMAN_QUEUE_MAX": "1024",
@@ -172,20 +187,25 @@ def main() -> None:
     parser.add_argument(
         "--model", type=Path, default=None, help="artifact (default: the shipped one, else random weights)"
     )
+    parser.add_argument("--torch-threads", type=int, default=None, help="NHUMAN_TORCH_THREADS for the server")
     args = parser.parse_args()
+    extra_env = {} if args.torch_threads is None else {"NHUMAN_TORCH_THREADS": str(args.torch_threads)}
     model = args.model or default_model_path()
     tmp = None
     if not model.is_file():  # timing does not depend on the weights
         tmp = tempfile.TemporaryDirectory()
         model = export_test_model(Path(tmp.name) / "random.pt")
     print(f"model: {model}")
+    load_before = os.getloadavg()
     reference = model_time(model)
     print(f"in-process model time (standard scene): p50 {reference['p50_ms']:.2f} ms, p99 {reference['p99_ms']:.2f} ms")
+    per_scene = reference["ms_per_scene_by_batch"]
+    print("in-process ms per scene by scenes per call: " + ", ".join(f"{k}: {v:.2f}" for k, v in per_scene.items()))
 
     rows = []
     memory = {}
     for batching in (True, False):
-        server = ServerProcess(model, batching)
+        server = ServerProcess(model, batching, extra_env)
         try:
             for transport in ("http", "grpc"):
                 for clients in CLIENTS:
@@ -209,8 +229,11 @@ def main() -> None:
         return next(r for r in rows if (r["transport"], r["batching"], r["clients"]) == (transport, batching, clients))
 
     gains = {t: find(t, True, 32)["scenes_per_s"] / find(t, False, 32)["scenes_per_s"] for t in ("http", "grpc")}
+    load_after = os.getloadavg()
     summary = {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "model": str(model),
+        "load_average_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "scene": "10 agents + conditioning agent with 1 plan, 20 samples, horizon 12",
         "seconds_per_config": args.seconds,
         "model_time": reference,
@@ -229,10 +252,16 @@ def main() -> None:
         "# Service benchmark (`benchmarks/service_bench.py`)",
         "",
         f"Machine: {summary['machine']}. Scene: {summary['scene']}. {args.seconds:g} s per configuration; "
-        "server = `python -m service serve` (1 torch thread), clients = one asyncio process on the same machine.",
+        f"server = `python -m service serve` ({args.torch_threads or 1} torch thread(s)), "
+        "clients = one asyncio process on the same machine.",
+        "",
+        f"Model: `{model.name}`. 1-minute load average before / after the run: "
+        f"{load_before[0]:.2f} / {load_after[0]:.2f} (other work on the machine competes for the 2 cores).",
         "",
         f"In-process model time (validation + featurisation + network): p50 {reference['p50_ms']:.2f} ms, "
-        f"p99 {reference['p99_ms']:.2f} ms.",
+        f"p99 {reference['p99_ms']:.2f} ms. One model call over several scenes, ms per scene: "
+        + ", ".join(f"{k} scene(s) {v:.2f}" for k, v in per_scene.items())
+        + " (the most cross-request batching can save per scene).",
         "",
         "| transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch | server p50 ms |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
