@@ -140,8 +140,16 @@ async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: 
         batches.append((response.timing.batch_size, response.timing.total_ms))
 
 
-async def load(server: ServerProcess, transport: str, clients: int, seconds: float) -> dict:
-    body = standard_scene(seed=1)
+SCENES = {
+    "standard": lambda: standard_scene(seed=1),
+    # A small scene (2 people + the robot, 40 rows): per-call overheads matter, batching pays.
+    "small": lambda: scene_body(agents=2, plans=1, horizon=12, num_samples=20, seed=1, rng_seed=0),
+}
+RUNS = [("standard", c) for c in CLIENTS] + [("small", 32)]
+
+
+async def load(server: ServerProcess, transport: str, clients: int, seconds: float, scene: str) -> dict:
+    body = SCENES[scene]()
     latencies: list[float] = []
     batches: list[int] = []
     if transport == "http":
@@ -170,6 +178,7 @@ async def load(server: ServerProcess, transport: str, clients: int, seconds: flo
             elapsed = time.perf_counter() - start
     ms = np.asarray(latencies) * 1000
     return {
+        "scene": scene,
         "transport": transport,
         "clients": clients,
         "requests": len(latencies),
@@ -208,12 +217,12 @@ def main() -> None:
         server = ServerProcess(model, batching, extra_env)
         try:
             for transport in ("http", "grpc"):
-                for clients in CLIENTS:
-                    row = asyncio.run(load(server, transport, clients, args.seconds))
+                for scene, clients in RUNS:
+                    row = asyncio.run(load(server, transport, clients, args.seconds, scene))
                     row["batching"] = batching
                     rows.append(row)
                     print(
-                        f"{transport:5} batching={'on ' if batching else 'off'} clients={clients:3d} "
+                        f"{scene:8} {transport:5} batching={'on ' if batching else 'off'} clients={clients:3d} "
                         f"p50={row['p50_ms']:7.2f} ms p99={row['p99_ms']:7.2f} ms "
                         f"{row['scenes_per_s']:7.1f} scenes/s batch={row['mean_batch']:.1f} "
                         f"server p50={row['server_p50_ms']:.2f} ms",
@@ -225,10 +234,15 @@ def main() -> None:
         label = "batching" if batching else "no_batching"
         print(f"server peak RSS ({label}): {memory.get(label, 0):.0f} MB, exit code {exit_code}")
 
-    def find(transport: str, batching: bool, clients: int) -> dict:
-        return next(r for r in rows if (r["transport"], r["batching"], r["clients"]) == (transport, batching, clients))
+    def find(transport: str, batching: bool, clients: int, scene: str = "standard") -> dict:
+        key = (scene, transport, batching, clients)
+        return next(r for r in rows if (r["scene"], r["transport"], r["batching"], r["clients"]) == key)
 
-    gains = {t: find(t, True, 32)["scenes_per_s"] / find(t, False, 32)["scenes_per_s"] for t in ("http", "grpc")}
+    def gain(transport: str, scene: str) -> float:
+        return find(transport, True, 32, scene)["scenes_per_s"] / find(transport, False, 32, scene)["scenes_per_s"]
+
+    gains = {t: gain(t, "standard") for t in ("http", "grpc")}
+    small_gains = {t: gain(t, "small") for t in ("http", "grpc")}
     load_after = os.getloadavg()
     summary = {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
@@ -240,6 +254,7 @@ def main() -> None:
         "rows": rows,
         "server_peak_rss_mb": memory,
         "batching_gain_at_32_clients": gains,
+        "batching_gain_at_32_clients_small_scene": small_gains,
         "goals": {
             "single_client_http_p50_ms<=10": find("http", True, 1)["p50_ms"] <= 10.0,
             "batching_gain_at_32>=2": min(gains.values()) >= 2.0,
@@ -263,17 +278,19 @@ def main() -> None:
         + ", ".join(f"{k} scene(s) {v:.2f}" for k, v in per_scene.items())
         + " (the most cross-request batching can save per scene).",
         "",
-        "| transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch | server p50 ms |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| scene | transport | batching | clients | p50 ms | p99 ms | scenes/s | mean batch | server p50 ms |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['transport']} | {'on' if r['batching'] else 'off'} | {r['clients']} | {r['p50_ms']:.2f} | "
-            f"{r['p99_ms']:.2f} | {r['scenes_per_s']:.1f} | {r['mean_batch']:.1f} | {r['server_p50_ms']:.2f} |"
+            f"| {r['scene']} | {r['transport']} | {'on' if r['batching'] else 'off'} | {r['clients']} | "
+            f"{r['p50_ms']:.2f} | {r['p99_ms']:.2f} | {r['scenes_per_s']:.1f} | {r['mean_batch']:.1f} | "
+            f"{r['server_p50_ms']:.2f} |"
         )
     lines += [
         "",
-        f"Batching gain at 32 clients: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}.",
+        f"Batching gain at 32 clients, standard scene: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}; "
+        f"small scene (2 people + robot): HTTP x{small_gains['http']:.2f}, gRPC x{small_gains['grpc']:.2f}.",
         f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
         "",
         "p50/p99: latency the client measures; server p50: receipt to answer inside the server (`timing.total_ms`).",

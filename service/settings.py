@@ -69,8 +69,10 @@ class Settings(BaseSettings):
     # Gather concurrent requests into one model call; false: one request per call.
     batching: bool = True
     # Most rows x samples (predicted agents x plans x num_samples) in one model call.
-    # 4096 is about 20 standard scenes: past that, per-scene time hardly falls and peak memory grows.
-    batch_max_rows: int = Field(4096, ge=1)
+    # Per-row model cost stops falling long before this (measured on 2 cores, 1 thread: a
+    # 2-agent scene costs 2.8 ms alone, 1.5 ms in a batch of 32; a 10-agent scene, 200 rows,
+    # costs the same alone or batched), while every request in a batch waits for all of it.
+    batch_max_rows: int = Field(1024, ge=1)
     # Longest a request waits for others to join its batch, in milliseconds.
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
     # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
