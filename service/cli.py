@@ -1,4 +1,9 @@
-"""``nhuman serve``: HTTP and gRPC in one process (flags win over ``NHUMAN_*`` variables)."""
+"""The ``nhuman`` command.
+
+``nhuman serve``: HTTP and gRPC in one process (flags win over ``NHUMAN_*`` variables).
+``nhuman predict SCENE.json``: the client command of `clients.cli`, imported only when
+asked for, so that serving never loads the client and the client never loads torch.
+"""
 
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--http-port", type=int, help="HTTP port (NHUMAN_HTTP_PORT, default 8000)")
     serve.add_argument("--grpc-port", type=int, help="gRPC port (NHUMAN_GRPC_PORT, default 50051)")
     serve.add_argument("--model", help="model artifact (NHUMAN_MODEL, default the shipped pedestrians.pt)")
+    commands.add_parser("predict", help="send a scene to a running server (see nhuman predict --help)", add_help=False)
     return parser
 
 
@@ -68,6 +74,11 @@ def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["predict"]:
+        from clients.cli import main as client_main  # the one place service reaches the clients
+
+        sys.exit(client_main(argv))
     settings = settings_from_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     tune_malloc(settings)

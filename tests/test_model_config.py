@@ -60,6 +60,8 @@ ALLOWED = {
     "clients": {"clients"},
 }
 PROJECT = set(ALLOWED)
+# Single files allowed one more package: the `nhuman` command dispatches `predict` to the client.
+EXTRA = {"service/cli.py": {"clients"}}
 
 
 def imported_top_levels(path: Path) -> set[str]:
@@ -76,9 +78,10 @@ def imported_top_levels(path: Path) -> set[str]:
 def test_package_imports_stay_inside_their_boundaries(package):
     offenders = {}
     for path in sorted((ROOT / package).rglob("*.py")):
-        bad = imported_top_levels(path) - ALLOWED[package]
+        rel = str(path.relative_to(ROOT))
+        bad = imported_top_levels(path) - ALLOWED[package] - EXTRA.get(rel, set())
         if bad:
-            offenders[str(path.relative_to(ROOT))] = sorted(bad)
+            offenders[rel] = sorted(bad)
     assert offenders == {}
 
 
