@@ -26,6 +26,7 @@ test: lint
 
 bench: $(STAMP)
 	$(PY) benchmarks/model_bench.py
+	$(PY) benchmarks/service_bench.py
 
 # gRPC code in service/gen/ from proto/ (grpc_tools.protoc; tests/test_service_proto.py checks it is current).
 proto: $(STAMP)

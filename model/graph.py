@@ -386,9 +386,10 @@ def build_batch(
     def cat(name: str) -> np.ndarray:
         return np.concatenate([r[name] for r in per_scene], axis=0)
 
-    plan_len = max(r["plan"].shape[1] for r in per_scene)
+    # Every row has a plan of `horizon` steps (zeros, masked off, without conditioning), so
+    # batches of one horizon always concatenate.
     plans = [
-        r["plan"] if r["plan"].shape[1] == plan_len else np.zeros((len(r["row_agent"]), plan_len, config.state_dim))
+        r["plan"] if r["plan"].shape[1] == horizon else np.zeros((len(r["row_agent"]), horizon, config.state_dim))
         for r in per_scene
     ]
     row_type = cat("row_type")

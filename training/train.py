@@ -20,7 +20,6 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -68,14 +67,6 @@ def training_snapshots(recordings: Sequence[D.Recording], cfg: TrainConfig, mode
     )
 
 
-def _pad_plan(batch: GraphBatch, horizon: int) -> GraphBatch:
-    """Give a batch without conditioning an all-zero (masked-off) plan of ``horizon`` steps,
-    so it concatenates with conditioned batches."""
-    if batch.plan.shape[1] == horizon:
-        return batch
-    return replace(batch, plan=batch.history.new_zeros(batch.num_rows, horizon, batch.history.shape[-1]))
-
-
 def precompute(
     snapshots: Sequence[D.Snapshot], model_cfg: ModelConfig, conditioning_fraction: float, seed: int
 ) -> list[GraphBatch]:
@@ -86,7 +77,7 @@ def precompute(
         if conditioning_fraction > 0 and rng.random() < conditioning_fraction:
             snap = D.with_conditioning(snap, rng)
         batch = build_batch([snap.scene], model_cfg, futures=[snap.future], validate=False)
-        out.append(_pad_plan(batch, model_cfg.horizon))
+        out.append(batch)
     return out
 
 
