@@ -448,9 +448,10 @@ class NHumanModel(nn.Module):
         """Sample futures: z ~ p(z|x), then actions from the GMM at each step.
 
         sample_row (R,) non-decreasing row index of each sample; latent_noise
-        (R, N_K, K_z), component_noise (R, S, M) Gumbel; gaussian_noise (R, S, 2)
-        standard normal. Returns positions (R, S, 2) in metres relative to each row's
-        present position, and the joint latent index (R,).
+        (R, N_K, K_z) Gumbel (z by Gumbel-max); component_noise (R, S) uniform in
+        [0, 1) (mixture component by inverse CDF); gaussian_noise (R, S, 2) standard
+        normal. Returns positions (R, S, 2) in metres relative to each row's present
+        position, and the joint latent index (R,).
         """
         x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
         logits = self.prior_logits(x, row_type)  # (B, N_K, K_z)
