@@ -90,7 +90,6 @@ class NodeModel(nn.Module):
         self.log_sigma_min = config.log_sigma_min
         self.log_sigma_max = config.log_sigma_max
         self.max_speed = config.max_speed
-        self.dt = config.dt
         hidden = config.decoder_hidden
         self.decoder_hidden = hidden
         x_dim, z_dim = config.encoding_dim, config.latent_variables * config.latent_values
@@ -305,9 +304,6 @@ class NHumanModel(nn.Module):
                 raise ValueError(f"node_types: {name!r} cannot name a sub-network")
         self.config = config
         self.num_types = config.num_node_types
-        self.latent_variables = config.latent_variables
-        self.latent_values = config.latent_values
-        self.num_latents = config.num_latents
         self.plan_hidden = config.plan_hidden
         self.dt = config.dt
         self.node_models = nn.ModuleDict({name: NodeModel(config) for name in config.node_types})
