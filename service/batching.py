@@ -147,17 +147,25 @@ class Batcher(Generic[T, R]):
             async with asyncio.timeout(timeout):
                 return await pending.future
         except TimeoutError:
+            self._forget(pending, "deadline")
             raise DeadlineExceeded(f"no answer within {timeout:.3f} s") from None
-        finally:
-            if not pending.future.done() or pending.future.cancelled():
-                self._forget(pending)
+        except asyncio.CancelledError:
+            self._forget(pending, "cancelled")
+            raise
 
-    def _forget(self, pending: _Pending[T]) -> None:
-        """A caller gave up (timeout, deadline, disconnect): free its place in the queue."""
+    def _forget(self, pending: _Pending[T], reason: str) -> None:
+        """A caller gave up (deadline, disconnect, cancel): free its place in the queue.
+
+        An item still queued never reaches the model (counted in ``nhuman_dropped_requests_total``);
+        one already in the model call finishes there and its result is discarded."""
         pending.future.cancel()
-        with contextlib.suppress(ValueError):
+        try:
             self._queue.remove(pending)
-            self._update_depth()
+        except ValueError:
+            return
+        self._update_depth()
+        if self._metrics is not None:
+            self._metrics.dropped.labels(reason).inc()
 
     # The task ----------------------------------------------------------------------
 

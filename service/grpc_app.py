@@ -142,6 +142,9 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         started = time.monotonic()
         try:
             response = await self._predict(request, context)
+        except asyncio.CancelledError:  # the client cancelled or went away: its queued work is dropped
+            self.metrics.observe_request("grpc", "CANCELLED", time.monotonic() - started)
+            raise
         except Exception as exc:
             error = _service_error(exc)
             code = grpc_code(error)
@@ -156,6 +159,9 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         started = time.monotonic()
         try:
             response = await self._predict(message.request, context)
+        except asyncio.CancelledError:  # the stream ended early: its queued snapshots are dropped
+            self.metrics.observe_request("grpc_stream", "CANCELLED", time.monotonic() - started)
+            raise
         except Exception as exc:
             error = _service_error(exc)
             code = grpc_code(error)

@@ -9,10 +9,12 @@ responses are encoded by orjson straight from numpy arrays.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import orjson
@@ -21,6 +23,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from model.graph import Agent
 from service import schemas
@@ -48,6 +51,10 @@ HTTP_STATUS: dict[type[ServiceError], int] = {
     ServiceError: 500,
 }
 _DRAIN_LIMIT = 16  # read (and discard) at most this many times max_body_bytes of an oversize body
+CLIENT_CLOSED = 499  # the status counted for a request whose client disconnected (nginx's convention)
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 def http_status(error: ServiceError) -> int:
@@ -153,6 +160,33 @@ async def _read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
+async def _disconnected(request: Request) -> None:
+    """Returns once the client has gone (the ASGI ``http.disconnect`` message)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+async def _unless_disconnected(request: Request, work: Coroutine[Any, Any, T]) -> T:
+    """Await ``work`` (the body already read); if the client disconnects first, cancel it (its
+    queued request is dropped before the model runs) and raise ClientDisconnect. uvicorn does
+    not cancel a handler whose client went away, hence the watch on the receive channel."""
+    task = asyncio.ensure_future(work)
+    watch = asyncio.ensure_future(_disconnected(request))
+    try:
+        await asyncio.wait((task, watch), return_when=asyncio.FIRST_COMPLETED)
+    except BaseException:  # the handler itself is cancelled
+        watch.cancel()
+        task.cancel()
+        raise
+    watch.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+    raise ClientDisconnect()
+
+
 # The app -----------------------------------------------------------------------------
 
 _ERRORS = {
@@ -213,16 +247,22 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         received = time.monotonic()
         try:
             body = await _read_body(request, settings.max_body_bytes)
-            prediction = await predictor.predict(to_query(body), received=received)
+            query = to_query(body)
+            prediction = await _unless_disconnected(request, predictor.predict(query, received=received))
             content = from_prediction(prediction, predictor.model_ref())
             if prediction.values > LARGE_ANSWER:
                 response = await asyncio.to_thread(_json, content)
             else:
                 response = _json(content)
+        except ClientDisconnect:
+            response = Response(status_code=CLIENT_CLOSED)  # nobody reads it; counted as such
         except ServiceError as exc:
             response = error_response(exc)
         except Exception as exc:
+            log.exception("unexpected error in POST /predict")
             response = error_response(ServiceError(f"internal error: {type(exc).__name__}"))
+        if predictor.state == "draining":
+            response.headers["connection"] = "close"  # clients reconnect, to another replica
         metrics.observe_request("http", str(response.status_code), time.monotonic() - received)
         return response
 

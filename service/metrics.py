@@ -8,6 +8,12 @@
 - ``nhuman_in_flight``: requests accepted and not yet answered (waiting or in the model).
 - ``nhuman_model_seconds``: duration of each model call (featurisation included).
 - ``nhuman_ready``: 1 once the model is loaded and warmed up, 0 otherwise.
+- ``nhuman_dropped_requests_total{reason}``: requests taken out of the queue before the model
+  ran, because their caller gave up: ``deadline`` (timeout or gRPC deadline) or ``cancelled``
+  (the client disconnected or cancelled the call).
+
+A prediction request the client abandoned is counted in ``nhuman_requests_total`` with the
+code ``499`` (HTTP, the client closed the connection) or ``CANCELLED`` (gRPC).
 """
 
 from __future__ import annotations
@@ -44,6 +50,12 @@ class Metrics:
             "nhuman_model_seconds", "Duration of one model call.", buckets=_LATENCY_BUCKETS, registry=r
         )
         self.ready = Gauge("nhuman_ready", "1 when the model is loaded and warmed up.", registry=r)
+        self.dropped = Counter(
+            "nhuman_dropped_requests",
+            "Requests dropped before the model ran because their caller gave up.",
+            ["reason"],
+            registry=r,
+        )
 
     def observe_request(self, transport: str, code: str, seconds: float) -> None:
         self.requests.labels(transport, code).inc()

@@ -32,6 +32,7 @@ from model.graph import Agent, Conditioning, Scene, SceneError, validate_scene
 from model.inference import Request, ScenePrediction, ScenePredictor
 from service.batching import Batcher, BatchInfo
 from service.errors import InvalidInput, NotReady, ShuttingDown
+from service.integrity import verify_model_file
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -187,6 +188,7 @@ class Predictor:
         try:
             if self.settings.torch_threads:
                 torch.set_num_threads(self.settings.torch_threads)
+            self._verify(Path(self.settings.model))
             model = self._loader(Path(self.settings.model))
             self._model = model
             if self.settings.warmup:
@@ -209,6 +211,21 @@ class Predictor:
             self.settings.model,
             time.monotonic() - started,
         )
+
+    def _verify(self, path: Path) -> None:
+        """The file's sha256 against the configured value or its model card (IntegrityError if not)."""
+        s = self.settings
+        checked = verify_model_file(path, s.model_sha256, required=s.model_require_sha256)
+        if checked.source is None:
+            log.warning(
+                "model file %s is NOT verified (sha256 %s): no model card with a sha256 row next to it and no "
+                "NHUMAN_MODEL_SHA256; set NHUMAN_MODEL_SHA256=%s to pin it",
+                path,
+                checked.digest,
+                checked.digest,
+            )
+        else:
+            log.info("model file %s verified: sha256 %s matches %s", path, checked.digest, checked.source)
 
     def _warm_up(self, model: ScenePredictor) -> None:
         """TorchScript optimises a graph on its first runs: run them before going ready."""

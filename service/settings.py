@@ -33,6 +33,12 @@ class Settings(BaseSettings):
     # Model -----------------------------------------------------------------------
     # TorchScript artifact written by model.export.export.
     model: Path = Field(default_factory=default_model_path)
+    # Expected sha256 of the model file (64 hex digits). Unset: the model card next to the
+    # file (``<name>.md``, its ``| sha256 |`` row) says; a file that differs is never served.
+    model_sha256: str | None = Field(None, pattern=r"^[0-9a-fA-F]{64}$")
+    # Refuse a model file that nothing can verify (no card with a sha256 row, no model_sha256);
+    # false: such a file (your own export) loads with a warning in the log.
+    model_require_sha256: bool = False
     # Run a few predictions after loading, before reporting ready.
     warmup: bool = True
     # torch intra-op threads for the model (0: leave torch's default, one per core). One

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import asyncio
 import threading
-from collections.abc import Callable, Coroutine, Iterator
+import time
+from collections.abc import Callable, Coroutine, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
@@ -84,6 +85,71 @@ def running_server(
         loop.call_soon_threadsafe(loop.stop)
         thread.join(10)
         loop.close()
+
+
+# Fault injection: a wrapper around a loaded model -------------------------------------
+
+
+class InstrumentedModel:
+    """A loaded model (``model.export.load``) wrapped for tests: it records every call, can hold
+    calls at a gate and can fail chosen calls. Pass it through the predictor's ``loader`` seam:
+
+        model = InstrumentedModel()
+        Predictor(settings, loader=model.load)
+
+    ``seeds`` lists the seeds of the requests of each call, so a test tells which requests
+    reached the model. ``fail(requests)`` returns an exception to raise for that call, or None.
+    """
+
+    def __init__(self, fail: Callable[[Sequence[Any]], BaseException | None] | None = None) -> None:
+        self.fail = fail
+        self.gate = threading.Event()  # cleared: calls wait here (up to 30 s) before running
+        self.gate.set()
+        self.waiting = threading.Event()  # set while a call waits at the closed gate
+        self.seeds: list[list[int]] = []
+        self._lock = threading.Lock()
+        self._model: Any = None
+
+    def load(self, path: Path) -> InstrumentedModel:
+        from model.export import load
+
+        self._model = load(path)
+        return self
+
+    @property
+    def config(self) -> Any:
+        return self._model.config
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return self._model.metadata
+
+    @property
+    def requests_run(self) -> int:
+        """Requests that went through the model (or failed in it), all calls together."""
+        with self._lock:
+            return sum(len(call) for call in self.seeds)
+
+    def predict(self, requests: Sequence[Any]) -> Any:
+        if not self.gate.is_set():
+            self.waiting.set()
+            self.gate.wait(30)
+            self.waiting.clear()
+        with self._lock:
+            self.seeds.append([int(r.seed) for r in requests])
+        error = self.fail(requests) if self.fail is not None else None
+        if error is not None:
+            raise error
+        return self._model.predict(requests)
+
+
+def wait_until(condition: Callable[[], bool], timeout: float = 20.0, interval: float = 0.005) -> None:
+    """Poll ``condition`` until true; AssertionError after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not met within {timeout} s")
+        time.sleep(interval)
 
 
 # Scenes and artifacts for tests and benchmarks ----------------------------------------
