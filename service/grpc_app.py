@@ -11,11 +11,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import grpc
 import numpy as np
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
@@ -69,11 +70,43 @@ def _service_error(exc: Exception) -> ServiceError:
 # Conversion --------------------------------------------------------------------------
 
 
+class Undecodable:
+    """Bytes that are not a valid message of the RPC's request type, handed to the servicer in
+    place of the message so that it answers INVALID_ARGUMENT like any bad input (gRPC's own
+    failed deserialization answers UNKNOWN and ends a whole stream). It stands in for a
+    ``StreamPredictRequest`` too: its ``request_id`` is empty and it is its own ``request``."""
+
+    request_id = ""
+
+    def __init__(self, type_name: str, error: Exception) -> None:
+        reason = str(error).rpartition(": ")[2] or type(error).__name__
+        self.error = InvalidInput("request", f"cannot decode the {type_name} message: {reason}")
+
+    @property
+    def request(self) -> Undecodable:
+        return self
+
+
+def lenient(message_type: Any) -> Callable[[bytes], Any]:
+    """A request deserializer that returns an `Undecodable` where ``FromString`` would raise."""
+    name = message_type.DESCRIPTOR.full_name
+
+    def decode(data: bytes) -> Any:
+        try:
+            return message_type.FromString(data)
+        except DecodeError as exc:
+            return Undecodable(name, exc)
+
+    return decode
+
+
 def _points(points: Any) -> np.ndarray:
     return np.array([(p.x, p.y) for p in points], dtype=np.float64).reshape(-1, 2)
 
 
-def to_query(request: pb.PredictRequest) -> Query:
+def to_query(request: pb.PredictRequest | Undecodable) -> Query:
+    if isinstance(request, Undecodable):
+        raise request.error
     agents = [Agent(a.id, a.type, _points(a.history)) for a in request.agents]
     has_cond = request.HasField("conditioning")
     cond = request.conditioning
@@ -215,6 +248,29 @@ class PredictorServicer(pb_grpc.PredictorServicer):
             await context.abort(grpc_code(exc), exc.message)
 
 
+def add_servicer(servicer: PredictorServicer, server: grpc.aio.Server) -> None:
+    """What ``pb_grpc.add_PredictorServicer_to_server`` does, with `lenient` request decoding."""
+    handlers = {
+        "Predict": grpc.unary_unary_rpc_method_handler(
+            servicer.Predict,
+            request_deserializer=lenient(pb.PredictRequest),
+            response_serializer=pb.PredictResponse.SerializeToString,
+        ),
+        "StreamPredict": grpc.stream_stream_rpc_method_handler(
+            servicer.StreamPredict,
+            request_deserializer=lenient(pb.StreamPredictRequest),
+            response_serializer=pb.StreamPredictResponse.SerializeToString,
+        ),
+        "GetModel": grpc.unary_unary_rpc_method_handler(
+            servicer.GetModel,
+            request_deserializer=lenient(pb.GetModelRequest),
+            response_serializer=pb.ModelInfo.SerializeToString,
+        ),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
+
+
 def create_grpc_server(settings: Settings, predictor: Predictor) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
     """An unstarted grpc.aio server with the predictor, health and reflection services."""
     server = grpc.aio.server(
@@ -225,7 +281,7 @@ def create_grpc_server(settings: Settings, predictor: Predictor) -> tuple[grpc.a
         ],
         maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
     )
-    pb_grpc.add_PredictorServicer_to_server(PredictorServicer(settings, predictor), server)
+    add_servicer(PredictorServicer(settings, predictor), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

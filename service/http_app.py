@@ -25,7 +25,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from model.graph import Agent
+from model.graph import MAX_COORDINATE, Agent
 from service import schemas
 from service.errors import (
     DeadlineExceeded,
@@ -37,7 +37,7 @@ from service.errors import (
     Unavailable,
 )
 from service.metrics import CONTENT_TYPE
-from service.predictor import LARGE_ANSWER, Prediction, Predictor, Query
+from service.predictor import LARGE_ANSWER, MAX_SEED, Prediction, Predictor, Query, dt_range
 from service.settings import Settings
 
 # The one mapping of the error tree to HTTP (most specific class first).
@@ -194,6 +194,7 @@ _ERRORS = {
     422: {"model": schemas.ErrorBody, "description": "Bad input: the message names the field and the reason."},
     503: {"model": schemas.ErrorBody, "description": "Not ready, shutting down, or overloaded: retry later."},
     504: {"model": schemas.ErrorBody, "description": "No answer within the request timeout."},
+    500: {"model": schemas.ErrorBody, "description": "The model call that held this request failed."},
 }
 
 
@@ -282,23 +283,45 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         message = None if predictor.state == "loading" else predictor.status_message()
         return _json({"status": predictor.state, "message": message}, 503)
 
-    @app.get("/model", summary="The served model and the request limits", response_model=schemas.ModelInfo)
+    @app.get(
+        "/model",
+        summary="The served model and the request limits",
+        response_model=schemas.ModelInfo,
+        responses={503: {"model": schemas.ErrorBody, "description": "The model is not loaded (yet)."}},
+    )
     async def model_info() -> Response:
         return _json(predictor.info())
 
-    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    @app.get(
+        "/metrics",
+        summary="Prometheus metrics",
+        response_class=Response,
+        responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}, "description": "Exposition"}},
+    )
     async def prometheus() -> Response:
         return Response(metrics.exposition(), media_type=CONTENT_TYPE)
 
     def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
-            request_schema = schemas.PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            components.update(request_schema.pop("$defs", {}))
-            components["PredictRequest"] = request_schema
+        """The schema states the limits of the settings and, once the model is loaded, its dt and
+        node types (kept from then on; until then it is rebuilt on every call)."""
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+        ready = predictor.ready
+        config = predictor.model.config if ready else None
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(
+            schemas.predict_request_schemas(
+                predictor.limits(),
+                max_coordinate=MAX_COORDINATE,
+                max_seed=MAX_SEED,
+                dt_range=None if config is None else dt_range(config.dt),
+                node_types=None if config is None else config.node_types,
+            )
+        )
+        if ready:
             app.openapi_schema = schema
-        return app.openapi_schema
+        return schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app

@@ -44,6 +44,12 @@ LARGE_ANSWER = 200_000
 _SERVER_SEED_BITS = 53  # seeds the server draws fit a JSON number exactly (JavaScript clients)
 
 
+def dt_range(dt: float) -> tuple[float, float]:
+    """The ``dt`` values a request may give for a model of ``dt`` (inclusive; OpenAPI states the same)."""
+    tolerance = 1e-6 * max(1.0, dt)
+    return dt - tolerance, dt + tolerance
+
+
 @dataclass(frozen=True)
 class Query:
     """One prediction request as both transports hand it over (not yet validated)."""
@@ -95,16 +101,19 @@ class Prediction:
         return sum(p.samples.size for p in self.scene.predictions)
 
 
-def _warmup_queries(config: ModelConfig) -> list[Query]:
-    """Small synthetic scenes: with a conditioning agent (both outputs) and without."""
+def _warmup_requests(config: ModelConfig) -> list[Request]:
+    """Small synthetic scenes: with a conditioning agent (both outputs) and without. Made here,
+    not through `Predictor.prepare`: the request limits of the settings (a max_samples below
+    20, say) must not keep the model from loading."""
     rng = np.random.default_rng(0)
-    node_type, horizon, dt = config.node_types[0], config.horizon, config.dt
-    agents = [Agent(f"w{i}", node_type, rng.uniform(0.0, 4.0, (8, 2))) for i in range(4)]
+    node_type, horizon = config.node_types[0], config.horizon
+    agents = tuple(Agent(f"w{i}", node_type, rng.uniform(0.0, 4.0, (8, 2))) for i in range(4))
     plan = np.cumsum(np.full((horizon, 2), 0.3), axis=0) + agents[-1].history[-1]
+    conditioned = Scene(agents, Conditioning("w3", plan[None]))
     return [
-        Query(agents, dt, "w3", [plan], horizon, 20, False, 0),
-        Query(agents, dt, "w3", [plan], horizon, 20, True, 0),
-        Query(agents[:2], dt, seed=0),
+        Request(conditioned, num_samples=20, horizon=horizon, most_likely=False, seed=0),
+        Request(conditioned, num_samples=20, horizon=horizon, most_likely=True, seed=0),
+        Request(Scene(agents[:2]), num_samples=20, horizon=horizon, seed=0),
     ]
 
 
@@ -127,6 +136,7 @@ class Predictor:
         self._executor: ThreadPoolExecutor | None = None
         self._batcher: Batcher[Job, ScenePrediction] | None = None
         self._load_task: asyncio.Future | None = None
+        self.last_request = -float("inf")  # monotonic time the last prediction request came in
 
     # State ---------------------------------------------------------------------------
 
@@ -154,7 +164,6 @@ class Predictor:
     def info(self) -> dict[str, Any]:
         """What GET /model and GetModel return."""
         meta = self.model.metadata
-        s = self.settings
         return {
             "name": str(meta.get("name", "")),
             "version": str(meta.get("version", "")),
@@ -164,14 +173,19 @@ class Predictor:
             "node_types": list(self.model.config.node_types),
             "edge_radius": float(meta.get("edge_radius", self.model.config.edge_radius)),
             "parameters": int(meta.get("parameters", 0)),
-            "limits": {
-                "max_agents": s.max_agents,
-                "max_plans": s.max_plans,
-                "max_samples": s.max_samples,
-                "max_horizon": s.max_horizon,
-                "max_history_points": s.max_history_points,
-                "max_output_points": s.max_output_points,
-            },
+            "limits": self.limits(),
+        }
+
+    def limits(self) -> dict[str, int]:
+        """What one request may ask for (settings; known before the model is loaded)."""
+        s = self.settings
+        return {
+            "max_agents": s.max_agents,
+            "max_plans": s.max_plans,
+            "max_samples": s.max_samples,
+            "max_horizon": s.max_horizon,
+            "max_history_points": s.max_history_points,
+            "max_output_points": s.max_output_points,
         }
 
     def model_ref(self) -> dict[str, Any]:
@@ -229,8 +243,7 @@ class Predictor:
 
     def _warm_up(self, model: ScenePredictor) -> None:
         """TorchScript optimises a graph on its first runs: run them before going ready."""
-        for query in _warmup_queries(model.config):
-            request = self._prepare(query, model).request
+        for request in _warmup_requests(model.config):
             for _ in range(3):
                 model.predict([request])
 
@@ -302,7 +315,8 @@ class Predictor:
             raise InvalidInput("agents", f"at most {s.max_agents} agents per request, got {len(query.agents)}")
         if query.dt is None:
             raise InvalidInput("dt", "Field required")
-        if not abs(query.dt - config.dt) <= 1e-6 * max(1.0, config.dt):
+        low, high = dt_range(config.dt)
+        if not low <= query.dt <= high:
             raise InvalidInput("dt", f"must equal the model's dt of {config.dt} s, got {query.dt}")
         horizon = config.horizon if query.horizon is None else query.horizon
         if not 1 <= horizon <= s.max_horizon:
@@ -367,7 +381,8 @@ class Predictor:
 
     async def predict(self, query: Query, *, timeout: float | None = None, received: float | None = None) -> Prediction:
         """Validate, then predict through the batcher; ``timeout`` in seconds caps the wait."""
-        received = time.monotonic() if received is None else received
+        self.last_request = time.monotonic()
+        received = self.last_request if received is None else received
         if self._batcher is None:
             raise NotReady("predictor is not started")
         job = self.prepare(query)

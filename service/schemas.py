@@ -8,13 +8,25 @@ Responses are documented here for OpenAPI but encoded straight from numpy by orj
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 _STRICT = ConfigDict(strict=True, extra="forbid")
 
 Point = tuple[float, float]
+
+
+def _integral(value: object) -> object:
+    """JSON has one kind of number: 7.0 is the integer 7, as JSON Schema (and OpenAPI) counts
+    it, so it is taken as 7; 7.5, a string or a boolean is still refused (strict parsing)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+Integer = Annotated[int, BeforeValidator(_integral)]
 
 
 class AgentIn(BaseModel):
@@ -42,12 +54,12 @@ class PredictRequest(BaseModel):
     dt: float = Field(description="Seconds between two history points; must equal the model's.", examples=[0.4])
     agents: list[AgentIn] = Field(description="The people in the scene (and the conditioning agent).")
     conditioning: ConditioningIn | None = Field(None, description="Optional candidate plans of one agent.")
-    horizon: int | None = Field(None, description="Future steps (of dt seconds) to predict; default: the model's.")
-    num_samples: int | None = Field(None, description="Futures per agent and plan; default 20.")
+    horizon: Integer | None = Field(None, description="Future steps (of dt seconds) to predict; default: the model's.")
+    num_samples: Integer | None = Field(None, description="Futures per agent and plan; default 20.")
     output: Literal["samples", "most_likely"] = Field(
         "samples", description="`samples`: num_samples draws; `most_likely`: one deterministic future."
     )
-    seed: int | None = Field(
+    seed: Integer | None = Field(
         None, description="Seed of the random draws; same request and seed, same answer. Default: drawn by the server."
     )
 
@@ -113,3 +125,64 @@ class ErrorBody(BaseModel):
 class Status(BaseModel):
     status: str
     message: str | None = None
+
+
+# The /predict body as OpenAPI states it ------------------------------------------------
+
+CROSS_FIELD_RULES = (
+    "agent ids are unique",
+    "conditioning.agent_id is the id of one of the agents",
+    "each plan holds exactly `horizon` positions (the model's horizon when the request gives none)",
+    "at least one agent besides the conditioning agent",
+    "predicted agents x plans x samples (1 for most_likely) x horizon <= limits.max_output_points",
+)
+
+
+def predict_request_schemas(
+    limits: Mapping[str, int],
+    *,
+    max_coordinate: float,
+    max_seed: int,
+    dt_range: tuple[float, float] | None = None,
+    node_types: Sequence[str] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """JSON Schemas of the ``/predict`` body (``PredictRequest``, ``AgentIn``, ``ConditioningIn``).
+
+    pydantic parses structure only (semantic checks are the predictor's, so both transports
+    give one message), so its schema alone is looser than the server. This adds every rule
+    the server enforces that JSON Schema can state: the limits of the settings, non-empty
+    ids, histories and plan lists, coordinates within +-``max_coordinate``, the seed range,
+    and, once the model is loaded, its ``dt`` (``dt_range``, inclusive) and ``node_types``.
+    The rules it cannot state are listed in the description (`CROSS_FIELD_RULES`).
+    """
+    schema = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+    defs = schema.pop("$defs")
+    agent, cond = defs["AgentIn"]["properties"], defs["ConditioningIn"]["properties"]
+    point = {
+        "type": "array",
+        "prefixItems": [{"type": "number", "minimum": -max_coordinate, "maximum": max_coordinate}] * 2,
+        "minItems": 2,
+        "maxItems": 2,
+    }
+    agent["id"]["minLength"] = 1
+    if node_types is not None:
+        agent["type"]["enum"] = list(node_types)
+    agent["history"].update(items=point, minItems=1, maxItems=limits["max_history_points"])
+    cond["agent_id"]["minLength"] = 1
+    plan = {"type": "array", "items": point, "minItems": 1, "maxItems": limits["max_horizon"]}
+    cond["plans"].update(items=plan, minItems=1, maxItems=limits["max_plans"])
+    props = schema["properties"]
+    props["agents"].update(minItems=1, maxItems=limits["max_agents"])
+    if dt_range is not None:
+        props["dt"].update(minimum=dt_range[0], maximum=dt_range[1])
+    for name, low, high in (
+        ("horizon", 1, limits["max_horizon"]),
+        ("num_samples", 1, limits["max_samples"]),
+        ("seed", 0, max_seed),
+    ):
+        integer = next(s for s in props[name]["anyOf"] if s.get("type") == "integer")
+        integer.update(minimum=low, maximum=high)
+    schema["description"] = (
+        "A scene snapshot. Rules beyond this schema (422 if broken): " + "; ".join(CROSS_FIELD_RULES) + "."
+    )
+    return {"PredictRequest": schema, "AgentIn": defs["AgentIn"], "ConditioningIn": defs["ConditioningIn"]}
