@@ -77,3 +77,105 @@ def test_a_coordinate_beyond_the_bound_is_refused_by_name():
     with pytest.raises(SceneError, match="beyond") as info:
         build_batch([scene], CFG)
     assert info.value.field == "agents[0].history"
+
+
+# Hostile scenes: anything a request can carry is refused by name or featurised finitely ----------
+
+hostile_number = st.one_of(
+    coordinate,
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([MAX_COORDINATE, -MAX_COORDINATE, np.nextafter(MAX_COORDINATE, np.inf), 5e-324, -0.0]),
+)
+
+
+@st.composite
+def hostile_scenes(draw):
+    """Scenes as a request could send them: any ids (empty, duplicate), any types, empty or
+    long histories, non-finite or out-of-bound numbers, a conditioning agent that may not
+    exist with plans of any length (or none)."""
+    n = draw(st.integers(0, 6))
+    ids = st.sampled_from(["a", "b", "c", "", "robot"])
+    types = st.sampled_from([*CFG.node_types, "", "CAR"])
+    agents = []
+    for i in range(n):
+        length = draw(st.integers(0, 14))
+        points = draw(st.lists(st.tuples(hostile_number, hostile_number), min_size=length, max_size=length))
+        history = np.array(points, dtype=np.float64).reshape(-1, 2)
+        agents.append(Agent(draw(st.one_of(ids, st.just(f"a{i}"))), draw(types), history))
+    conditioning = None
+    if draw(st.booleans()):
+        plans, length = draw(st.integers(0, 3)), draw(st.integers(0, 14))
+        values = draw(st.lists(hostile_number, min_size=plans * length * 2, max_size=plans * length * 2))
+        agent_id = draw(st.one_of(ids, st.sampled_from([a.id for a in agents] or ["robot"])))
+        conditioning = Conditioning(agent_id, np.array(values, dtype=np.float64).reshape(plans, length, 2))
+    return Scene(tuple(agents), conditioning)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(hostile_scenes(), st.integers(1, 14))
+def test_hostile_scenes_are_refused_by_name_or_give_finite_features(scene, horizon):
+    try:
+        batch = build_batch([scene], CFG, horizon=horizon)
+    except SceneError as error:
+        assert error.field.startswith(("agents", "conditioning")) and error.reason, error
+        assert str(error) == f"{error.field}: {error.reason}"
+        return
+    for name in ("history", "neighbors", "neighbor_count", "plan", "origin"):
+        assert torch.isfinite(getattr(batch, name)).all(), name
+    assert batch.plan.shape[1] == horizon
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenes(coords=coordinate), st.randoms(use_true_random=False))
+def test_reordering_agents_permutes_rows_even_with_extreme_coordinates(scene, rnd):
+    order = list(range(len(scene.agents)))
+    rnd.shuffle(order)
+    shuffled = Scene(tuple(scene.agents[i] for i in order), scene.conditioning)
+    try:
+        a = build_batch([scene], CFG)
+    except SceneError:
+        with pytest.raises(SceneError):
+            build_batch([shuffled], CFG)
+        return
+    b = build_batch([shuffled], CFG)
+    ka = {(scene.agents[int(r)].id, int(p)): i for i, (r, p) in enumerate(zip(a.row_agent, a.row_plan))}
+    kb = {(shuffled.agents[int(r)].id, int(p)): i for i, (r, p) in enumerate(zip(b.row_agent, b.row_plan))}
+    assert ka.keys() == kb.keys()
+    for key, i in ka.items():
+        j = kb[key]
+        for name in ("history", "history_mask", "edge_mask", "plan", "plan_mask", "neighbor_count", "origin"):
+            assert torch.equal(getattr(a, name)[i], getattr(b, name)[j]), name
+        # Neighbour sums add the same float64 terms in another order before the cast to float32.
+        scale = 1.0 + float(a.neighbors[i].abs().max())
+        assert torch.allclose(a.neighbors[i], b.neighbors[j], rtol=1e-5, atol=1e-6 * scale)
+
+
+@pytest.fixture(scope="module")
+def eager_predictor():
+    from model.inference import ScenePredictor
+    from model.network import NHumanModel
+
+    torch.manual_seed(0)
+    network = NHumanModel(CFG).eval()
+    return ScenePredictor(network, CFG)
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
+@given(scenes(), st.randoms(use_true_random=False))
+def test_most_likely_futures_follow_their_agent_whatever_the_order(eager_predictor, scene, rnd):
+    from model.inference import Request
+
+    order = list(range(len(scene.agents)))
+    rnd.shuffle(order)
+    shuffled = Scene(tuple(scene.agents[i] for i in order), scene.conditioning)
+    [a], [b] = (eager_predictor.predict([Request(s, most_likely=True, seed=0)]) for s in (scene, shuffled))
+    futures_a = {(p.agent_id, p.plan_index): p for p in a.predictions}
+    futures_b = {(p.agent_id, p.plan_index): p for p in b.predictions}
+    assert futures_a.keys() == futures_b.keys()
+    for key, p in futures_a.items():
+        q = futures_b[key]
+        assert np.array_equal(p.latent, q.latent), key
+        np.testing.assert_allclose(p.samples, q.samples, rtol=1e-4, atol=1e-3)
+    assert {frozenset(e) for e in a.edges} == {frozenset(e) for e in b.edges}
