@@ -7,8 +7,11 @@ is what SIGTERM triggers:
 1. gRPC health turns NOT_SERVING, ``/readyz`` 503, and new predictions are refused
    (503 / UNAVAILABLE);
 2. queued and running predictions get up to ``shutdown_grace_s`` to finish;
-3. the gRPC server stops (``server.stop(grace)``) and uvicorn closes its connections;
-4. the batcher and the model thread end.
+3. both servers go on refusing until no request has come for ``QUIET_S`` (at most
+   ``LINGER_MAX_S``): a client whose last answer has just gone out gets a clean 503 /
+   UNAVAILABLE for its next request instead of meeting a server that is closing;
+4. the gRPC server stops (``server.stop(grace)``) and uvicorn closes its connections;
+5. the batcher and the model thread end.
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ from service.predictor import Predictor
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
+
+QUIET_S = 0.1  # on shutdown, refusals go on until no request has come for this long
+LINGER_MAX_S = 1.0  # ... but no longer than this (nor past the grace period)
 
 
 class _Uvicorn(uvicorn.Server):
@@ -112,6 +118,9 @@ class Server:
         drained = await self.predictor.drain(grace)
         if not drained:
             log.warning("nhuman: grace period over with requests still in flight")
+        linger_end = min(deadline, time.monotonic() + LINGER_MAX_S)
+        while (now := time.monotonic()) < linger_end and now - self.predictor.last_request < QUIET_S:
+            await asyncio.sleep(QUIET_S / 4)
         await self._grpc.stop(max(0.0, deadline - time.monotonic()))
         if self._http is not None and self._http_task is not None:
             self._http.should_exit = True

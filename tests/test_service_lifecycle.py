@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import queue
 import re
@@ -23,7 +24,7 @@ from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.predictor import Predictor
 from service.settings import Settings, default_model_path
-from service.testing import export_test_model, grpc_request, running_server, scene_body
+from service.testing import export_test_model, grpc_request, running_server, scene_body, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -215,3 +216,124 @@ def test_the_http_app_alone_starts_and_stops_its_predictor(artifact: Path) -> No
         thread.join(30)
         loop.close()
     assert not predictor.started and predictor.state == "draining"
+
+
+def _serve(artifact: Path, **env: str) -> tuple[subprocess.Popen, str, str, list[str]]:
+    """A real ``nhuman serve`` on free ports: (process, HTTP URL, gRPC target, its stderr lines so far
+    and to come). `_stop` ends it."""
+    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_WARMUP": "false", **env}
+    cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(artifact)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    while (match := _LISTENING.search("".join(lines))) is None:
+        line = proc.stderr.readline()
+        if not line:
+            proc.wait(10)
+            pytest.fail(f"server exited: {''.join(lines)}")
+        lines.append(line)
+    drain = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)  # keep the pipe drained
+    drain.start()
+    _drains[proc.pid] = drain
+    http, target = f"http://127.0.0.1:{match.group(1)}", f"127.0.0.1:{match.group(2)}"
+    wait_until(lambda: httpx.get(f"{http}/readyz").status_code == 200, timeout=60, interval=0.05)
+    return proc, http, target, lines
+
+
+_drains: dict[int, threading.Thread] = {}
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Kill the server if it still runs; close its stderr once read to the end."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    drain = _drains.pop(proc.pid, None)
+    if drain is not None:
+        drain.join(10)
+    proc.stderr.close()
+
+
+def test_sigterm_under_load_of_16_clients_answers_every_request_or_refuses_it_cleanly(artifact: Path) -> None:
+    """8 HTTP clients, 4 gRPC unary callers and 4 gRPC streams send back to back; SIGTERM; each
+    gets only correct answers until a clean refusal (503 shutting_down / UNAVAILABLE, or a
+    refused connection once the server has exited), never a reset, a 500 or a wrong answer."""
+    proc, http, target, stderr = _serve(artifact, NHUMAN_SHUTDOWN_GRACE_S="30")
+    done: dict[str, list] = {}  # client -> outcomes: "ok", or the one that ended it
+    lock = threading.Lock()
+
+    def record(name: str, outcome: object) -> None:
+        with lock:
+            done.setdefault(name, []).append(outcome)
+
+    def http_client(n: int) -> None:
+        with httpx.Client(base_url=http, timeout=60) as client:
+            while True:
+                try:
+                    r = client.post("/predict", json=scene_body(agents=4, num_samples=20, seed=n))
+                except httpx.ConnectError:
+                    return record(f"http{n}", "refused")  # the server has exited: no one listens
+                except httpx.HTTPError as exc:
+                    return record(f"http{n}", f"transport error {type(exc).__name__}: {exc}")
+                if r.status_code != 200:
+                    return record(f"http{n}", (r.status_code, r.json().get("code")))
+                record(f"http{n}", "ok" if r.json()["seed"] == n else f"wrong seed {r.json()['seed']}")
+
+    def unary_client(n: int) -> None:
+        with grpc.insecure_channel(target) as channel:
+            stub = pb_grpc.PredictorStub(channel)
+            while True:
+                try:
+                    seed = stub.Predict(grpc_request(scene_body(agents=4, num_samples=20, seed=n)), timeout=60).seed
+                except grpc.RpcError as exc:
+                    return record(f"unary{n}", (exc.code(), exc.details()))
+                record(f"unary{n}", "ok" if seed == n else f"wrong seed {seed}")
+
+    def stream_client(n: int) -> None:
+        with grpc.insecure_channel(target) as channel:
+            ticks: queue.Queue = queue.Queue()
+            stream = pb_grpc.PredictorStub(channel).StreamPredict(iter(ticks.get, None), timeout=60)
+            try:
+                for i in itertools.count():
+                    body = scene_body(agents=4, num_samples=20, seed=n)
+                    ticks.put(pb.StreamPredictRequest(request_id=f"{n}-{i}", request=grpc_request(body)))
+                    reply = next(stream)
+                    good = reply.request_id == f"{n}-{i}" and reply.prediction.seed == n
+                    record(f"stream{n}", "ok" if good else f"wrong reply {reply}")
+            except grpc.RpcError as exc:
+                record(f"stream{n}", (exc.code(), exc.details()))
+            finally:
+                ticks.put(None)
+
+    clients = (
+        [threading.Thread(target=http_client, args=(n,)) for n in range(8)]
+        + [threading.Thread(target=unary_client, args=(n,)) for n in range(100, 104)]
+        + [threading.Thread(target=stream_client, args=(n,)) for n in range(200, 204)]
+    )
+    try:
+        for t in clients:
+            t.start()
+
+        def busy() -> bool:
+            with lock:
+                return len(done) == 16 and all(v.count("ok") >= 3 for v in done.values())
+
+        wait_until(busy, timeout=60)
+        in_flight = float(re.search(r"^nhuman_in_flight (\S+)$", httpx.get(f"{http}/metrics").text, re.M).group(1))
+        proc.send_signal(signal.SIGTERM)
+        for t in clients:
+            t.join(60)
+        assert not any(t.is_alive() for t in clients)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        _stop(proc)
+    for name, outcomes in sorted(done.items()):
+        *answers, last = outcomes
+        assert set(answers) == {"ok"}, (name, [a for a in answers if a != "ok"])
+        if name.startswith("http"):
+            assert last in ((503, "shutting_down"), "refused"), (name, last)
+        else:
+            assert last[0] == grpc.StatusCode.UNAVAILABLE, (name, last)
+    assert in_flight >= 1  # there was work in flight to finish
+    assert sum(o.count("ok") for o in done.values()) >= 48
+    log = "".join(stderr)
+    assert "Traceback" not in log and " ERROR " not in log, log[-3000:]
