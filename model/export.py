@@ -110,6 +110,20 @@ def load(path: str | Path, *, precision: str = "float32") -> ScenePredictor:
     return ScenePredictor(network, ModelConfig.from_dict(metadata["config"]), metadata, precision=precision)
 
 
+def rebuild(source: str | Path, out: str | Path) -> dict:
+    """Re-export an artifact under the current code: the same weights and metadata.
+
+    TorchScript stores the network's code in the file, so a faster (or fixed) network
+    reaches a shipped model only through this; the outputs agree to float rounding.
+    """
+    predictor = load(source)
+    meta = predictor.metadata
+    model = NHumanModel(predictor.config)
+    wanted = model.state_dict().keys()  # a scripted state dict also holds non-persistent buffers
+    model.load_state_dict({k: v for k, v in predictor.network.state_dict().items() if k in wanted})
+    return export(model, out, name=meta["name"], version=meta["version"], extra=meta.get("extra"))
+
+
 def checkpoint_dict(model: NHumanModel, **extra: Any) -> dict[str, Any]:
     """A training checkpoint: plain data only (config dict, state dict, format version)."""
     return {

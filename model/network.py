@@ -32,16 +32,25 @@ from model.config import ModelConfig
 FORMAT_VERSION = 1
 
 
-def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor, Tensor]:
-    """LSTM update from pre-activations laid out (input, forget, output | cell) on ``dim``.
+def _gate_scale(hidden: int) -> Tensor:
+    """(4H,) factors that turn (i, f, o, g) pre-activations into (i, f, o, 2g); see `_lstm_cell`."""
+    return torch.cat([torch.ones(3 * hidden), torch.full((hidden,), 2.0)])
 
+
+def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor, Tensor]:
+    """LSTM update from pre-activations laid out (input, forget, output, 2 x cell) on ``dim``.
+
+    The cell pre-activation comes DOUBLED (its weights are scaled by `_gate_scale` before
+    the matmul, which costs nothing per step), so one sigmoid serves all four gates:
+    tanh(x) = 2 sigmoid(2x) - 1, here for the cell input and for the new cell state.
+    The same function, not an approximation; this torch's CPU tanh is about 6x slower
+    per element than its sigmoid, and these two tanh were a quarter of the decoder.
     ``split`` rather than ``narrow``: its backward is one concatenation, where each
     narrow's backward zero-fills a full-size gradient (a fifth of a training step).
     """
-    sig_part, cell_part = torch.split(gates, [3 * hidden, hidden], dim=dim)
-    i, f, o = torch.split(torch.sigmoid(sig_part), [hidden, hidden, hidden], dim=dim)
-    c = torch.addcmul(f * c, i, torch.tanh(cell_part))
-    return o * torch.tanh(c), c
+    i, f, o, g = torch.split(torch.sigmoid(gates), [hidden, hidden, hidden, hidden], dim=dim)
+    c = torch.addcmul(f * c, i, g, value=2.0) - i  # f c + i tanh(cell)
+    return torch.addcmul(-o, o, torch.sigmoid(c * 2.0), value=2.0), c  # o tanh(c)
 
 
 class TypedLSTM(nn.Module):
@@ -60,15 +69,18 @@ class TypedLSTM(nn.Module):
         bias = torch.empty(groups, 1, 4 * hidden_size).uniform_(-bound, bound)
         bias[..., hidden_size : 2 * hidden_size] += 1.0  # forget gate starts open (i, f, o, g)
         self.bias = nn.Parameter(bias)
+        self.register_buffer("gate_scale", _gate_scale(hidden_size), persistent=False)
 
     def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """x (G, B, T, In), mask (G, B, T) -> final h, c, each (G, B, H)."""
         g, b, t_len, _ = x.shape
-        xw = torch.matmul(x, self.weight_ih.unsqueeze(1)) + self.bias.unsqueeze(1)  # (G, B, T, 4H)
+        scale = self.gate_scale
+        xw = torch.matmul(x, (self.weight_ih * scale).unsqueeze(1)) + (self.bias * scale).unsqueeze(1)  # (G, B, T, 4H)
+        w_hh = self.weight_hh * scale
         h = x.new_zeros(g, b, self.hidden_size)
         c = x.new_zeros(g, b, self.hidden_size)
         for t in range(t_len):
-            gates = torch.baddbmm(xw[:, :, t], h, self.weight_hh)  # (G, B, 4H)
+            gates = torch.baddbmm(xw[:, :, t], h, w_hh)  # (G, B, 4H)
             h_new, c_new = _lstm_cell(gates, c, self.hidden_size, -1)
             m = mask[:, :, t].unsqueeze(-1)  # (G, B, 1)
             c = torch.where(m, c_new, c)
@@ -112,6 +124,7 @@ class NodeModel(nn.Module):
         # On [h, previous action / velocity scale].
         self.decoder_recurrent = nn.Linear(hidden + 2, 4 * hidden, bias=False)
         self.mixture_head = nn.Linear(hidden, 6 * config.mixture_components)
+        self.register_buffer("gate_scale", _gate_scale(hidden).unsqueeze(1), persistent=False)  # (4H, 1)
         self.x_dim = x_dim
         # Inference option, not a model choice: run the decoder's recurrent matmul in
         # bfloat16 (AMX on recent Xeons: about 2x faster; outputs differ by ~1e-2).
@@ -168,12 +181,13 @@ class NodeModel(nn.Module):
         """Constant input gates and initial hidden state of decoder rows, FEATURE-MAJOR.
 
         x (B, X), onehots (Z, N_K*K_z), rows (R,) into B, latent (R,) joint index
-        -> gates (4H, R), h0 (H, R). The x and z parts are projected once, not per step;
-        feature-major layout keeps every gate slice contiguous (much faster on CPU).
+        -> gates (4H, R) with the cell part doubled (see `_lstm_cell`), h0 (H, R). The x
+        and z parts are projected once, not per step; feature-major layout keeps every
+        gate slice contiguous (much faster on CPU).
         """
-        w_in, w_init = self.decoder_input.weight, self.decoder_init.weight
+        w_in, w_init = self.decoder_input.weight * self.gate_scale, self.decoder_init.weight
         x_dim = self.x_dim
-        gx = torch.addmm(self.decoder_input.bias.unsqueeze(1), w_in[:, :x_dim], x.t())  # (4H, B)
+        gx = torch.addmm(self.decoder_input.bias.unsqueeze(1) * self.gate_scale, w_in[:, :x_dim], x.t())  # (4H, B)
         gz = torch.mm(w_in[:, x_dim:], onehots.t())  # (4H, Z)
         hx = torch.addmm(self.decoder_init.bias.unsqueeze(1), w_init[:, :x_dim], x.t())  # (H, B)
         hz = torch.mm(w_init[:, x_dim:], onehots.t())  # (H, Z)
@@ -224,7 +238,7 @@ class NodeModel(nn.Module):
         c = torch.zeros_like(h)
         action = start_action.t() / velocity_scale  # (2, R), scaled
         horizon = gaussian_noise.shape[1]
-        w_rec = self.decoder_recurrent.weight  # (4H, H + 2)
+        w_rec = self.decoder_recurrent.weight * self.gate_scale  # (4H, H + 2)
         w_head = self.mixture_head.weight  # (6M, H)
         b_head = self.mixture_head.bias.unsqueeze(1)  # (6M, 1)
         uniform = component_noise.t().contiguous()  # (S, R)
@@ -274,7 +288,7 @@ class NodeModel(nn.Module):
         c = torch.zeros_like(h)
         previous = torch.cat([start_action.unsqueeze(1), target[:, :-1]], dim=1) / velocity_scale  # (B, S, 2)
         previous = previous.permute(1, 2, 0).repeat_interleave(z, dim=2)  # (S, 2, N)
-        w_rec = self.decoder_recurrent.weight
+        w_rec = self.decoder_recurrent.weight * self.gate_scale
         hs = []
         for s in range(target.shape[1]):
             gates = torch.addmm(gates_const, w_rec, torch.cat([h, previous[s]], dim=0))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from model.config import ModelConfig
-from model.export import ArtifactError, checkpoint_dict, export, load, model_from_checkpoint
+from model.export import ArtifactError, checkpoint_dict, export, load, model_from_checkpoint, rebuild
 from model.graph import feature_scale
 from model.inference import Request, ScenePredictor
 from model.network import FORMAT_VERSION, NHumanModel
@@ -37,6 +37,27 @@ def test_export_carries_its_metadata_and_loads_without_the_source_model(tmp_path
     [b] = ScenePredictor(model.eval(), config).predict([request])
     for x, y in zip(a.predictions, b.predictions, strict=True):
         np.testing.assert_allclose(x.samples, y.samples, atol=1e-4)
+
+
+def test_rebuild_keeps_weights_metadata_and_answers(tmp_path):
+    config = ModelConfig(node_types=("PEDESTRIAN", "BICYCLE"))
+    torch.manual_seed(1)
+    model = NHumanModel(config)
+    with torch.no_grad():
+        model.node_models["BICYCLE"].mixture_head.bias.add_(0.5)  # types must not be mixed up
+    export(model, tmp_path / "a.pt", name="mixed", version="3", extra={"note": "x"})
+    rebuild(tmp_path / "a.pt", tmp_path / "b.pt")
+    rebuild(tmp_path / "b.pt", tmp_path / "c.pt")  # a rebuilt artifact rebuilds too
+    a, c = load(tmp_path / "a.pt"), load(tmp_path / "c.pt")
+    assert c.metadata == a.metadata
+    sa, sc = a.network.state_dict(), c.network.state_dict()
+    assert sa.keys() == sc.keys() and all(torch.equal(sa[k], sc[k]) for k in sa)
+    scene = crowd(6)
+    agents = tuple(type(x)(x.id, "BICYCLE" if i % 2 else x.type, x.history) for i, x in enumerate(scene.agents))
+    request = Request(type(scene)(agents, scene.conditioning), num_samples=5, seed=2)
+    [pa], [pc] = a.predict([request]), c.predict([request])
+    for x, y in zip(pa.predictions, pc.predictions, strict=True):
+        np.testing.assert_allclose(x.samples, y.samples, atol=1e-5)
 
 
 def test_load_rejects_a_missing_file(tmp_path):

@@ -10,7 +10,7 @@ from model.config import ModelConfig
 from model.export import script
 from model.graph import Agent, Conditioning, Scene, build_batch
 from model.inference import Request, ScenePredictor
-from model.network import NHumanModel, parameter_count
+from model.network import NHumanModel, TypedLSTM, parameter_count
 from tests.scenes import crowd, plan_from, walker
 
 CFG = ModelConfig()
@@ -240,3 +240,23 @@ def test_bfloat16_decoder_is_an_opt_in_that_stays_close_to_float32():
     np.testing.assert_array_equal(a.predictions[0].samples, c.predictions[0].samples)
     with pytest.raises(ValueError, match="precision"):
         ScenePredictor(model, CFG, precision="float16")
+
+
+def test_typed_lstm_is_the_standard_lstm():
+    """The sigmoid-only cell (tanh as 2 sigmoid(2x) - 1) computes exactly torch's LSTM."""
+    torch.manual_seed(3)
+    ours = TypedLSTM(1, 5, 7)
+    ref = torch.nn.LSTM(5, 7, batch_first=True)
+    h = 7
+    # ours: (In, 4H) in gate order (i, f, o, g); torch: (4H, In) in order (i, f, g, o)
+    order = torch.cat([torch.arange(0, 2 * h), torch.arange(3 * h, 4 * h), torch.arange(2 * h, 3 * h)])
+    with torch.no_grad():
+        ref.weight_ih_l0.copy_(ours.weight_ih[0].t()[order])
+        ref.weight_hh_l0.copy_(ours.weight_hh[0].t()[order])
+        ref.bias_ih_l0.copy_(ours.bias[0, 0][order])
+        ref.bias_hh_l0.zero_()
+    x = torch.randn(4, 6, 5) * 3.0
+    h_ours, c_ours = ours(x.unsqueeze(0), torch.ones(1, 4, 6, dtype=torch.bool))
+    _, (h_ref, c_ref) = ref(x)
+    torch.testing.assert_close(h_ours[0], h_ref[0], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(c_ours[0], c_ref[0], atol=1e-6, rtol=1e-5)

@@ -1,4 +1,4 @@
-"""``python -m training {train,evaluate,export}``: the one command line of the package.
+"""``python -m training {train,evaluate,export,reexport,ablate,render}``: the one command line of the package.
 
 python -m training train --data DATA/eth_ucy --split eth --out runs/eth --max-minutes 10
 python -m training evaluate --data DATA/eth_ucy --runs runs --out training/results
@@ -64,6 +64,30 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--results", help="evaluation JSON (eth_ucy.json or nba.json) whose metrics go in the artifact")
     p.add_argument("--result-key", help="entry of --results to use (e.g. eth); none for nba.json")
     p.add_argument("--command-line", default="", help="the commands that reproduce it, for the model card")
+
+
+def _add_reexport(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("reexport", help="rebuild artifacts under the current model code (same weights), cards updated")
+    p.add_argument("artifacts", nargs="+", help="artifact files, rewritten in place; the card beside each is updated")
+
+
+def _reexport(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from model.export import rebuild
+    from training.evaluate import update_card_file_rows
+
+    for name in args.artifacts:
+        path = Path(name)
+        with tempfile.TemporaryDirectory() as tmp:
+            fresh = Path(tmp) / path.name
+            rebuild(path, fresh)
+            path.write_bytes(fresh.read_bytes())
+        card = path.with_suffix(".md")
+        if card.is_file():
+            update_card_file_rows(path, card)
+        print(json.dumps({"artifact": str(path), "card": str(card) if card.is_file() else None}))
+    return 0
 
 
 def _add_ablate(sub: argparse._SubParsersAction) -> None:
@@ -160,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_train(sub)
     _add_evaluate(sub)
     _add_export(sub)
+    _add_reexport(sub)
     _add_ablate(sub)
     _add_render(sub)
     args = parser.parse_args(argv)
@@ -254,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "export":
         return _export(args)
+    if args.command == "reexport":
+        return _reexport(args)
     return 2
 
 

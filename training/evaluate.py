@@ -309,6 +309,18 @@ def evaluate_nba(
     return result
 
 
+def update_card_file_rows(artifact: str | Path, card: str | Path) -> None:
+    """Set the sha256 and size rows of a model card to the artifact's (after a re-export)."""
+    artifact, card = Path(artifact), Path(card)
+    lines = card.read_text().splitlines()
+    rows = {"sha256": f"| sha256 | `{sha256(artifact)}` |", "size": f"| size | {artifact.stat().st_size} bytes |"}
+    for i, line in enumerate(lines):
+        for key, row in rows.items():
+            if line.startswith(f"| {key} |"):
+                lines[i] = row
+    card.write_text("\n".join(lines) + "\n")
+
+
 def write_model_card(
     artifact: str | Path,
     card: str | Path,
