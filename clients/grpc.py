@@ -118,6 +118,7 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
             lim.max_agents,
             lim.max_plans,
             lim.max_samples,
+        precision=info.precision,
             lim.max_horizon,
             lim.max_history_points,
             lim.max_output_points,

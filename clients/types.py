@@ -141,6 +141,7 @@ class ModelInfo:
     node_types: tuple[str, ...]
     edge_radius: float
     parameters: int
+    precision: str  # the decoder's matmul precision: "float32" or "bfloat16"
     limits: Limits
 
     @classmethod

@@ -23,6 +23,20 @@ from model.graph import GraphBatch, Scene, build_batch
 PRECISIONS = ("float32", "bfloat16")
 
 
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX-512 BF16 or AMX), as oneDNN sees it."""
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_precision(precision: str) -> str:
+    """ "auto" -> "bfloat16" where the CPU has native bfloat16, else "float32"; others as given."""
+    if precision == "auto":
+        return "bfloat16" if native_bfloat16() else "float32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: {precision!r} is not one of {('auto', *PRECISIONS)}")
+    return precision
+
+
 @dataclass(frozen=True)
 class AgentPrediction:
     agent_id: str
@@ -65,13 +79,14 @@ class ScenePredictor:
         self.set_precision(precision)
 
     def set_precision(self, precision: str) -> None:
-        """ "float32" (default) or "bfloat16" for the decoder's recurrent matmul.
+        """ "float32" (default), "bfloat16" or "auto" for the decoder's recurrent matmul.
 
-        bfloat16 uses the CPU's AMX/AVX-512-BF16 units where present; samples move by
-        about 1e-3 of their scale. It is an inference option: the model is unchanged.
+        bfloat16 uses the CPU's AMX/AVX-512-BF16 units where present (without them it is
+        emulated and slower: "auto" picks it only where it is native). A sample moves by
+        about 1 cm on average, and accuracy on held-out data does not change
+        (benchmarks/results/precision.md). It is an inference option: the model is unchanged.
         """
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision: {precision!r} is not one of {PRECISIONS}")
+        precision = resolve_precision(precision)
         for node_model in self.network.node_models.children():
             node_model.bfloat16_decoder = precision == "bfloat16"
         self.precision = precision

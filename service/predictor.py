@@ -173,6 +173,7 @@ class Predictor:
             "node_types": list(self.model.config.node_types),
             "edge_radius": float(meta.get("edge_radius", self.model.config.edge_radius)),
             "parameters": int(meta.get("parameters", 0)),
+            "precision": self.model.precision,
             "limits": self.limits(),
         }
 
@@ -204,6 +205,7 @@ class Predictor:
                 torch.set_num_threads(self.settings.torch_threads)
             self._verify(Path(self.settings.model))
             model = self._loader(Path(self.settings.model))
+            model.set_precision(self.settings.precision)
             self._model = model
             if self.settings.warmup:
                 self._warm_up(model)

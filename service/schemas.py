@@ -112,6 +112,7 @@ class ModelInfo(BaseModel):
     node_types: list[str]
     edge_radius: float = Field(description="Metres: agents closer than this at the present share an edge.")
     parameters: int
+    precision: str = Field(description='The decoder\'s matmul precision: "float32" or "bfloat16".')
     limits: Limits
 
 

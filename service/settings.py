@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from importlib.resources import files
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -45,6 +46,10 @@ class Settings(BaseSettings):
     # thread leaves the other core to the event loop (parsing, encoding) and avoids the
     # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
     torch_threads: int = Field(1, ge=0)
+    # The decoder's recurrent matmul: float32, bfloat16, or auto (bfloat16 where the CPU has
+    # it natively: AVX-512 BF16 or AMX). Accuracy on held-out data is the same within seed
+    # noise and the model is ~25% faster (benchmarks/results/precision.md).
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
 
     # Limits of one request -------------------------------------------------------
     # Agents per request, the conditioning agent included.

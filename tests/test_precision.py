@@ -1,0 +1,54 @@
+"""The decoder's matmul precision: float32, bfloat16, and the service's "auto"."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from model.export import load
+from model.inference import Request, native_bfloat16, resolve_precision
+from service.predictor import Predictor
+from service.settings import Settings
+from service.testing import export_test_model
+from tests.scenes import crowd
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory: pytest.TempPathFactory):
+    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
+
+
+def test_auto_means_bfloat16_only_where_the_cpu_has_it() -> None:
+    assert resolve_precision("auto") == ("bfloat16" if native_bfloat16() else "float32")
+    assert resolve_precision("float32") == "float32"
+    assert resolve_precision("bfloat16") == "bfloat16"
+    with pytest.raises(ValueError, match="precision: 'float16'"):
+        resolve_precision("float16")
+
+
+def test_bfloat16_is_deterministic_and_close_to_float32(artifact) -> None:
+    exact, fast = load(artifact), load(artifact, precision="bfloat16")
+    assert (exact.precision, fast.precision) == ("float32", "bfloat16")
+    request = Request(crowd(6), num_samples=16, seed=5)
+    [a1], [a2] = fast.predict([request]), fast.predict([request])
+    for x, y in zip(a1.predictions, a2.predictions, strict=True):
+        np.testing.assert_array_equal(x.samples, y.samples)  # same seed, same answer
+    likely = Request(crowd(6), most_likely=True)
+    [m32], [m16] = exact.predict([likely]), fast.predict([likely])
+    gaps = [np.abs(x.samples - y.samples).max() for x, y in zip(m32.predictions, m16.predictions, strict=True)]
+    assert 0.0 < max(gaps) < 0.05  # it did run in bfloat16, and moved the mode by under 5 cm
+
+
+def test_the_service_setting_reaches_the_model_and_is_reported(artifact) -> None:
+    for precision, expected in (("float32", "float32"), ("bfloat16", "bfloat16"), ("auto", resolve_precision("auto"))):
+        predictor = Predictor(Settings(model=artifact, precision=precision, warmup=False))
+        predictor.load()
+        assert predictor.ready, predictor.error
+        assert predictor.model.precision == expected
+        assert predictor.info()["precision"] == expected
+
+
+def test_an_unknown_precision_setting_is_refused_by_name() -> None:
+    with pytest.raises(ValidationError, match="precision"):
+        Settings(precision="float16")
