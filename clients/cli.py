@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +25,8 @@ from clients.errors import NhumanError
 from clients.grpc import DEFAULT_TARGET, GrpcClient
 from clients.http import DEFAULT_URL, Client
 from clients.types import Prediction, Snapshot
+
+API_KEY_ENV = "NHUMAN_API_KEY"  # the client's key (the server's keys are NHUMAN_API_KEYS)
 
 
 def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -36,6 +39,13 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--samples", type=int, help="num_samples (overrides the scene's)")
     parser.add_argument("--seed", type=int, help="seed (overrides the scene's)")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds per call (default 10)")
+    parser.add_argument(
+        "--api-key",
+        default=os.environ.get(API_KEY_ENV),
+        help=f"API key for a server that requires one (default: ${API_KEY_ENV}, which keeps it out of `ps`)",
+    )
+    parser.add_argument("--tls", action="store_true", help="gRPC over TLS (HTTP: use an https:// --url)")
+    parser.add_argument("--cacert", type=Path, metavar="PEM", help="CA certificate to trust for TLS (implies --tls)")
     return parser
 
 
@@ -144,11 +154,12 @@ def run_predict(args: argparse.Namespace) -> int:
         snapshot = snapshot.replace(seed=args.seed)
     try:
         if args.grpc:
-            with GrpcClient(args.target, timeout=args.timeout) as grpc_client:
+            tls = {"api_key": args.api_key, "tls": args.tls, "root_certificates": args.cacert}
+            with GrpcClient(args.target, timeout=args.timeout, **tls) as grpc_client:
                 prediction = grpc_client.predict(snapshot)
         else:
-            with Client(args.url, timeout=args.timeout) as http_client:
-                prediction = http_client.predict(snapshot)
+            with Client(args.url, timeout=args.timeout, api_key=args.api_key, root_certificates=args.cacert) as client:
+                prediction = client.predict(snapshot)
     except NhumanError as exc:
         print(f"nhuman predict: {exc.message}", file=sys.stderr)
         return 1

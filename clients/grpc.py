@@ -12,8 +12,11 @@ whose ``error`` is set, and the stream goes on. Unary calls retry RESOURCE_EXHAU
 UNAVAILABLE with backoff (a `Retry`); a stream is not retried (its replies would repeat).
 
 Options are keyword-only: ``timeout`` (seconds per unary call; streams have none unless
-given), ``retry``, ``options`` (channel arguments) and ``channel``, the seam to pass a
-channel of your own (TLS, interceptors, a test double); the client then does not close it.
+given), ``retry``, ``options`` (channel arguments), ``api_key`` (sent as the metadata
+``authorization: Bearer <key>`` on every call), ``tls`` and ``root_certificates`` (a TLS
+channel; the PEM of the CA to trust, a path or bytes, implies ``tls``; without it the
+system's CAs) and ``channel``, the seam to pass a channel of your own (interceptors, a test
+double); the client then does not close it.
 The protobuf code is the client's own copy (`clients._proto`), not the service's.
 """
 
@@ -23,6 +26,7 @@ import asyncio
 import itertools
 import time
 from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 import grpc
@@ -114,11 +118,11 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
         node_types=tuple(info.node_types),
         edge_radius=info.edge_radius,
         parameters=info.parameters,
+        precision=info.precision,
         limits=Limits(
             lim.max_agents,
             lim.max_plans,
             lim.max_samples,
-        precision=info.precision,
             lim.max_horizon,
             lim.max_history_points,
             lim.max_output_points,
@@ -167,6 +171,21 @@ def _options(options: Sequence[tuple[str, Any]] | None) -> list[tuple[str, Any]]
     return list(merged.items())
 
 
+Certificates = bytes | str | Path
+
+
+def _credentials(tls: bool, root_certificates: Certificates | None) -> grpc.ChannelCredentials | None:
+    """TLS credentials, or None for a plain-text channel."""
+    if root_certificates is None:
+        return grpc.ssl_channel_credentials() if tls else None
+    pem = root_certificates if isinstance(root_certificates, bytes) else Path(root_certificates).read_bytes()
+    return grpc.ssl_channel_credentials(root_certificates=pem)
+
+
+def _metadata(api_key: str | None) -> tuple[tuple[str, str], ...] | None:
+    return None if api_key is None else (("authorization", f"Bearer {api_key}"),)
+
+
 # Clients -----------------------------------------------------------------------------
 
 
@@ -180,13 +199,23 @@ class GrpcClient:
         timeout: float | None = DEFAULT_TIMEOUT,
         retry: Retry | None = None,
         options: Sequence[tuple[str, Any]] | None = None,
+        api_key: str | None = None,
+        tls: bool = False,
+        root_certificates: Certificates | None = None,
         channel: grpc.Channel | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = Retry() if retry is None else retry
+        self._metadata = _metadata(api_key)
         self._owns_channel = channel is None
-        self._channel = grpc.insecure_channel(target, options=_options(options)) if channel is None else channel
+        if channel is None:
+            credentials = _credentials(tls, root_certificates)
+            if credentials is None:
+                channel = grpc.insecure_channel(target, options=_options(options))
+            else:
+                channel = grpc.secure_channel(target, credentials, options=_options(options))
+        self._channel = channel
         self._stub = pb_grpc.PredictorStub(self._channel)
 
     def __enter__(self) -> GrpcClient:
@@ -202,7 +231,7 @@ class GrpcClient:
     def _unary(self, method: Any, request: Any, timeout: float | None) -> Any:
         for attempt in range(1, self.retry.attempts + 1):
             try:
-                return method(request, timeout=self.timeout if timeout is None else timeout)
+                return method(request, timeout=self.timeout if timeout is None else timeout, metadata=self._metadata)
             except grpc.RpcError as exc:
                 error = _rpc_error(exc)
                 if not _retryable(error) or attempt == self.retry.attempts:
@@ -225,7 +254,7 @@ class GrpcClient:
         snapshot)`` pairs. The iterator is read on gRPC's own thread, so it may block
         (waiting for the next perception tick). A failure of the whole stream raises.
         """
-        call = self._stub.StreamPredict(_stream_messages(snapshots), timeout=timeout)
+        call = self._stub.StreamPredict(_stream_messages(snapshots), timeout=timeout, metadata=self._metadata)
         try:
             for message in call:
                 yield _reply(message)
@@ -254,13 +283,23 @@ class AsyncGrpcClient:
         timeout: float | None = DEFAULT_TIMEOUT,
         retry: Retry | None = None,
         options: Sequence[tuple[str, Any]] | None = None,
+        api_key: str | None = None,
+        tls: bool = False,
+        root_certificates: Certificates | None = None,
         channel: grpc.aio.Channel | None = None,
     ) -> None:
         self.target = target
         self.timeout = timeout
         self.retry = Retry() if retry is None else retry
+        self._metadata = _metadata(api_key)
         self._owns_channel = channel is None
-        self._channel = grpc.aio.insecure_channel(target, options=_options(options)) if channel is None else channel
+        if channel is None:
+            credentials = _credentials(tls, root_certificates)
+            if credentials is None:
+                channel = grpc.aio.insecure_channel(target, options=_options(options))
+            else:
+                channel = grpc.aio.secure_channel(target, credentials, options=_options(options))
+        self._channel = channel
         self._stub = pb_grpc.PredictorStub(self._channel)
 
     async def __aenter__(self) -> AsyncGrpcClient:
@@ -276,7 +315,9 @@ class AsyncGrpcClient:
     async def _unary(self, method: Any, request: Any, timeout: float | None) -> Any:
         for attempt in range(1, self.retry.attempts + 1):
             try:
-                return await method(request, timeout=self.timeout if timeout is None else timeout)
+                return await method(
+                    request, timeout=self.timeout if timeout is None else timeout, metadata=self._metadata
+                )
             except grpc.RpcError as exc:
                 error = _rpc_error(exc)
                 if not _retryable(error) or attempt == self.retry.attempts:
@@ -304,7 +345,7 @@ class AsyncGrpcClient:
                 request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
                 yield pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot))
 
-        call = self._stub.StreamPredict(messages(), timeout=timeout)
+        call = self._stub.StreamPredict(messages(), timeout=timeout, metadata=self._metadata)
         try:
             async for message in call:
                 yield _reply(message)

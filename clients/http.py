@@ -6,15 +6,19 @@
 
 Both take the same keyword-only options: ``timeout`` (seconds or an ``httpx.Timeout``),
 ``retry`` (a `Retry`: 503s and refused connections are retried with backoff),
-``headers``, and ``transport``, the seam that lets tests answer without a network
+``headers``, ``api_key`` (sent as ``Authorization: Bearer <key>``), ``root_certificates``
+(the PEM file of the CA to trust for an ``https://`` URL; without it the system's CAs),
+and ``transport``, the seam that lets tests answer without a network
 (``httpx.MockTransport``). Errors are those of `clients.errors`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import ssl
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -82,6 +86,17 @@ def _timeout(value: float | httpx.Timeout | None) -> httpx.Timeout:
     return value if isinstance(value, httpx.Timeout) else httpx.Timeout(value)
 
 
+def _headers(headers: Mapping[str, str] | None, api_key: str | None) -> dict[str, str]:
+    out = dict(headers or {})
+    if api_key is not None:
+        out["Authorization"] = f"Bearer {api_key}"
+    return out
+
+
+def _verify(root_certificates: str | Path | None) -> ssl.SSLContext | bool:
+    return True if root_certificates is None else ssl.create_default_context(cafile=str(root_certificates))
+
+
 class _Base:
     def __init__(self, retry: Retry | None) -> None:
         self.retry = Retry() if retry is None else retry
@@ -101,10 +116,18 @@ class Client(_Base):
         timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT,
         retry: Retry | None = None,
         headers: Mapping[str, str] | None = None,
+        api_key: str | None = None,
+        root_certificates: str | Path | None = None,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         super().__init__(retry)
-        self._http = httpx.Client(base_url=base_url, timeout=_timeout(timeout), headers=headers, transport=transport)
+        self._http = httpx.Client(
+            base_url=base_url,
+            timeout=_timeout(timeout),
+            headers=_headers(headers, api_key),
+            verify=_verify(root_certificates),
+            transport=transport,
+        )
 
     def __enter__(self) -> Client:
         return self
@@ -176,11 +199,17 @@ class AsyncClient(_Base):
         timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT,
         retry: Retry | None = None,
         headers: Mapping[str, str] | None = None,
+        api_key: str | None = None,
+        root_certificates: str | Path | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
     ) -> None:
         super().__init__(retry)
         self._http = httpx.AsyncClient(
-            base_url=base_url, timeout=_timeout(timeout), headers=headers, transport=transport
+            base_url=base_url,
+            timeout=_timeout(timeout),
+            headers=_headers(headers, api_key),
+            verify=_verify(root_certificates),
+            transport=transport,
         )
 
     async def __aenter__(self) -> AsyncClient:

@@ -4,6 +4,7 @@
 
     ServiceError                    HTTP   gRPC
     ├── InvalidInput(field, reason)  422   INVALID_ARGUMENT
+    ├── Unauthenticated              401   UNAUTHENTICATED      (no valid API key)
     ├── PayloadTooLarge              413   RESOURCE_EXHAUSTED
     ├── Overloaded                   503   RESOURCE_EXHAUSTED   (queue full: retry later)
     ├── Unavailable                  503   UNAVAILABLE
@@ -39,6 +40,10 @@ class InvalidInput(ServiceError):
         super().__init__(f"{field}: {reason}")
         self.field = field
         self.reason = reason
+
+
+class Unauthenticated(ServiceError):
+    code = "unauthenticated"
 
 
 class PayloadTooLarge(ServiceError):

@@ -21,6 +21,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from model.graph import Agent
+from service.auth import ApiKeys, api_keys
 from service.errors import (
     DeadlineExceeded,
     InvalidInput,
@@ -159,6 +160,7 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         self.settings = settings
         self.predictor = predictor
         self.metrics = predictor.metrics
+        self._streams = 0  # StreamPredict calls open now
 
     async def _predict(self, request: pb.PredictRequest, context: grpc.aio.ServicerContext) -> pb.PredictResponse:
         """Raises ServiceError; the callers map it."""
@@ -213,6 +215,22 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         share a batch; answers go out strictly in request order. A bad snapshot gets an error
         answer and the stream goes on; once the server drains (SIGTERM), the next snapshot
         ends the stream with UNAVAILABLE, after the answers already being computed."""
+        limit = self.settings.grpc_max_streams
+        if self._streams >= limit:
+            self.metrics.observe_request("grpc_stream", "RESOURCE_EXHAUSTED", 0.0)
+            await context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED, f"too many open streams: at most {limit} at once; retry later"
+            )
+        self._streams += 1
+        try:
+            async for response in self._stream(request_iterator, context):
+                yield response
+        finally:
+            self._streams -= 1
+
+    async def _stream(
+        self, request_iterator: AsyncIterator[pb.StreamPredictRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.StreamPredictResponse]:
         window = asyncio.Semaphore(self.settings.stream_max_in_flight)
         answers: asyncio.Queue[asyncio.Task | None] = asyncio.Queue()
 
@@ -271,9 +289,50 @@ def add_servicer(servicer: PredictorServicer, server: grpc.aio.Server) -> None:
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
 
+class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
+    """``nhuman.v1.Predictor`` calls need the metadata ``authorization: Bearer <key>``; health and
+    reflection stay open. A refused call ends with UNAUTHENTICATED before its handler runs."""
+
+    def __init__(self, keys: ApiKeys, metrics: Any) -> None:
+        self._keys = keys
+        self._metrics = metrics
+        self._prefix = f"/{SERVICE_NAME}/"
+
+    async def intercept_service(self, continuation: Any, details: grpc.HandlerCallDetails) -> Any:
+        handler = await continuation(details)
+        if handler is None or not details.method.startswith(self._prefix):
+            return handler
+        metadata = {k: v for k, v in (details.invocation_metadata or ()) if isinstance(v, str)}
+        why = self._keys.check(metadata.get("authorization"))
+        if why is None:
+            return handler
+        transport = "grpc_stream" if handler.request_streaming else "grpc"
+        self._metrics.observe_request(transport, "UNAUTHENTICATED", 0.0)
+        return _refusal(handler, why)
+
+
+def _refusal(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    """A handler of the same kind as ``handler`` that ends the call with UNAUTHENTICATED."""
+
+    async def refuse(request: Any, context: grpc.aio.ServicerContext) -> None:
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+    codec = {"request_deserializer": handler.request_deserializer, "response_serializer": handler.response_serializer}
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(refuse, **codec)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(refuse, **codec)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(refuse, **codec)
+    return grpc.unary_unary_rpc_method_handler(refuse, **codec)
+
+
 def create_grpc_server(settings: Settings, predictor: Predictor) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
-    """An unstarted grpc.aio server with the predictor, health and reflection services."""
+    """An unstarted grpc.aio server with the predictor, health and reflection services (and the
+    API key check when keys are configured; raises `service.auth.ConfigError` if they cannot be used)."""
+    keys = api_keys(settings)
     server = grpc.aio.server(
+        interceptors=[ApiKeyInterceptor(keys, predictor.metrics)] if keys is not None else None,
         options=[
             ("grpc.max_receive_message_length", settings.grpc_max_receive_bytes),
             ("grpc.max_send_message_length", settings.grpc_max_send_bytes),

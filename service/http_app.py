@@ -27,6 +27,7 @@ from starlette.requests import ClientDisconnect
 
 from model.graph import MAX_COORDINATE, Agent
 from service import schemas
+from service.auth import CHALLENGE, INVALID, api_keys
 from service.errors import (
     DeadlineExceeded,
     InvalidInput,
@@ -34,6 +35,7 @@ from service.errors import (
     Overloaded,
     PayloadTooLarge,
     ServiceError,
+    Unauthenticated,
     Unavailable,
 )
 from service.metrics import CONTENT_TYPE
@@ -43,6 +45,7 @@ from service.settings import Settings
 # The one mapping of the error tree to HTTP (most specific class first).
 HTTP_STATUS: dict[type[ServiceError], int] = {
     InvalidInput: 422,
+    Unauthenticated: 401,
     PayloadTooLarge: 413,
     Overloaded: 503,
     Unavailable: 503,
@@ -80,6 +83,9 @@ def error_response(error: ServiceError) -> Response:
         body["reason"] = error.reason
     status = http_status(error)
     headers = {"Retry-After": "1"} if status == 503 else None
+    if status == 401:
+        invalid = ', error="invalid_token"' if error.message == INVALID else ""
+        headers = {"WWW-Authenticate": CHALLENGE + invalid}
     return _json(body, status, headers)
 
 
@@ -199,7 +205,19 @@ _ERRORS = {
 
 
 def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
-    """The HTTP app over ``predictor``. Starts (and stops) the predictor only if nobody else did."""
+    """The HTTP app over ``predictor``. Starts (and stops) the predictor only if nobody else did.
+
+    Raises `service.auth.ConfigError` if the API key settings cannot be used."""
+    keys = api_keys(settings)
+
+    def authorize(request: Request) -> None:
+        """Raises Unauthenticated unless the request carries a configured key (when keys are set)."""
+        if keys is not None and (why := keys.check(request.headers.get("authorization"))) is not None:
+            raise Unauthenticated(why)
+
+    errors = dict(_ERRORS)
+    if keys is not None:
+        errors[401] = {"model": schemas.ErrorBody, "description": "No valid API key (Authorization: Bearer)."}
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -236,7 +254,7 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         "/predict",
         summary="Predict the futures of every agent of a scene snapshot",
         response_model=schemas.PredictResponse,
-        responses=_ERRORS,
+        responses=errors,
         openapi_extra={
             "requestBody": {
                 "required": True,
@@ -247,6 +265,7 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
     async def predict(request: Request) -> Response:
         received = time.monotonic()
         try:
+            authorize(request)  # before the body is read
             body = await _read_body(request, settings.max_body_bytes)
             query = to_query(body)
             prediction = await _unless_disconnected(request, predictor.predict(query, received=received))
@@ -287,9 +306,13 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         "/model",
         summary="The served model and the request limits",
         response_model=schemas.ModelInfo,
-        responses={503: {"model": schemas.ErrorBody, "description": "The model is not loaded (yet)."}},
+        responses={
+            503: {"model": schemas.ErrorBody, "description": "The model is not loaded (yet)."},
+            **({401: errors[401]} if keys is not None else {}),
+        },
     )
-    async def model_info() -> Response:
+    async def model_info(request: Request) -> Response:
+        authorize(request)
         return _json(predictor.info())
 
     @app.get(
@@ -319,6 +342,10 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
                 node_types=None if config is None else config.node_types,
             )
         )
+        if keys is not None:  # Swagger UI's "Authorize" button, and what a fuzzer must send
+            schema["components"]["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+            for path, method in (("/predict", "post"), ("/model", "get")):
+                schema["paths"][path][method]["security"] = [{"bearer": []}]
         if ready:
             app.openapi_schema = schema
         return schema

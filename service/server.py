@@ -23,8 +23,10 @@ import socket
 import time
 from collections.abc import Iterator
 
+import grpc
 import uvicorn
 
+from service.auth import api_keys, tls_files
 from service.grpc_app import create_grpc_server, set_serving
 from service.http_app import create_app
 from service.predictor import Predictor
@@ -59,7 +61,10 @@ def _bind(host: str, port: int) -> socket.socket:
 
 class Server:
     def __init__(self, settings: Settings, predictor: Predictor | None = None) -> None:
+        """Raises `service.auth.ConfigError` if the key or certificate settings cannot be used."""
         self.settings = settings
+        self._tls = tls_files(settings)  # read once, checked to be a certificate and its key
+        api_keys(settings)  # fail here, before anything listens
         self.predictor = predictor or Predictor(settings)
         self.http_port: int | None = None
         self.grpc_port: int | None = None
@@ -74,7 +79,12 @@ class Server:
         await self.predictor.start()
         self._grpc, self._health = create_grpc_server(s, self.predictor)
         await set_serving(self._health, False)
-        self.grpc_port = self._grpc.add_insecure_port(f"{s.host}:{s.grpc_port}")
+        address = f"{s.host}:{s.grpc_port}"
+        if self._tls is None:
+            self.grpc_port = self._grpc.add_insecure_port(address)
+        else:
+            cert, key = self._tls
+            self.grpc_port = self._grpc.add_secure_port(address, grpc.ssl_server_credentials([(key, cert)]))
         if self.grpc_port == 0:
             raise OSError(f"cannot listen for gRPC on {s.host}:{s.grpc_port}")
         await self._grpc.start()
@@ -88,6 +98,8 @@ class Server:
             timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
             limit_concurrency=None,
             timeout_keep_alive=30,
+            ssl_certfile=s.tls_cert_file if self._tls is not None else None,
+            ssl_keyfile=s.tls_key_file if self._tls is not None else None,
         )
         self._http = _Uvicorn(config)
         self._http_task = asyncio.create_task(self._http.serve(sockets=[sock]), name="nhuman-http")

@@ -11,7 +11,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -71,8 +71,11 @@ class Settings(BaseSettings):
     # gRPC message sizes in bytes.
     grpc_max_receive_bytes: int = Field(4 * 1024 * 1024, ge=1024)
     grpc_max_send_bytes: int = Field(64 * 1024 * 1024, ge=1024)
-    # Concurrent gRPC RPCs (streams included) before RESOURCE_EXHAUSTED.
+    # Concurrent gRPC RPCs (streams, health checks and reflection included) before RESOURCE_EXHAUSTED.
     grpc_max_concurrent_rpcs: int = Field(1024, ge=1)
+    # Open StreamPredict streams before a new one gets RESOURCE_EXHAUSTED (a stream lives as long
+    # as its robot; this keeps room for unary calls within grpc_max_concurrent_rpcs).
+    grpc_max_streams: int = Field(256, ge=1)
     # Requests of one gRPC stream being predicted at once (the rest wait: backpressure).
     stream_max_in_flight: int = Field(8, ge=1)
 
@@ -98,6 +101,16 @@ class Settings(BaseSettings):
     # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold).
     malloc_mmap_threshold: int = Field(256 * 1024, ge=0)
 
+    # Who may call (service/auth.py) ---------------------------------------------------
+    # API keys, separated by commas or whitespace; with any key (here or in the file) /predict,
+    # /model and the nhuman.v1.Predictor RPCs need "Authorization: Bearer <key>". Never logged.
+    api_keys: SecretStr | None = None
+    # A file of API keys, one per line ("#" starts a comment line); read at start.
+    api_keys_file: Path | None = None
+    # PEM certificate (chain) and private key: both set, HTTP and gRPC speak TLS only.
+    tls_cert_file: Path | None = None
+    tls_key_file: Path | None = None
+
     # Lifecycle -------------------------------------------------------------------
     # On SIGTERM: seconds in-flight requests get to finish before the process exits.
     shutdown_grace_s: float = Field(10.0, ge=0.0)
@@ -106,4 +119,6 @@ class Settings(BaseSettings):
     def _consistent(self) -> Settings:
         if self.default_samples > self.max_samples:
             raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
         return self

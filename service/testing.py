@@ -35,7 +35,8 @@ class RunningServer:
 
     @property
     def http_url(self) -> str:
-        return f"http://{self.server.settings.host}:{self.server.http_port}"
+        scheme = "https" if self.server.settings.tls_cert_file is not None else "http"
+        return f"{scheme}://{self.server.settings.host}:{self.server.http_port}"
 
     @property
     def grpc_target(self) -> str:
@@ -116,13 +117,10 @@ class InstrumentedModel:
         self._model = load(path)
         return self
 
-    @property
-    def config(self) -> Any:
-        return self._model.config
-
-    @property
-    def metadata(self) -> dict[str, Any]:
-        return self._model.metadata
+    def __getattr__(self, name: str) -> Any:  # config, metadata, ...: the wrapped model's
+        if name.startswith("_") or self._model is None:
+            raise AttributeError(name)
+        return getattr(self._model, name)
 
     @property
     def requests_run(self) -> int:
@@ -166,6 +164,44 @@ def export_test_model(path: str | Path, *, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     export(NHumanModel(ModelConfig()), path, name="test", version="0")
     return Path(path)
+
+
+def make_test_certificate(folder: str | Path, *, days: int = 1) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 and localhost and its key, made now (needs the
+    ``cryptography`` dev dependency): ``(cert.pem, key.pem)``; the certificate is its own CA."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    folder = Path(folder)
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "nhuman test")])
+    now = datetime.datetime.now(datetime.UTC)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(
+            x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False,
+        )
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
+    cert_path, key_path = folder / "cert.pem", folder / "key.pem"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
+    return cert_path, key_path
 
 
 def scene_body(
