@@ -81,6 +81,7 @@ def test_keys_come_from_the_variable_and_the_file_together(artifact: Path, keys_
         (f"Bearer {ENV_KEY[:-1]}", auth.INVALID),
         (f"Bearer {ENV_KEY} extra", auth.MISSING),
     ],
+    ids=["none", "empty", "basic", "no_scheme", "no_key", "wrong", "longer", "shorter", "extra_word"],
 )
 def test_anything_but_a_bearer_header_with_a_configured_key_is_refused(header: str | None, why: str) -> None:
     assert ApiKeys([ENV_KEY, FILE_KEY]).check(header) == why
@@ -108,6 +109,7 @@ def test_a_key_is_compared_with_every_configured_key_in_constant_time(monkeypatc
         ("# only a comment\n\n", "holds no key"),
         ("good-key\nbad key with spaces\n", "line 2: a key is printable ASCII without spaces"),
     ],
+    ids=["no_key", "key_with_spaces"],
 )
 def test_a_bad_keys_file_stops_the_server_naming_the_line_never_the_key(
     artifact: Path, tmp_path: Path, text: str, message: str
