@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint bench proto clean image-test
+.PHONY: install run test lint bench fuzz proto clean image-test
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,12 @@ test: lint
 bench: $(STAMP)
 	$(PY) benchmarks/model_bench.py
 	$(PY) benchmarks/service_bench.py
+	$(PY) benchmarks/load_bench.py
+
+# Thousands of fuzz cases (schemathesis on the HTTP API, hypothesis on gRPC decoding); the
+# test suite runs a few hundred of each.
+fuzz: $(STAMP)
+	$(PY) benchmarks/fuzz.py
 
 # gRPC code in service/gen/ from proto/ (grpc_tools.protoc; tests/test_service_proto.py checks it is current).
 proto: $(STAMP)
