@@ -152,6 +152,9 @@ class GatedModel:
         self.fail_next = False
         self.metadata, self.config = inner.metadata, inner.config
 
+    def __getattr__(self, name: str):  # anything else the predictor asks of a model (precision, ...)
+        return getattr(self.inner, name)
+
     def predict(self, requests):
         self.entered.set()
         if not self.gate.wait(30):
