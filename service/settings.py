@@ -47,9 +47,11 @@ class Settings(BaseSettings):
     # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
     torch_threads: int = Field(1, ge=0)
     # The decoder's recurrent matmul: float32, bfloat16, or auto (bfloat16 where the CPU has
-    # it natively: AVX-512 BF16 or AMX). Accuracy on held-out data is the same within seed
-    # noise and the model is ~25% faster (benchmarks/results/precision.md).
-    precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    # it natively: AVX-512 BF16 or AMX). bfloat16 is ~25% faster with the same accuracy on
+    # held-out data (benchmarks/results/precision.md), but bfloat16 rounding magnifies the
+    # float32 last-bit differences of other batch sizes: a scene's samples then move by ~mm
+    # with the scenes it is batched with. float32 keeps "same seed, same answer" under load.
+    precision: Literal["auto", "float32", "bfloat16"] = "float32"
 
     # Limits of one request -------------------------------------------------------
     # Agents per request, the conditioning agent included.
@@ -99,7 +101,9 @@ class Settings(BaseSettings):
     malloc_arena_max: int = Field(2, ge=0)
     # Allocations above this many bytes are mmapped and returned on free, so a large batch
     # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold).
-    malloc_mmap_threshold: int = Field(256 * 1024, ge=0)
+    # Not lower: every mmapped tensor costs its page faults on each use, and at 256 KiB the
+    # decoder's per-step tensors of a standard scene (~400 KB) cost ~2,000 faults, ~2 ms, a scene.
+    malloc_mmap_threshold: int = Field(4 * 1024 * 1024, ge=0)
 
     # Who may call (service/auth.py) ---------------------------------------------------
     # API keys, separated by commas or whitespace; with any key (here or in the file) /predict,
