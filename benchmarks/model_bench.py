@@ -46,7 +46,14 @@ def predictors() -> dict[str, ScenePredictor]:
     torch.manual_seed(0)
     config = ModelConfig()
     model = NHumanModel(config).eval()
-    return {"eager": ScenePredictor(model, config), "torchscript": ScenePredictor(script(model), config)}
+    scripted = script(model)
+    return {
+        "eager": ScenePredictor(model, config),
+        "torchscript": ScenePredictor(scripted, config),
+        # The same scripted network with its decoder matmul in bfloat16 (NHUMAN_PRECISION=bfloat16,
+        # or auto where the CPU has native bfloat16); its accuracy: benchmarks/results/precision.md.
+        "torchscript_bf16": ScenePredictor(script(model), config, precision="bfloat16"),
+    }
 
 
 def request(n: int, output: str, seed: int = 0) -> Request:
@@ -163,7 +170,7 @@ def main() -> None:
     results = []
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
     header = (
-        f"{'agents':>6} {'nodes+edges':>11} {'output':>11} {'backend':>11} {'p50 ms':>8} {'p90 ms':>8} {'net p50':>8}"
+        f"{'agents':>6} {'nodes+edges':>11} {'output':>11} {'backend':>16} {'p50 ms':>8} {'p90 ms':>8} {'net p50':>8}"
     )
     print(header)
     for n in SIZES:
@@ -191,7 +198,7 @@ def main() -> None:
                 results.append(row)
                 net_s = f"{net:8.2f}" if net is not None else f"{'-':>8}"
                 print(
-                    f"{n:>6} {nodes + edges:>11} {output:>11} {backend:>11} {row['p50_ms']:8.2f} "
+                    f"{n:>6} {nodes + edges:>11} {output:>11} {backend:>16} {row['p50_ms']:8.2f} "
                     f"{row['p90_ms']:8.2f} {net_s}"
                 )
 
@@ -211,6 +218,15 @@ def main() -> None:
         ),
     }
     profile = profile_standard(preds["torchscript"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the service's default: the other core runs the event loop
+    one_thread = {}
+    for backend in ("torchscript", "torchscript_bf16"):
+        req = request(10, "20")
+        one_thread[backend] = float(
+            np.percentile(time_calls(lambda p=preds[backend], r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
+        )
+    torch.set_num_threads(threads)
     standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
     ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
     fit_time = linear_fit(np.array([r["nodes"] + r["edges"] for r in ts]), np.array([r["p50_ms"] for r in ts]))
@@ -228,8 +244,13 @@ def main() -> None:
             "torchscript_p50_ms": standard["torchscript"]["p50_ms"],
             "eager_p50_ms": standard["eager"]["p50_ms"],
             "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
+            "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
+            "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
+            "one_thread_p50_ms": one_thread,
+            "bf16_native": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
+            "speedup_vs_paper_bf16": PAPER_SECONDS * 1e3 / standard["torchscript_bf16"]["p50_ms"],
             "goal_ms": 5.0,
         },
         "time_fit_vs_nodes_plus_edges": fit_time,
@@ -259,13 +280,20 @@ def write_markdown(s: dict) -> None:
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
-        "| backend | p50 ms | network p50 ms | vs paper's 0.25 s |",
-        "|---|---:|---:|---:|",
-        f"| TorchScript | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
-        f"{std['speedup_vs_paper']:.0f}x faster |",
-        f"| eager | {std['eager_p50_ms']:.2f} | - | {PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster |",
+        f"| backend | p50 ms ({m['threads']} threads) | network p50 ms | vs paper's 0.25 s | p50 ms, 1 thread |",
+        "|---|---:|---:|---:|---:|",
+        f"| TorchScript, float32 | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
+        f"{std['speedup_vs_paper']:.0f}x faster | {std['one_thread_p50_ms']['torchscript']:.2f} |",
+        f"| TorchScript, bfloat16 decoder matmul | {std['torchscript_bf16_p50_ms']:.2f} | "
+        f"{std['torchscript_bf16_network_p50_ms']:.2f} | {std['speedup_vs_paper_bf16']:.0f}x faster | "
+        f"{std['one_thread_p50_ms']['torchscript_bf16']:.2f} |",
+        f"| eager, float32 | {std['eager_p50_ms']:.2f} | - | "
+        f"{PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster | - |",
         "",
-        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms.",
+        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
+        f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
+        "is the same within seed noise, but samples move by ~mm with their batch company: "
+        "[precision.md](precision.md)).",
         "",
         "## All sizes",
         "",
