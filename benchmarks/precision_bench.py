@@ -7,7 +7,7 @@ once per precision, and runs the split's held-out test scene through
 `ScenePredictor.predict` with the same seeds: best-of-20 and most-likely ADE/FDE per
 seed, and the mean and spread over seeds. Then the time of the standard scene
 (10 agents + conditioning agent, 20 samples, horizon 12) at 1 and 2 threads. bfloat16
-is an inference option (``NHUMAN_PRECISION``); this is the evidence for its default.
+is an inference option (``NHUMAN_PRECISION``, float32 by default); this is what it costs.
 Writes benchmarks/results/precision.{json,md}. ``DATA`` is the folder of the ETH/UCY
 files (see training/README.md); nothing here reads it except this script.
 """
@@ -128,6 +128,11 @@ def main() -> None:
         cells = [f"{acc['mean'][k]:.4f} ± {acc['std'][k]:.4f}" for k in keys]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
+        "",
+        "Most-likely futures are deterministic, so their spread over seeds is 0. The service's default stays "
+        "float32: bfloat16 rounding magnifies the last-bit float32 differences between batch sizes, so under "
+        "bfloat16 a scene's samples move by ~mm with the scenes it is batched with "
+        "(`tests/test_service_load.py`), where float32 keeps them within 1e-4 m.",
         "",
         "Standard scene (10 agents + conditioning agent, 20 samples, horizon 12), `ScenePredictor.predict`:",
         "",
