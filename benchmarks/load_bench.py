@@ -111,7 +111,10 @@ class RssSampler:
         rss = np.array([s[1] for s in self.samples])
         first, last = rss[done <= 1000], rss[done >= total - 1000]
         after = done >= 1000
-        slope = float(np.polyfit(done[after] / 1000.0, rss[after], 1)[0]) if after.sum() >= 3 else float("nan")
+
+        def slope(mask: np.ndarray) -> float:
+            return float(np.polyfit(done[mask] / 1000.0, rss[mask], 1)[0]) if mask.sum() >= 3 else float("nan")
+
         return {
             "requests": total,
             "samples": len(self.samples),
@@ -119,7 +122,8 @@ class RssSampler:
             "last_1000_mean_mb": float(last.mean()),
             "min_mb": float(rss.min()),
             "max_mb": float(rss.max()),
-            "slope_mb_per_1000_requests": slope,
+            "slope_mb_per_1000_requests": slope(after),
+            "slope_second_half_mb_per_1000_requests": slope(done >= total / 2),
             "peak_vmhwm_mb": self.server.rss_mb("VmHWM"),
         }
 
@@ -148,6 +152,7 @@ def main() -> None:
     parser.add_argument("--memory-clients", type=int, default=32)
     parser.add_argument("--overload-queue-max", type=int, default=4)
     parser.add_argument("--precision", default=None, help="NHUMAN_PRECISION of the servers (default: theirs)")
+    parser.add_argument("--out", default="load", help="results file name: benchmarks/results/OUT.md and OUT.json")
     parser.add_argument("--scale", type=float, default=1.0, help="scales the requests of the level and overload runs")
     args = parser.parse_args()
     scenes = load_scenes()
@@ -219,13 +224,13 @@ def main() -> None:
         "first_errors": errors[:20],
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "load.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (RESULTS / f"{args.out}.json").write_text(json.dumps(summary, indent=1) + "\n")
     head = (
         "| run | clients | requests | ok | 503 / RESOURCE_EXHAUSTED | other answer | errors | p50 ms | p99 ms "
         "| ok answers/s |"
     )
     lines = [
-        "# Load test (`benchmarks/load_bench.py`)",
+        "# Load test (`benchmarks/load_bench.py" + "".join(f" {a}" for a in sys.argv[1:]) + "`)",
         "",
         f"Machine: {summary['machine']}; 1-minute load average before / after: {load_before[0]:.2f} / "
         f"{load_after[0]:.2f} (2 cores shared with other work). Server: `python -m service serve`, "
@@ -244,7 +249,8 @@ def main() -> None:
         f"Memory over {memory['requests']} requests at {args.memory_clients} clients (server VmRSS sampled every "
         f"0.1 s, {memory['samples']} samples): first 1000 requests {memory['first_1000_mean_mb']:.1f} MB, last 1000 "
         f"{memory['last_1000_mean_mb']:.1f} MB, slope after the first 1000 "
-        f"{memory['slope_mb_per_1000_requests']:+.3f} MB per 1000 requests (range {memory['min_mb']:.1f}-"
+        f"{memory['slope_mb_per_1000_requests']:+.3f} MB per 1000 requests, over the second half "
+        f"{memory['slope_second_half_mb_per_1000_requests']:+.3f} (range {memory['min_mb']:.1f}-"
         f"{memory['max_mb']:.1f} MB; peak VmHWM {memory['peak_vmhwm_mb']:.1f} MB).",
         "",
         "Other answer: a well-formed answer whose numbers differ from the same server's unloaded answer to the "
@@ -257,7 +263,7 @@ def main() -> None:
         f"Server exit codes after SIGTERM: {exit_code}, {overload_exit}.",
         "",
     ]
-    (RESULTS / "load.md").write_text("\n".join(lines))
+    (RESULTS / f"{args.out}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     sys.exit(1 if error_count or mismatch_count else 0)
 
