@@ -150,6 +150,40 @@ def test_a_scene_predicts_the_same_alone_or_batched_with_others():
             np.testing.assert_array_equal(x.latent, y.latent)
 
 
+def test_scripted_a_scene_predicts_the_same_alone_or_batched_to_float_rounding():
+    """A scene batched with others gets its answer to float rounding, not bit for bit: BLAS
+    picks other kernels for other matrix widths (MKL: below 12 columns), whose sums round
+    differently in the last bit. Alone, the same request and seed give the same bits."""
+    predictor = ScenePredictor(script(make_model()), CFG)
+    scenes = [crowd(4, seed=1), crowd(7, seed=2, plans=2), crowd(2, seed=3), crowd(10, seed=4)]
+    requests = [Request(s, num_samples=5 + 4 * i, seed=10 + i) for i, s in enumerate(scenes)]
+    for mode in (False, True):
+        reqs = [Request(r.scene, num_samples=r.num_samples, seed=r.seed, most_likely=mode) for r in requests]
+        together = predictor.predict(reqs)
+        for request, joint in zip(reqs, together, strict=True):
+            [alone], [again] = predictor.predict([request]), predictor.predict([request])
+            for x, y, z in zip(alone.predictions, joint.predictions, again.predictions, strict=True):
+                np.testing.assert_allclose(x.samples, y.samples, rtol=0, atol=1e-5)
+                np.testing.assert_array_equal(x.latent, y.latent)
+                np.testing.assert_array_equal(x.samples, z.samples)
+
+
+def test_the_sigmoid_only_cell_is_the_lstm_cell():
+    """_lstm_cell takes the cell pre-activation doubled (tanh(x) = 2 sigmoid(2x) - 1)."""
+    from model.network import _gate_scale, _lstm_cell
+
+    torch.manual_seed(0)
+    h = 16
+    gates = torch.randn(30, 4 * h) * 4.0
+    c = torch.randn(30, h)
+    i, f, o, g = gates.split(h, dim=1)
+    c_ref = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    h_ref = torch.sigmoid(o) * torch.tanh(c_ref)
+    h_new, c_new = _lstm_cell(gates * _gate_scale(h), c, h, 1)
+    torch.testing.assert_close(h_new, h_ref, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(c_new, c_ref, atol=1e-6, rtol=1e-5)
+
+
 def test_parameter_count_depends_on_types_not_on_nodes_or_edges():
     model = make_model()
     count = parameter_count(model)

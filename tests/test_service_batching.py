@@ -76,11 +76,17 @@ def arrays_of_proto(response: pb.PredictResponse) -> list[tuple[str, int | None,
     ]
 
 
-def assert_same(a: list, b: list) -> None:
+def assert_same(a: list, b: list, atol: float = 0.0) -> None:
+    """Same agents, plans and latents; samples equal (to ``atol`` metres)."""
     assert len(a) == len(b)
     for (ida, pa, sa, la), (idb, pb_, sb, lb) in zip(a, b, strict=True):
         assert (ida, pa, la) == (idb, pb_, lb)
-        np.testing.assert_array_equal(sa, sb)
+        np.testing.assert_allclose(sa, sb, rtol=0, atol=atol)
+
+
+# Batched with other scenes, a scene's numbers agree to float rounding, not bit for bit: BLAS
+# picks other kernels for other matrix widths (tests/test_model_network.py).
+BATCH_ROUNDING_M = 1e-5
 
 
 def batch_sizes(metrics_text: str) -> tuple[float, float]:
@@ -106,7 +112,7 @@ def test_batched_and_unbatched_answers_agree(batched: RunningServer, unbatched: 
     assert max(a["timing"]["batch_size"] for a in alone) == 1
     for x, y in zip(together, alone, strict=True):
         assert x["edges"] == y["edges"]
-        assert_same(arrays_of_json(x), arrays_of_json(y))
+        assert_same(arrays_of_json(x), arrays_of_json(y), atol=BATCH_ROUNDING_M)
 
 
 def test_http_grpc_unary_grpc_stream_and_the_predictor_give_the_same_numbers(
