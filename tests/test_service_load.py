@@ -26,9 +26,8 @@ def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def settings(artifact: Path, **changes: object) -> Settings:
     # Answers are compared with the unloaded reference to 1e-4 m, which holds for the float32
-    # decoder; a bfloat16 one depends on its batch company (tests/test_model_properties.py).
-    pinned = {"precision": "float32"} if "precision" in Settings.model_fields else {}
-    return Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, **pinned, **changes)
+    # decoder; a bfloat16 one depends on its batch company (the xfail test at the end).
+    return Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, precision="float32", **changes)
 
 
 @pytest.fixture(scope="module")
