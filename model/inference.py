@@ -10,8 +10,10 @@ two plans differ because of the plans, not because of the draw.
 
 from __future__ import annotations
 
+import itertools
 import secrets
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,7 @@ from model.config import ModelConfig
 from model.graph import GraphBatch, Scene, build_batch
 
 PRECISIONS = ("float32", "bfloat16")
+MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
 
 
 def native_bfloat16() -> bool:
@@ -72,11 +75,27 @@ class ScenePredictor:
         metadata: dict | None = None,
         *,
         precision: str = "float32",
+        decoder_threads: int = 1,
     ) -> None:
         self.network = network
         self.config = config
         self.metadata = metadata or {}
         self.set_precision(precision)
+        self._pool: ThreadPoolExecutor | None = None
+        self.set_decoder_threads(decoder_threads)
+
+    def set_decoder_threads(self, threads: int) -> None:
+        """Split the decoder's samples between this many threads (each at torch's intra-op
+        thread count; TorchScript releases the GIL), for calls with at least
+        ``MIN_PART_ROWS`` samples per thread. Samples never interact in the decoder, so the
+        answer is the same, to float rounding (narrower matrices); a given call's split is
+        fixed, so the same request alone still replays bit for bit. 1: one thread."""
+        if threads < 1:
+            raise ValueError(f"decoder_threads: must be at least 1, got {threads}")
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+        self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="nhuman-decoder") if threads > 1 else None
+        self.decoder_threads = threads
 
     def set_precision(self, precision: str) -> None:
         """ "float32" (default), "bfloat16" or "auto" for the decoder's recurrent matmul.
@@ -111,10 +130,31 @@ class ScenePredictor:
             else:
                 per_row = np.array([requests[s].num_samples for s in batch.row_scene], dtype=np.int64)
                 noise = self._noise(requests, batch, per_row, horizon)
-                positions, latent = self.network(*batch.network_inputs(), *noise)
+                positions, latent = self._sample(batch.network_inputs(), noise)
         positions = positions.numpy()
         latent = latent.numpy()
         return self._split(requests, batch, positions, latent, per_row)
+
+    def _sample(self, inputs: tuple[torch.Tensor, ...], noise: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+        sample_row, latent_noise, component_noise, gaussian_noise = noise
+        total = sample_row.shape[0]
+        parts = min(self.decoder_threads, total // MIN_PART_ROWS)
+        if parts <= 1 or self._pool is None or not hasattr(self.network, "decode_samples"):  # older artifacts
+            return self.network(*inputs, *noise)
+        x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
+        row_type = inputs[5]
+        bounds = [total * i // parts for i in range(parts + 1)]
+
+        def decode(a: int, b: int) -> torch.Tensor:
+            with torch.inference_mode():  # thread-local: the pool's threads need their own
+                return self.network.decode_samples(
+                    x, row_type, sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b]
+                )
+
+        first, *others = itertools.pairwise(bounds)
+        rest = [self._pool.submit(decode, a, b) for a, b in others]
+        positions = [decode(*first)] + [f.result() for f in rest]
+        return torch.cat(positions, dim=0), latent
 
     def _horizon(self, request: Request) -> int:
         return self.config.horizon if request.horizon is None else request.horizon

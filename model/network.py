@@ -461,18 +461,66 @@ class NHumanModel(nn.Module):
         (R, N_K, K_z) Gumbel (z by Gumbel-max); component_noise (R, S) uniform in
         [0, 1) (mixture component by inverse CDF); gaussian_noise (R, S, 2) standard
         normal. Returns positions (R, S, 2) in metres relative to each row's present
-        position, and the joint latent index (R,).
+        position, and the joint latent index (R,). The same as `sample_latent` then
+        `decode_samples` over all samples (callers may split the samples between threads).
         """
+        x, latent, start_action = self.sample_latent(
+            history,
+            history_mask,
+            neighbors,
+            neighbor_count,
+            edge_mask,
+            row_type,
+            plan,
+            plan_mask,
+            sample_row,
+            latent_noise,
+        )
+        positions = self.decode_samples(x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise)
+        return positions, latent
+
+    @torch.jit.export
+    def sample_latent(
+        self,
+        history: Tensor,
+        history_mask: Tensor,
+        neighbors: Tensor,
+        neighbor_count: Tensor,
+        edge_mask: Tensor,
+        row_type: Tensor,
+        plan: Tensor,
+        plan_mask: Tensor,
+        sample_row: Tensor,
+        latent_noise: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The encoders, then z ~ p(z|x) by Gumbel-max -> x (B, X), latent (R,), start action (R, 2)."""
         x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
         logits = self.prior_logits(x, row_type)  # (B, N_K, K_z)
         log_p = torch.log_softmax(logits, dim=-1)
         digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
         latent = (digits * self.latent_digits).sum(dim=-1)  # (R,)
-        start_action = history[:, -1, 2:4][sample_row]
+        return x, latent, history[:, -1, 2:4][sample_row]
+
+    @torch.jit.export
+    def decode_samples(
+        self,
+        x: Tensor,
+        row_type: Tensor,
+        sample_row: Tensor,
+        latent: Tensor,
+        start_action: Tensor,
+        component_noise: Tensor,
+        gaussian_noise: Tensor,
+    ) -> Tensor:
+        """Samples (any consecutive part of them) through the decoder -> positions (R, S, 2).
+
+        Samples never interact in the decoder, so parts give the answer of the whole
+        (to float rounding: the matrices are narrower).
+        """
         actions = self._decode_all(
             x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False
         )
-        return self._to_positions(actions), latent
+        return self._to_positions(actions)
 
     @torch.jit.export
     def most_likely(

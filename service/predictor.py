@@ -206,6 +206,7 @@ class Predictor:
             self._verify(Path(self.settings.model))
             model = self._loader(Path(self.settings.model))
             model.set_precision(self.settings.precision)
+            model.set_decoder_threads(self.settings.decoder_threads)
             self._model = model
             if self.settings.warmup:
                 self._warm_up(model)

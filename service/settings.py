@@ -46,6 +46,10 @@ class Settings(BaseSettings):
     # thread leaves the other core to the event loop (parsing, encoding) and avoids the
     # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
     torch_threads: int = Field(1, ge=0)
+    # Threads a model call's decoder samples are split between (each at torch_threads): 2 puts
+    # both cores on one scene (a standard scene ~25% faster), without the spin-wait of 2 torch
+    # threads; calls with fewer than 64 samples per thread stay on one.
+    decoder_threads: int = Field(2, ge=1, le=64)
     # The decoder's recurrent matmul: float32, bfloat16, or auto (bfloat16 where the CPU has
     # it natively: AVX-512 BF16 or AMX). bfloat16 is ~25% faster with the same accuracy on
     # held-out data (benchmarks/results/precision.md), but bfloat16 rounding magnifies the
