@@ -35,18 +35,20 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def tune_malloc(settings: Settings) -> None:
-    """Cap glibc malloc arenas and fix the mmap threshold (see the settings); no-op elsewhere."""
+    """Cap glibc malloc arenas, fix the mmap and trim thresholds (see the settings); no-op elsewhere."""
     if not sys.platform.startswith("linux"):
         return
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:
         return
-    m_mmap_threshold, m_arena_max = -3, -8  # <malloc.h>
+    m_trim_threshold, m_mmap_threshold, m_arena_max = -1, -3, -8  # <malloc.h>
     if settings.malloc_arena_max:
         libc.mallopt(m_arena_max, settings.malloc_arena_max)
     if settings.malloc_mmap_threshold:
         libc.mallopt(m_mmap_threshold, settings.malloc_mmap_threshold)
+    if settings.malloc_trim_threshold:
+        libc.mallopt(m_trim_threshold, settings.malloc_trim_threshold)
 
 
 async def serve(settings: Settings) -> None:

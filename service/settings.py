@@ -108,6 +108,10 @@ class Settings(BaseSettings):
     # Not lower: every mmapped tensor costs its page faults on each use, and at 256 KiB the
     # decoder's per-step tensors of a standard scene (~400 KB) cost ~2,000 faults, ~2 ms, a scene.
     malloc_mmap_threshold: int = Field(4 * 1024 * 1024, ge=0)
+    # Free memory kept at the top of the heap rather than returned to the OS (0: glibc's
+    # default). Fixing the mmap threshold pins this one at 128 KiB unless it is set too, and
+    # then each model step gives its memory back and faults it in again (~50% slower).
+    malloc_trim_threshold: int = Field(64 * 1024 * 1024, ge=0)
 
     # Who may call (service/auth.py) ---------------------------------------------------
     # API keys, separated by commas or whitespace; with any key (here or in the file) /predict,
