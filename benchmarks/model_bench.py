@@ -220,12 +220,18 @@ def main() -> None:
     profile = profile_standard(preds["torchscript"])
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the service's default: the other core runs the event loop
-    one_thread = {}
+    one_thread, split = {}, {}
+    req = request(10, "20")
     for backend in ("torchscript", "torchscript_bf16"):
-        req = request(10, "20")
+        predictor = preds[backend]
         one_thread[backend] = float(
-            np.percentile(time_calls(lambda p=preds[backend], r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
+            np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
         )
+        predictor.set_decoder_threads(2)  # the service's default: both cores, one torch thread each
+        split[backend] = float(
+            np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
+        )
+        predictor.set_decoder_threads(1)
     torch.set_num_threads(threads)
     standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
     ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
@@ -247,6 +253,7 @@ def main() -> None:
             "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
             "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
             "one_thread_p50_ms": one_thread,
+            "one_thread_two_decoder_threads_p50_ms": split,
             "bf16_native": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
@@ -280,15 +287,18 @@ def write_markdown(s: dict) -> None:
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
-        f"| backend | p50 ms ({m['threads']} threads) | network p50 ms | vs paper's 0.25 s | p50 ms, 1 thread |",
-        "|---|---:|---:|---:|---:|",
+        f"| backend | p50 ms ({m['threads']} torch threads) | network p50 ms | vs paper's 0.25 s | "
+        "p50 ms, 1 torch thread | p50 ms, 1 torch thread, decoder in 2 threads (the service's default) |",
+        "|---|---:|---:|---:|---:|---:|",
         f"| TorchScript, float32 | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
-        f"{std['speedup_vs_paper']:.0f}x faster | {std['one_thread_p50_ms']['torchscript']:.2f} |",
+        f"{std['speedup_vs_paper']:.0f}x faster | {std['one_thread_p50_ms']['torchscript']:.2f} | "
+        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f} |",
         f"| TorchScript, bfloat16 decoder matmul | {std['torchscript_bf16_p50_ms']:.2f} | "
         f"{std['torchscript_bf16_network_p50_ms']:.2f} | {std['speedup_vs_paper_bf16']:.0f}x faster | "
-        f"{std['one_thread_p50_ms']['torchscript_bf16']:.2f} |",
+        f"{std['one_thread_p50_ms']['torchscript_bf16']:.2f} | "
+        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} |",
         f"| eager, float32 | {std['eager_p50_ms']:.2f} | - | "
-        f"{PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster | - |",
+        f"{PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster | - | - |",
         "",
         f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
         f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
