@@ -243,6 +243,7 @@ class PredictorServicer(pb_grpc.PredictorServicer):
                 answers.put_nowait(None)
 
         reader = asyncio.ensure_future(read())
+        task: asyncio.Task | None = None
         try:
             while (task := await answers.get()) is not None:
                 try:
@@ -254,6 +255,8 @@ class PredictorServicer(pb_grpc.PredictorServicer):
             await reader  # re-raises a failed read
         finally:
             reader.cancel()
+            if task is not None:  # the answer awaited when the stream ended: closing the generator
+                task.cancel()  # (GeneratorExit at the await) does not cancel it, so its request would run
             while not answers.empty():
                 task = answers.get_nowait()
                 if task is not None:
