@@ -158,6 +158,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer runs (a smoke test of the script)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("N", "OUTPUT"), help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads of the sweep (1: one core, the service's setting)"
+    )
     args = parser.parse_args()
     if args.memory_probe:
         n, output = args.memory_probe
@@ -165,6 +168,7 @@ def main() -> None:
         return
 
     min_runs, min_s, max_runs = (5, 0.2, 20) if args.quick else (50, 1.5, 400)
+    torch.set_num_threads(args.threads)
     preds = predictors()
     config = preds["torchscript"].config
     results = []
@@ -219,14 +223,15 @@ def main() -> None:
     }
     profile = profile_standard(preds["torchscript"])
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the service's default: the other core runs the event loop
-    one_thread, split = {}, {}
+    two_threads, split = {}, {}
     req = request(10, "20")
     for backend in ("torchscript", "torchscript_bf16"):
         predictor = preds[backend]
-        one_thread[backend] = float(
+        torch.set_num_threads(2)  # torch's intra-op parallelism over both cores
+        two_threads[backend] = float(
             np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
         )
+        torch.set_num_threads(1)
         predictor.set_decoder_threads(2)  # the service's default: both cores, one torch thread each
         split[backend] = float(
             np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
@@ -252,8 +257,9 @@ def main() -> None:
             "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
             "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
             "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
-            "one_thread_p50_ms": one_thread,
+            "two_torch_threads_p50_ms": two_threads,
             "one_thread_two_decoder_threads_p50_ms": split,
+            "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split["torchscript"],
             "bf16_native": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
@@ -287,19 +293,21 @@ def write_markdown(s: dict) -> None:
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
-        f"| backend | p50 ms ({m['threads']} torch threads) | network p50 ms | vs paper's 0.25 s | "
-        "p50 ms, 1 torch thread | p50 ms, 1 torch thread, decoder in 2 threads (the service's default) |",
+        f"| backend | p50 ms ({m['threads']} torch thread(s)) | network p50 ms | vs paper's 0.25 s | "
+        "p50 ms, 2 torch threads | p50 ms, 1 torch thread, decoder in 2 threads (the service's default) |",
         "|---|---:|---:|---:|---:|---:|",
         f"| TorchScript, float32 | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
-        f"{std['speedup_vs_paper']:.0f}x faster | {std['one_thread_p50_ms']['torchscript']:.2f} | "
+        f"{std['speedup_vs_paper']:.0f}x faster | {std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
         f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f} |",
         f"| TorchScript, bfloat16 decoder matmul | {std['torchscript_bf16_p50_ms']:.2f} | "
         f"{std['torchscript_bf16_network_p50_ms']:.2f} | {std['speedup_vs_paper_bf16']:.0f}x faster | "
-        f"{std['one_thread_p50_ms']['torchscript_bf16']:.2f} | "
+        f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
         f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} |",
         f"| eager, float32 | {std['eager_p50_ms']:.2f} | - | "
         f"{PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster | - | - |",
         "",
+        f"With the service's default (float32, decoder in 2 threads) the standard scene is "
+        f"{std['speedup_vs_paper_service_default']:.0f}x faster than the paper's 0.25 s. "
         f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
         f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
         "is the same within seed noise, but samples move by ~mm with their batch company: "
