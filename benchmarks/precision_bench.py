@@ -32,39 +32,14 @@ from model.export import load  # noqa: E402
 from model.inference import PRECISIONS, Request  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 from training import data as D  # noqa: E402
-from training import metrics as M  # noqa: E402
-from training.evaluate import _targets, evaluation_snapshots  # noqa: E402
+from training.evaluate import displacement_metrics, evaluation_snapshots  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 ARTIFACT = ROOT / "model" / "artifacts" / "pedestrians.pt"
 
 
 def accuracy(predictor, snaps, seed: int) -> dict[str, float]:
-    best_ade, best_fde, ml_ade, ml_fde = [], [], [], []
-    for start in range(0, len(snaps), 64):
-        part = snaps[start : start + 64]
-        sampled = predictor.predict(
-            [Request(s.scene, num_samples=20, seed=seed * 100_003 + start + i) for i, s in enumerate(part)]
-        )
-        likely = predictor.predict([Request(s.scene, most_likely=True) for s in part])
-        for snap, ps, pm in zip(part, sampled, likely, strict=True):
-            by_s = {p.agent_id: p for p in ps.predictions}
-            by_m = {p.agent_id: p for p in pm.predictions}
-            for a in _targets(snap):
-                agent = snap.scene.agents[a].id
-                b = M.best_of_n(by_s[agent].samples, snap.future[a])
-                ade, fde = M.displacement_errors(by_m[agent].samples, snap.future[a])
-                best_ade.append(b[0])
-                best_fde.append(b[1])
-                ml_ade.append(float(ade[0]))
-                ml_fde.append(float(fde[0]))
-    return {
-        "ade_best_of_20": float(np.mean(best_ade)),
-        "fde_best_of_20": float(np.mean(best_fde)),
-        "ade_most_likely": float(np.mean(ml_ade)),
-        "fde_most_likely": float(np.mean(ml_fde)),
-        "count": len(best_ade),
-    }
+    return displacement_metrics(predictor, snaps, samples=20, seed=seed * 100_003)
 
 
 def standard_time(predictor, threads: int, runs: int) -> dict[str, float]:

@@ -79,14 +79,12 @@ def baseline_errors(snaps: Sequence[D.Snapshot], config: ModelConfig) -> dict[st
     return out
 
 
-def model_errors(
-    network: NHumanModel, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
-) -> dict[str, float]:
-    """Best-of-N and most-likely ADE/FDE and the exact NLL of one model on snapshots."""
-    config = network.config
-    network.eval()
-    predictor = ScenePredictor(network, config)
-    best_ade, best_fde, ml_ade, ml_fde, nll = [], [], [], [], []
+def displacement_metrics(
+    predictor: ScenePredictor, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
+) -> dict[str, Any]:
+    """Best-of-N and most-likely ADE/FDE (metres) of a predictor on snapshots, and the agent count.
+    Snapshot ``i`` draws with seed ``seed + i``."""
+    best_ade, best_fde, ml_ade, ml_fde = [], [], [], []
     for start in range(0, len(snaps), chunk):
         part = snaps[start : start + chunk]
         reqs = [Request(s.scene, num_samples=samples, seed=seed + start + i) for i, s in enumerate(part)]
@@ -103,17 +101,30 @@ def model_errors(
                 best_fde.append(b_fde)
                 ml_ade.append(float(m_ade[0]))
                 ml_fde.append(float(m_fde[0]))
-        batch = build_batch([s.scene for s in part], config, futures=[s.future for s in part])
-        with torch.no_grad():
-            nll.extend((-network.log_likelihood(batch.network_inputs(), batch.future)).tolist())
     return {
         "ade_best_of_20" if samples == 20 else f"ade_best_of_{samples}": float(np.mean(best_ade)),
         "fde_best_of_20" if samples == 20 else f"fde_best_of_{samples}": float(np.mean(best_fde)),
         "ade_most_likely": float(np.mean(ml_ade)),
         "fde_most_likely": float(np.mean(ml_fde)),
-        "nll": float(np.mean(nll)),
         "count": len(best_ade),
     }
+
+
+def model_errors(
+    network: NHumanModel, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
+) -> dict[str, float]:
+    """Best-of-N and most-likely ADE/FDE and the exact NLL of one model on snapshots."""
+    config = network.config
+    network.eval()
+    result = displacement_metrics(ScenePredictor(network, config), snaps, samples=samples, seed=seed, chunk=chunk)
+    nll = []
+    for start in range(0, len(snaps), chunk):
+        part = snaps[start : start + chunk]
+        batch = build_batch([s.scene for s in part], config, futures=[s.future for s in part])
+        with torch.no_grad():
+            nll.extend((-network.log_likelihood(batch.network_inputs(), batch.future)).tolist())
+    count = result.pop("count")
+    return {**result, "nll": float(np.mean(nll)), "count": count}
 
 
 def evaluate_split(
