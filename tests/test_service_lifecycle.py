@@ -138,15 +138,15 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
             if httpx.get(f"{http}/readyz").status_code == 200:
                 break
             time.sleep(0.05)
-        heavy = scene_body(agents=10, plans=1, num_samples=400)  # 4000 rows: ~0.1 s of model time each
+        # 10,000 rows: 0.2-0.5 s of model time each, so that all five are still in flight when the
+        # last arrives (at 4000 rows the first could finish before the gRPC call came).
+        heavy = scene_body(agents=10, plans=1, num_samples=1000)
         results: list[int] = []
 
         def send() -> None:
             results.append(httpx.post(f"{http}/predict", json=heavy, timeout=60).status_code)
 
         threads = [threading.Thread(target=send) for _ in range(4)]
-        for t in threads:
-            t.start()
         with grpc.insecure_channel(grpc_target) as channel:
             stub = pb_grpc.PredictorStub(channel)
             ticks: queue.Queue = queue.Queue()
@@ -154,6 +154,8 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
             tick = pb.StreamPredictRequest(request_id="t0", request=grpc_request(scene_body(agents=2)))
             ticks.put(tick)
             assert next(stream).request_id == "t0"  # a robot's stream, open across the SIGTERM
+            for t in threads:  # only now: t0 must not wait behind them
+                t.start()
             in_flight_grpc = stub.Predict.future(grpc_request(heavy), timeout=60)
             for _ in range(200):  # until the server holds the requests
                 metrics = httpx.get(f"{http}/metrics").text
