@@ -45,7 +45,7 @@ class BatchInfo:
     model_s: float  # duration of the model call
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity: `deque.remove` must not compare requests' numpy arrays
 class _Pending(Generic[T]):
     item: T
     key: Hashable

@@ -147,3 +147,46 @@ def test_a_failing_call_fails_its_items_only_and_the_next_call_works() -> None:
         executor.shutdown()
 
     run(main())
+
+
+def test_a_cancelled_item_anywhere_in_the_queue_is_dropped_even_if_items_compare_badly() -> None:
+    """Items are removed by identity: real ones (requests with numpy arrays) cannot be compared
+    by value, and the queue once kept every cancelled item that was not at its head."""
+    import numpy as np
+
+    class Arrays:  # compares like a dataclass holding numpy arrays: `==` is ambiguous
+        def __init__(self, n: int) -> None:
+            self.n, self.values = n, np.arange(3) + n
+
+        def __eq__(self, other: object) -> bool:
+            return bool(self.values == other.values)  # ValueError for arrays of 3
+
+    model = FakeModel()
+    seen: list[list[int]] = []
+
+    def call(items: list[Arrays]) -> list[int]:
+        seen.append([i.n for i in items])
+        return model([i.n for i in items])
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(1)
+        batcher = Batcher(call, executor, max_rows=1, max_wait_s=0.0, max_queue=100)
+        batcher.start()
+        model.gate.clear()  # the first call holds the model; the others queue behind it
+        first = asyncio.ensure_future(batcher.submit(Arrays(0), key="k", cost=1, timeout=10))
+        while not seen:
+            await asyncio.sleep(0.001)
+        queued = [asyncio.ensure_future(batcher.submit(Arrays(n), key="k", cost=1, timeout=10)) for n in (1, 2, 3)]
+        await asyncio.sleep(0.01)
+        assert batcher.depth == 3
+        queued[1].cancel()  # not at the head
+        queued[2].cancel()  # the tail
+        await asyncio.sleep(0.01)
+        assert batcher.depth == 1
+        model.gate.set()
+        assert (await first)[0] == 0 and (await queued[0])[0] == 10
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert seen == [[0], [1]]  # 2 and 3 never reached the model

@@ -265,12 +265,10 @@ def test_http_clients_that_disconnect_while_queued_never_reach_the_model(held) -
     assert 'nhuman_dropped_requests_total{reason="cancelled"}' in text
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="finding: with grpcio 1.86 a client's cancel does not always reach the grpc.aio handler "
-    "(about 1 run in 2 under load, 0 in 10 on a quiet machine), so its queued request is run and thrown away",
-)
 def test_grpc_calls_and_streams_cancelled_while_queued_never_reach_the_model(held) -> None:
+    # This failed about 1 run in 2: the handlers were cancelled, but `deque.remove` compared the
+    # queued items by value (dataclass equality down to numpy arrays: a ValueError, taken for
+    # "not queued"), so only an item at the head of the queue was ever removed. Fixed in batching.
     srv, model = held
     before = _dropped(srv, "cancelled")
     unary, streamed = {200, 201}, {210, 211, 212}
