@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
-from model.inference import Request, ScenePredictor  # noqa: E402
+from model.inference import Request, ScenePredictor, native_bfloat16  # noqa: E402
 from model.network import NHumanModel, parameter_count  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 
@@ -260,7 +260,7 @@ def main() -> None:
             "two_torch_threads_p50_ms": two_threads,
             "one_thread_two_decoder_threads_p50_ms": split,
             "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split["torchscript"],
-            "bf16_native": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+            "bf16_native": native_bfloat16(),
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
             "speedup_vs_paper_bf16": PAPER_SECONDS * 1e3 / standard["torchscript_bf16"]["p50_ms"],

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model.export import load  # noqa: E402
-from model.inference import PRECISIONS, Request  # noqa: E402
+from model.inference import PRECISIONS, Request, native_bfloat16  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 from training import data as D  # noqa: E402
 from training.evaluate import displacement_metrics, evaluation_snapshots  # noqa: E402
@@ -84,7 +84,7 @@ def main() -> None:
     out["machine"] = {
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
-        "bf16_native": bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+        "bf16_native": native_bfloat16(),
         "load_average_before_after": [load_before, os.getloadavg()[0]],
     }
     RESULTS.mkdir(parents=True, exist_ok=True)

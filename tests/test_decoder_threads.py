@@ -11,13 +11,7 @@ from model.export import load
 from model.inference import MIN_PART_ROWS, Request
 from service.predictor import Predictor
 from service.settings import Settings
-from service.testing import export_test_model
 from tests.scenes import crowd
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory):
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact) -> None:

@@ -10,13 +10,7 @@ from model.export import load
 from model.inference import Request, native_bfloat16, resolve_precision
 from service.predictor import Predictor
 from service.settings import Settings
-from service.testing import export_test_model
 from tests.scenes import crowd
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory):
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 def test_auto_means_bfloat16_only_where_the_cpu_has_it() -> None:

@@ -24,7 +24,6 @@ from service.server import Server
 from service.settings import Settings
 from service.testing import (
     RunningServer,
-    export_test_model,
     grpc_request,
     make_test_certificate,
     running_server,
@@ -33,11 +32,6 @@ from service.testing import (
 
 ENV_KEY = "env-key-0123456789abcdef"
 FILE_KEY = "file-key-fedcba9876543210"
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 @pytest.fixture(scope="module")

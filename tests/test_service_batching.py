@@ -21,12 +21,7 @@ from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.http_app import to_query
 from service.predictor import Predictor
 from service.settings import Settings
-from service.testing import RunningServer, export_test_model, grpc_request, running_server, scene_body
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
+from service.testing import RunningServer, grpc_request, running_server, scene_body
 
 
 def settings(artifact: Path, **changes: object) -> Settings:

@@ -35,7 +35,6 @@ from service.settings import Settings
 from service.testing import (
     InstrumentedModel,
     RunningServer,
-    export_test_model,
     grpc_request,
     running_server,
     scene_body,
@@ -43,11 +42,6 @@ from service.testing import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 def settings(model: Path, **changes: object) -> Settings:

@@ -15,16 +15,11 @@ import numpy as np
 import pytest
 
 from service.settings import Settings
-from service.testing import RunningServer, export_test_model, running_server, scene_body
+from service.testing import RunningServer, running_server, scene_body
 from tests.fuzz_hooks import cross_field
 from tests.fuzzing import FUZZ_LIMITS, fuzz_settings, run_schemathesis
 
 OPERATIONS = {"POST /predict", "GET /healthz", "GET /readyz", "GET /model", "GET /metrics"}
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 @pytest.fixture(scope="module")

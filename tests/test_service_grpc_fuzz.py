@@ -19,7 +19,7 @@ from service.errors import InvalidInput
 from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.grpc_app import Undecodable, lenient, to_query
 from service.predictor import Predictor
-from service.testing import RunningServer, export_test_model, grpc_request, running_server, scene_body
+from service.testing import RunningServer, grpc_request, running_server, scene_body
 from tests.fuzzing import (
     decode_and_check,
     encoded_requests,
@@ -32,11 +32,6 @@ from tests.fuzzing import (
 CASES = int(os.environ.get("NHUMAN_FUZZ_GRPC_CASES", "500"))
 PREDICT = "/nhuman.v1.Predictor/Predict"
 STREAM = "/nhuman.v1.Predictor/StreamPredict"
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 @pytest.fixture(scope="module")

@@ -11,12 +11,7 @@ import numpy as np
 import pytest
 
 from service.settings import Settings
-from service.testing import RunningServer, export_test_model, running_server, scene_body
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
+from service.testing import RunningServer, running_server, scene_body
 
 
 @pytest.fixture(scope="module")

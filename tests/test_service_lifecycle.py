@@ -24,14 +24,9 @@ from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.predictor import Predictor
 from service.settings import Settings, default_model_path
-from service.testing import export_test_model, grpc_request, running_server, scene_body, wait_until
+from service.testing import grpc_request, running_server, scene_body, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 def test_settings_default_to_the_shipped_model_and_standard_ports(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -10,18 +10,13 @@ from pathlib import Path
 import numpy as np
 import orjson
 import pytest
-import torch
 
+from model.inference import native_bfloat16
 from service.http_app import to_query
 from service.predictor import Predictor
 from service.settings import Settings, default_model_path
-from service.testing import RunningServer, export_test_model, running_server
+from service.testing import RunningServer, running_server
 from tests.load import TOLERANCE_M, check, deviation, load_scenes, references, run_load
-
-
-@pytest.fixture(scope="module")
-def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
 
 
 def settings(artifact: Path, **changes: object) -> Settings:
@@ -85,13 +80,6 @@ def test_the_checker_refuses_a_wrong_answer(server: RunningServer) -> None:
     assert check(wrong, refs[0]).startswith("values:")
 
 
-def _native_bfloat16() -> bool:
-    try:
-        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
 def _alone_vs_batched(precision: str) -> float:
     """Largest difference (m) between each load scene answered alone and in one batch with the others."""
     predictor = Predictor(Settings(model=default_model_path(), warmup=False))
@@ -113,7 +101,7 @@ def test_with_the_float32_decoder_a_scene_gets_the_same_answer_alone_or_batched(
     assert _alone_vs_batched("float32") <= TOLERANCE_M
 
 
-@pytest.mark.skipif(not _native_bfloat16(), reason="bfloat16 is emulated on this CPU (another kernel)")
+@pytest.mark.skipif(not native_bfloat16(), reason="bfloat16 is emulated on this CPU (another kernel)")
 @pytest.mark.xfail(
     strict=True,
     reason="found by the load test: with the bfloat16 decoder (precision=auto picks it on AMX CPUs) a scene's "

@@ -1,0 +1,16 @@
+"""Fixtures shared by the test modules."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from service.testing import export_test_model
+
+
+@pytest.fixture(scope="session")
+def artifact(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small artifact with random weights (wire and service tests need no trained model).
+    Shared by every test: tests that damage a model file damage a copy."""
+    return export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
