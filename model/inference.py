@@ -24,6 +24,10 @@ from model.graph import GraphBatch, Scene, build_batch
 
 PRECISIONS = ("float32", "bfloat16")
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
+# Decoder samples per network call above which a call is cut into parts: a 1,000-sample
+# call works on 2 MB per step, out of the 1 MB L2 cache; in parts of at most 256 it is
+# about 25% faster (benchmarks/results/model.md, "Decoder parts").
+MAX_PART_ROWS = 256
 
 
 def native_bfloat16() -> bool:
@@ -38,6 +42,15 @@ def resolve_precision(precision: str) -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision: {precision!r} is not one of {('auto', *PRECISIONS)}")
     return precision
+
+
+def decoder_parts(samples: int, threads: int) -> tuple[int, int]:
+    """(threads, parts) to decode this many samples with: at least `MIN_PART_ROWS` samples
+    per thread and at most `MAX_PART_ROWS` per part, parts a multiple of the threads (each
+    thread decodes its consecutive share, part by part)."""
+    threads = max(1, min(threads, samples // MIN_PART_ROWS))
+    per_thread = -(-samples // (threads * MAX_PART_ROWS))  # ceil
+    return threads, threads * per_thread
 
 
 @dataclass(frozen=True)
@@ -138,22 +151,30 @@ class ScenePredictor:
     def _sample(self, inputs: tuple[torch.Tensor, ...], noise: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
         sample_row, latent_noise, component_noise, gaussian_noise = noise
         total = sample_row.shape[0]
-        parts = min(self.decoder_threads, total // MIN_PART_ROWS)
-        if parts <= 1 or self._pool is None or not hasattr(self.network, "decode_samples"):  # older artifacts
+        threads, parts = decoder_parts(total, self.decoder_threads if self._pool is not None else 1)
+        if parts <= 1 or not hasattr(self.network, "decode_samples"):  # older artifacts: one call
             return self.network(*inputs, *noise)
         x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
         row_type = inputs[5]
         bounds = [total * i // parts for i in range(parts + 1)]
+        pieces = list(itertools.pairwise(bounds))
+        per_thread = parts // threads
 
-        def decode(a: int, b: int) -> torch.Tensor:
+        def decode(chunk: list[tuple[int, int]]) -> list[torch.Tensor]:
             with torch.inference_mode():  # thread-local: the pool's threads need their own
-                return self.network.decode_samples(
-                    x, row_type, sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b]
-                )
+                return [
+                    self.network.decode_samples(
+                        x, row_type, sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b]
+                    )
+                    for a, b in chunk
+                ]
 
-        first, *others = itertools.pairwise(bounds)
-        rest = [self._pool.submit(decode, a, b) for a, b in others]
-        positions = [decode(*first)] + [f.result() for f in rest]
+        chunks = [pieces[i * per_thread : (i + 1) * per_thread] for i in range(threads)]
+        assert self._pool is not None or threads == 1
+        rest = [self._pool.submit(decode, c) for c in chunks[1:]] if self._pool is not None else []
+        positions = decode(chunks[0])
+        for f in rest:
+            positions.extend(f.result())
         return torch.cat(positions, dim=0), latent
 
     def _horizon(self, request: Request) -> int:

@@ -30,6 +30,10 @@ from torch import Tensor, nn
 from model.config import ModelConfig
 
 FORMAT_VERSION = 1
+# Decoder calls of 2 to 15 rows are padded to this many: MKL's sgemm takes a slow path
+# for 2 to 15 columns (a 512x130 by 130x10 product: ~95 us, by 130x16: ~29 us, by 130x1:
+# ~6 us), which made a 10-agent `most_likely` decode about three times slower than needed.
+MIN_DECODER_ROWS = 16
 
 
 def _gate_scale(hidden: int) -> Tensor:
@@ -320,6 +324,7 @@ class NHumanModel(nn.Module):
         self.num_types = config.num_node_types
         self.plan_hidden = config.plan_hidden
         self.dt = config.dt
+        self.min_decoder_rows = MIN_DECODER_ROWS
         self.node_models = nn.ModuleDict({name: NodeModel(config) for name in config.node_types})
         self.plan_encoder = nn.LSTM(config.state_dim, config.plan_hidden, batch_first=True, bidirectional=True)
         # Feature scaling (position, velocity[, acceleration]); set by training from data.
@@ -422,19 +427,27 @@ class NHumanModel(nn.Module):
             start, n = spans[i]
             dstart, m = dec_spans[i]
             if m > 0:
-                parts.append(
-                    node_model.decode(
-                        x[start : start + n],
-                        self.latent_onehots,
-                        rows[dstart : dstart + m] - start,
-                        latent[dstart : dstart + m],
-                        start_action[dstart : dstart + m],
-                        vs,
-                        component_noise[dstart : dstart + m],
-                        gaussian_noise[dstart : dstart + m],
-                        mode,
-                    )
+                d_rows = rows[dstart : dstart + m]
+                d_latent = latent[dstart : dstart + m]
+                d_start = start_action[dstart : dstart + m]
+                d_uniform = component_noise[dstart : dstart + m]
+                d_normal = gaussian_noise[dstart : dstart + m]
+                if 1 < m < self.min_decoder_rows:  # repeat the last row; its copies are dropped below
+                    take = torch.arange(self.min_decoder_rows, device=x.device).clamp(max=m - 1)
+                    d_rows, d_latent, d_start = d_rows[take], d_latent[take], d_start[take]
+                    d_uniform, d_normal = d_uniform[take], d_normal[take]
+                actions = node_model.decode(
+                    x[start : start + n],
+                    self.latent_onehots,
+                    d_rows - start,
+                    d_latent,
+                    d_start,
+                    vs,
+                    d_uniform,
+                    d_normal,
+                    mode,
                 )
+                parts.append(actions[:m])
         return torch.cat(parts, dim=0)
 
     def _to_positions(self, actions: Tensor) -> Tensor:

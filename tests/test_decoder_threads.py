@@ -7,8 +7,9 @@ import threading
 import numpy as np
 import pytest
 
+from model import inference
 from model.export import load
-from model.inference import MIN_PART_ROWS, Request
+from model.inference import MAX_PART_ROWS, MIN_PART_ROWS, Request, decoder_parts
 from service.predictor import Predictor
 from service.settings import Settings
 from tests.scenes import crowd
@@ -45,6 +46,52 @@ def test_small_calls_and_most_likely_stay_on_one_thread(artifact) -> None:
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
     split.predict([Request(crowd(10), most_likely=True)])
     assert calls == []
+
+
+@pytest.mark.parametrize(
+    ("samples", "threads", "expected"),
+    [
+        (10, 2, (1, 1)),
+        (127, 2, (1, 1)),
+        (128, 2, (2, 2)),
+        (512, 2, (2, 2)),
+        (513, 2, (2, 4)),
+        (300, 1, (1, 2)),
+        (5000, 2, (2, 20)),
+        (1000, 3, (3, 6)),
+    ],
+)
+def test_decoder_parts_bound_the_samples_per_thread_and_per_part(samples, threads, expected) -> None:
+    assert decoder_parts(samples, threads) == expected
+    used, parts = expected
+    assert parts % used == 0
+    assert used == 1 or samples // used >= MIN_PART_ROWS
+    assert -(-samples // parts) <= MAX_PART_ROWS
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, threads, monkeypatch) -> None:
+    """Over MAX_PART_ROWS samples per thread, a call is decoded part by part (each part fits
+    the CPU's cache): the same answer to float rounding, and the same bits again."""
+    whole, parted = load(artifact), load(artifact)
+    parted.set_decoder_threads(threads)
+    requests = [Request(crowd(10, seed=s), num_samples=40, seed=s) for s in range(2)]
+    samples = 40 * sum(len(r.scene.agents) - 1 for r in requests)  # all but the conditioning agent
+    _, parts = decoder_parts(samples, threads)
+    assert parts > threads  # more than one part per thread
+    calls: list[int] = []
+    decode = parted.network.decode_samples
+    parted.network = _Spy(parted.network, lambda *a: calls.append(a[2].shape[0]) or decode(*a))
+    b, c = parted.predict(requests), parted.predict(requests)
+    monkeypatch.setattr(inference, "MAX_PART_ROWS", 10**6)
+    a = whole.predict(requests)  # one network call
+    assert len(calls) == 2 * parts and max(calls) <= MAX_PART_ROWS
+    assert sum(calls) == 2 * samples
+    for x, y, z in zip(a, b, c, strict=True):
+        for p, q, r in zip(x.predictions, y.predictions, z.predictions, strict=True):
+            np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
+            np.testing.assert_array_equal(p.latent, q.latent)
+            np.testing.assert_array_equal(q.samples, r.samples)
 
 
 def test_decoder_threads_must_be_positive(artifact) -> None:

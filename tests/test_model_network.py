@@ -168,6 +168,29 @@ def test_scripted_a_scene_predicts_the_same_alone_or_batched_to_float_rounding()
                 np.testing.assert_array_equal(x.samples, z.samples)
 
 
+@pytest.mark.parametrize("agents", [2, 5, 15])
+def test_narrow_decoder_calls_are_padded_and_give_the_unpadded_answer(agents):
+    """2 to 15 decoder rows are padded to 16 (MKL's narrow-matrix path is ~3x slower); the
+    copies are dropped, and the answer is the unpadded one to float rounding."""
+    model = make_model()
+    scene = crowd(agents, seed=agents)
+    requests = (Request(scene, most_likely=True), Request(scene, num_samples=1, seed=3))
+    widths: list[int] = []
+    for node_model in model.node_models.values():
+        decode = node_model.decode
+        node_model.decode = lambda *a, decode=decode: widths.append(a[2].shape[0]) or decode(*a)
+    padded = [ScenePredictor(model, CFG).predict([r]) for r in requests]
+    model.min_decoder_rows = 1  # no padding
+    plain = [ScenePredictor(model, CFG).predict([r]) for r in requests]
+    assert widths == [16, 16, agents, agents]
+    for [a], [b] in zip(padded, plain, strict=True):
+        assert len(a.predictions) == agents
+        for x, y in zip(a.predictions, b.predictions, strict=True):
+            assert x.samples.shape == y.samples.shape == (1, 12, 2)
+            np.testing.assert_allclose(x.samples, y.samples, rtol=0, atol=1e-5)
+            np.testing.assert_array_equal(x.latent, y.latent)
+
+
 def test_the_sigmoid_only_cell_is_the_lstm_cell():
     """_lstm_cell takes the cell pre-activation doubled (tanh(x) = 2 sigmoid(2x) - 1)."""
     from model.network import _gate_scale, _lstm_cell
