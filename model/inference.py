@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import itertools
 import secrets
+import threading
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +47,8 @@ def resolve_precision(precision: str) -> str:
 
 def decoder_parts(samples: int, threads: int) -> tuple[int, int]:
     """(threads, parts) to decode this many samples with: at least `MIN_PART_ROWS` samples
-    per thread and at most `MAX_PART_ROWS` per part, parts a multiple of the threads (each
-    thread decodes its consecutive share, part by part)."""
+    per thread and at most `MAX_PART_ROWS` per part, parts a multiple of the threads (the
+    threads take parts one at a time until none is left)."""
     threads = max(1, min(threads, samples // MIN_PART_ROWS))
     per_thread = -(-samples // (threads * MAX_PART_ROWS))  # ceil
     return threads, threads * per_thread
@@ -158,24 +159,33 @@ class ScenePredictor:
         row_type = inputs[5]
         bounds = [total * i // parts for i in range(parts + 1)]
         pieces = list(itertools.pairwise(bounds))
-        per_thread = parts // threads
+        done: list[torch.Tensor | None] = [None] * parts
+        todo = iter(range(parts))
+        lock = threading.Lock()
 
-        def decode(chunk: list[tuple[int, int]]) -> list[torch.Tensor]:
+        def work() -> None:
+            """Decode parts until none is left. Parts are taken, not assigned, so a thread that
+            the OS gives less CPU (the event loop's, under load) takes fewer; a part's answer
+            does not depend on which thread decodes it."""
             with torch.inference_mode():  # thread-local: the pool's threads need their own
-                return [
-                    self.network.decode_samples(
+                while True:
+                    with lock:
+                        i = next(todo, None)
+                    if i is None:
+                        return
+                    a, b = pieces[i]
+                    done[i] = self.network.decode_samples(
                         x, row_type, sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b]
                     )
-                    for a, b in chunk
-                ]
 
-        chunks = [pieces[i * per_thread : (i + 1) * per_thread] for i in range(threads)]
-        assert self._pool is not None or threads == 1
-        rest = [self._pool.submit(decode, c) for c in chunks[1:]] if self._pool is not None else []
-        positions = decode(chunks[0])
-        for f in rest:
-            positions.extend(f.result())
-        return torch.cat(positions, dim=0), latent
+        helpers = [self._pool.submit(work) for _ in range(threads - 1)] if self._pool is not None else []
+        try:
+            work()
+        finally:
+            wait(helpers)  # none outlives the call, whatever happens
+        for f in helpers:
+            f.result()  # a helper's error is this call's
+        return torch.cat([d for d in done if d is not None], dim=0), latent
 
     def _horizon(self, request: Request) -> int:
         return self.config.horizon if request.horizon is None else request.horizon

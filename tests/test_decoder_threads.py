@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -29,7 +30,8 @@ def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact
 
     split.network = _Spy(split.network, counting)
     a, b, c = one.predict(requests), split.predict(requests), split.predict(requests)
-    assert len(calls) == 6 and sum(name.startswith("nhuman-decoder") for name in calls) == 4
+    assert len(calls) == 6  # 3 parts per call, taken by whichever thread is free
+    assert any(name.startswith("nhuman-decoder") for name in calls)
     for x, y, z in zip(a, b, c, strict=True):
         assert x.edges == y.edges
         for p, q, r in zip(x.predictions, y.predictions, z.predictions, strict=True):
@@ -92,6 +94,26 @@ def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, thr
             np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
             np.testing.assert_array_equal(p.latent, q.latent)
             np.testing.assert_array_equal(q.samples, r.samples)
+
+
+def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact) -> None:
+    split = load(artifact)
+    split.set_decoder_threads(2)
+    decode = split.network.decode_samples
+    request = Request(crowd(10, seed=1), num_samples=40, seed=2)  # 400 samples: 2 parts
+
+    def failing(*args):
+        if threading.current_thread().name.startswith("nhuman-decoder"):
+            raise RuntimeError("decoder thread failed")
+        time.sleep(0.05)  # the helper takes a part before this thread takes the second
+        return decode(*args)
+
+    split.network = _Spy(split.network, failing)
+    with pytest.raises(RuntimeError, match="decoder thread failed"):
+        split.predict([request])
+    split.network = split.network.inner
+    [again] = split.predict([request])
+    assert len(again.predictions) == 10
 
 
 def test_decoder_threads_must_be_positive(artifact) -> None:
