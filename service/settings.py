@@ -101,8 +101,11 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(10.0, gt=0.0)
 
     # Memory (glibc only; applied by `nhuman serve` at start) -------------------------
-    # malloc arenas: few threads allocate, and every arena keeps freed memory (0: glibc default).
-    malloc_arena_max: int = Field(2, ge=0)
+    # malloc arenas (0: glibc default, 8 per core). Every arena keeps freed memory, but the
+    # model thread and its decoder helpers allocate on every step: with 2 arenas they share
+    # locks with the event loop's and gRPC's threads, and a standard scene took ~0.5 ms more
+    # (same peak RSS with 2, 4 or the default: 331-332 MB under 32 clients).
+    malloc_arena_max: int = Field(4, ge=0)
     # Allocations above this many bytes are mmapped and returned on free, so a large batch
     # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold).
     # Not lower: every mmapped tensor costs its page faults on each use, and at 256 KiB the
