@@ -26,6 +26,7 @@ test: lint
 
 bench: $(STAMP)
 	$(PY) benchmarks/model_bench.py
+	$(PY) benchmarks/decoder_bench.py
 	$(PY) benchmarks/service_bench.py
 	$(PY) benchmarks/load_bench.py
 

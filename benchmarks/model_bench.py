@@ -147,6 +147,47 @@ def profile_standard(predictor: ScenePredictor) -> list[dict]:
     return rows
 
 
+def standard_settings(preds: dict[str, ScenePredictor], rounds: int) -> tuple[dict, dict, dict]:
+    """The standard scene under three thread settings, float32 and bfloat16: p50 ms of each.
+
+    One core, and one torch thread with the decoder's samples split between 2 threads (the
+    service's default), are timed round-robin, one call of each per round, so that this VM's
+    drifting speed weighs on all alike. torch's own intra-op threads on both cores come in a
+    block of their own: OpenMP's threads spin for a while after each parallel region and
+    would take a core from whatever ran next.
+    """
+    req = request(10, "20")
+    backends = ("torchscript", "torchscript_bf16")
+    split_preds = {
+        b: ScenePredictor(preds[b].network, preds[b].config, precision=preds[b].precision, decoder_threads=2)
+        for b in backends
+    }
+    runners = {(b, "one"): preds[b] for b in backends} | {(b, "split"): split_preds[b] for b in backends}
+
+    def timed(predictor: ScenePredictor) -> float:
+        t = time.perf_counter()
+        predictor.predict([req])
+        return time.perf_counter() - t
+
+    torch.set_num_threads(1)
+    times: dict[tuple[str, str], list[float]] = {key: [] for key in runners}
+    for i in range(rounds + 3):
+        for key, predictor in runners.items():
+            took = timed(predictor)
+            if i >= 3:  # warm-up rounds
+                times[key].append(took)
+    torch.set_num_threads(2)
+    for b in backends:
+        for i in range(rounds + 3):
+            took = timed(preds[b])
+            if i >= 3:
+                times.setdefault((b, "two_torch"), []).append(took)
+    torch.set_num_threads(1)
+    p50 = {key: float(np.percentile(v, 50) * 1e3) for key, v in times.items()}
+    pick = lambda name: {b: p50[(b, name)] for b in backends}  # noqa: E731
+    return pick("one"), pick("two_torch"), pick("split")
+
+
 def linear_fit(x: np.ndarray, y: np.ndarray) -> dict:
     slope, intercept = np.polyfit(x, y, 1)
     pred = slope * x + intercept
@@ -223,20 +264,7 @@ def main() -> None:
     }
     profile = profile_standard(preds["torchscript"])
     threads = torch.get_num_threads()
-    two_threads, split = {}, {}
-    req = request(10, "20")
-    for backend in ("torchscript", "torchscript_bf16"):
-        predictor = preds[backend]
-        torch.set_num_threads(2)  # torch's intra-op parallelism over both cores
-        two_threads[backend] = float(
-            np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
-        )
-        torch.set_num_threads(1)
-        predictor.set_decoder_threads(2)  # the service's default: both cores, one torch thread each
-        split[backend] = float(
-            np.percentile(time_calls(lambda p=predictor, r=req: p.predict([r]), min_runs, min_s, max_runs), 50)
-        )
-        predictor.set_decoder_threads(1)
+    one, two_threads, split = standard_settings(preds, 60 if args.quick else 400)
     torch.set_num_threads(threads)
     standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
     ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
@@ -257,6 +285,7 @@ def main() -> None:
             "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
             "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
             "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
+            "one_core_interleaved_p50_ms": one,
             "two_torch_threads_p50_ms": two_threads,
             "one_thread_two_decoder_threads_p50_ms": split,
             "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split["torchscript"],
@@ -293,25 +322,31 @@ def write_markdown(s: dict) -> None:
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
-        f"| backend | p50 ms ({m['threads']} torch thread(s)) | network p50 ms | vs paper's 0.25 s | "
-        "p50 ms, 2 torch threads | p50 ms, 1 torch thread, decoder in 2 threads (the service's default) |",
-        "|---|---:|---:|---:|---:|---:|",
-        f"| TorchScript, float32 | {std['torchscript_p50_ms']:.2f} | {std['torchscript_network_p50_ms']:.2f} | "
-        f"{std['speedup_vs_paper']:.0f}x faster | {std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
-        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f} |",
-        f"| TorchScript, bfloat16 decoder matmul | {std['torchscript_bf16_p50_ms']:.2f} | "
-        f"{std['torchscript_bf16_network_p50_ms']:.2f} | {std['speedup_vs_paper_bf16']:.0f}x faster | "
-        f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
-        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} |",
-        f"| eager, float32 | {std['eager_p50_ms']:.2f} | - | "
-        f"{PAPER_SECONDS * 1e3 / std['eager_p50_ms']:.0f}x faster | - | - |",
+        "One core and the service's default are timed round-robin (one call of each in turn, so "
+        "that this VM's drifting speed weighs on both alike); torch's 2 intra-op threads in a block "
+        "of their own (OpenMP's spinning threads would slow whatever ran next); the sweep below "
+        "times each size on its own.",
         "",
-        f"With the service's default (float32, decoder in 2 threads) the standard scene is "
-        f"{std['speedup_vs_paper_service_default']:.0f}x faster than the paper's 0.25 s. "
+        "| backend | p50 ms, one core | p50 ms, torch's 2 intra-op threads | "
+        "p50 ms, 1 torch thread, decoder in 2 threads (the service's default) | vs paper's 0.25 s "
+        "(service default) | network p50 ms, one core (sweep) |",
+        "|---|---:|---:|---:|---:|---:|",
+        f"| TorchScript, float32 | {std['one_core_interleaved_p50_ms']['torchscript']:.2f} | "
+        f"{std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
+        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f} | "
+        f"{std['speedup_vs_paper_service_default']:.0f}x faster | {std['torchscript_network_p50_ms']:.2f} |",
+        f"| TorchScript, bfloat16 decoder matmul | {std['one_core_interleaved_p50_ms']['torchscript_bf16']:.2f} | "
+        f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
+        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} | "
+        f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.0f}x faster | "
+        f"{std['torchscript_bf16_network_p50_ms']:.2f} |",
+        f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
+        "",
         f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
         f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
         "is the same within seed noise, but samples move by ~mm with their batch company: "
-        "[precision.md](precision.md)).",
+        "[precision.md](precision.md)). What bounds the float32 time, and what the decoder's "
+        "shape rules buy: [decoder.md](decoder.md).",
         "",
         "## All sizes",
         "",

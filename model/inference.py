@@ -25,9 +25,9 @@ from model.graph import GraphBatch, Scene, build_batch
 
 PRECISIONS = ("float32", "bfloat16")
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
-# Decoder samples per network call above which a call is cut into parts: a 1,000-sample
-# call works on 2 MB per step, out of the 1 MB L2 cache; in parts of at most 256 it is
-# about 25% faster (benchmarks/results/model.md, "Decoder parts").
+# Most decoder samples per part: a call over more is cut into parts, taken one at a time
+# by the decoder threads. A 1,000-sample call works on 2 MB per step, more than a core's
+# 1 MB L2 cache; in parts of at most 256 it is 10-25% faster (benchmarks/results/decoder.md).
 MAX_PART_ROWS = 256
 
 

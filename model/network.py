@@ -32,7 +32,8 @@ from model.config import ModelConfig
 FORMAT_VERSION = 1
 # Decoder calls of 2 to 15 rows are padded to this many: MKL's sgemm takes a slow path
 # for 2 to 15 columns (a 512x130 by 130x10 product: ~95 us, by 130x16: ~29 us, by 130x1:
-# ~6 us), which made a 10-agent `most_likely` decode about three times slower than needed.
+# ~6 us), which made a 10-agent `most_likely` decode about three times slower than needed
+# (benchmarks/results/decoder.md).
 MIN_DECODER_ROWS = 16
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -12,6 +14,8 @@ from model.graph import feature_scale
 from model.inference import Request, ScenePredictor
 from model.network import FORMAT_VERSION, NHumanModel
 from tests.scenes import crowd
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "model" / "artifacts"
 
 
 def test_export_carries_its_metadata_and_loads_without_the_source_model(tmp_path):
@@ -90,3 +94,22 @@ def test_checkpoint_is_plain_data_and_round_trips(tmp_path):
     assert restored.config == model.config
     for (name, a), (_, b) in zip(model.state_dict().items(), restored.state_dict().items(), strict=True):
         assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("name", ["pedestrians", "nba"])
+def test_shipped_artifacts_carry_the_current_network_code(name, tmp_path):
+    """TorchScript stores the network's code in the file, so a change to model/network.py
+    (a speed-up, a fix) reaches a shipped model only by `python -m training reexport`.
+    Every compiled method of every sub-module is compared with the current code's, both
+    through an export and a load (which rename variables alike)."""
+    shipped = load(ARTIFACTS / f"{name}.pt")
+    export(NHumanModel(shipped.config), tmp_path / "current.pt", name="current", version="0")
+    current = load(tmp_path / "current.pt").network
+    old = dict(shipped.network.named_modules())
+    stale = [
+        f"{path or 'network'}.{method}"
+        for path, module in current.named_modules()
+        for method in module._c._method_names()
+        if old[path]._c._get_method(method).code != module._c._get_method(method).code
+    ]
+    assert stale == [], f"{name}.pt predates model/network.py ({stale}): run python -m training reexport"

@@ -1,0 +1,231 @@
+"""The decoder's cost on this CPU, and what its two shape rules buy: prints tables, writes results.
+
+    python benchmarks/decoder_bench.py [--quick]
+
+1. The floor: the decoder's matrix products for the standard scene (10 agents + a
+   conditioning agent, 20 samples, horizon 12) in FLOPs, this CPU's float32 matmul
+   throughput at those shapes, and so the time the products alone need on one and two
+   cores, next to the measured decoder time.
+2. Narrow calls: `most_likely` with 2-15 rows, padded to 16 rows (the default) or not.
+3. Parts: one call over 1-10 standard scenes, in parts of at most 256 samples (the
+   default) or in one part per thread.
+
+Every A/B pair is timed interleaved in one process (this VM's speed drifts by tens of
+percent within minutes). Writes benchmarks/results/decoder.{json,md}. A seeded random
+model of the paper's configuration: the weights do not change the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model import inference  # noqa: E402
+from model.config import ModelConfig  # noqa: E402
+from model.export import script  # noqa: E402
+from model.graph import build_batch  # noqa: E402
+from model.inference import Request, ScenePredictor  # noqa: E402
+from model.network import NHumanModel  # noqa: E402
+from model.synthetic import crowd  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def p50_ms(fn, runs: int) -> float:
+    for _ in range(3):
+        fn()
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+def interleaved(a, b, runs: int) -> tuple[float, float]:
+    """p50 ms of a and of b, timed alternately (a, b, b, a, ...)."""
+    for _ in range(3):
+        a(), b()
+    ta, tb = [], []
+    for i in range(runs):
+        for fn, out in ((a, ta), (b, tb)) if i % 2 == 0 else ((b, tb), (a, ta)):
+            t = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t)
+    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
+
+
+def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
+    """FLOPs of the decoder's products, the CPU's matmul rate at their shapes, the decoder's time."""
+    req = Request(crowd(10, seed=0), num_samples=20, seed=0)
+    batch = build_batch([req.scene], config)
+    per_row = np.full(batch.num_rows, 20, dtype=np.int64)
+    noise = predictor._noise([req], batch, per_row, config.horizon)
+    inputs = batch.network_inputs()
+    sample_row, latent_noise, uniform, normal = noise
+    rows, hid, steps = sample_row.shape[0], config.decoder_hidden, config.horizon
+    net = predictor.network
+    with torch.inference_mode():
+        x, latent, start = net.sample_latent(*inputs, sample_row, latent_noise)
+        half = rows // 2
+        decoder_ms = p50_ms(lambda: net.decode_samples(x, inputs[5], sample_row, latent, start, uniform, normal), runs)
+        half_ms = p50_ms(
+            lambda: net.decode_samples(
+                x, inputs[5], sample_row[:half], latent[:half], start[:half], uniform[:half], normal[:half]
+            ),
+            runs,
+        )
+        encoder_ms = p50_ms(lambda: net.sample_latent(*inputs, sample_row, latent_noise), runs)
+    heads = 6 * config.mixture_components
+    w_rec, w_head = torch.randn(4 * hid, hid + 2), torch.randn(heads, hid)
+    a, h = torch.randn(hid + 2, rows), torch.randn(hid, rows)
+    c, b = torch.randn(4 * hid, rows), torch.randn(heads, 1)
+    rec_us = p50_ms(lambda: torch.addmm(c, w_rec, a), runs * 5) * 1e3
+    head_us = p50_ms(lambda: torch.addmm(b, w_head, h), runs * 5) * 1e3
+    flops_step = 2 * rows * (4 * hid * (hid + 2) + heads * hid)
+    gflops = flops_step / ((rec_us + head_us) * 1e-6) / 1e9
+    products_ms = steps * (rec_us + head_us) / 1e3
+    return {
+        "decoder_rows": rows,
+        "flops_per_scene": flops_step * steps,
+        "matmul_gflops_one_core": gflops,
+        "products_ms_one_core": products_ms,
+        "products_ms_two_cores": products_ms / 2,
+        "decoder_ms_one_core": decoder_ms,
+        "decoder_half_ms_one_core": half_ms,
+        "encoder_ms_one_core": encoder_ms,
+    }
+
+
+def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
+    padded = ScenePredictor(script(model), config)
+    plain_net = script(model)
+    plain_net.min_decoder_rows = 1  # no padding
+    plain = ScenePredictor(plain_net, config)
+    out = []
+    for agents in (1, 2, 5, 10, 15, 20):
+        req = Request(crowd(agents, seed=agents), most_likely=True)
+        a, b = interleaved(lambda r=req: padded.predict([r]), lambda r=req: plain.predict([r]), runs)
+        out.append({"agents": agents, "padded_ms": a, "unpadded_ms": b, "speedup": b / a})
+        print(f"most_likely, {agents:2d} agents: padded {a:6.2f} ms, unpadded {b:6.2f} ms, x{b / a:.2f}")
+    return out
+
+
+def parts(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
+    predictor = ScenePredictor(script(model), config, decoder_threads=2)
+    default = inference.MAX_PART_ROWS
+    out = []
+    for scenes in (1, 2, 5, 10):
+        reqs = [Request(crowd(10, seed=s), num_samples=20, seed=s) for s in range(scenes)]
+
+        def run(limit: int, reqs=reqs) -> None:
+            inference.MAX_PART_ROWS = limit
+            predictor.predict(reqs)
+
+        a, b = interleaved(lambda: run(default), lambda: run(10**9), max(10, runs // scenes))
+        inference.MAX_PART_ROWS = default
+        samples = 200 * scenes
+        out.append({"scenes": scenes, "samples": samples, "parts_ms": a, "one_part_per_thread_ms": b})
+        print(
+            f"{scenes:2d} scenes ({samples} samples), decoder in 2 threads: parts of <= {default}: {a / scenes:6.2f} "
+            f"ms/scene, one part per thread: {b / scenes:6.2f} ms/scene, x{b / a:.2f}"
+        )
+    return out
+
+
+def write_markdown(s: dict) -> None:
+    f, m = s["floor"], s["machine"]
+    lines = [
+        "# Decoder benchmark (`benchmarks/decoder_bench.py`)",
+        "",
+        f"{m['cpu']}, {m['cores']} cores, torch {m['torch']}, 1 torch thread. A seeded random model of the "
+        "paper's configuration. A/B pairs are timed interleaved in one process.",
+        "",
+        "## The floor: the decoder's matrix products (standard scene)",
+        "",
+        f"The decoder runs {f['decoder_rows']} rows (10 agents x 20 samples) through 12 steps; per step a "
+        "512x130 recurrent product and a 96x128 mixture head per row: "
+        f"{f['flops_per_scene'] / 1e6:.0f} MFLOP per scene. At these shapes this CPU's float32 matmul "
+        f"runs at {f['matmul_gflops_one_core']:.0f} GFLOP/s on one core (about its FMA peak).",
+        "",
+        "| | ms |",
+        "|---|---:|",
+        f"| the products alone, one core | {f['products_ms_one_core']:.2f} |",
+        f"| the products alone, two cores | {f['products_ms_two_cores']:.2f} |",
+        f"| the whole decoder, one core | {f['decoder_ms_one_core']:.2f} |",
+        f"| half the samples, one core (what each of 2 decoder threads does) | {f['decoder_half_ms_one_core']:.2f} |",
+        f"| encoders and latent draw (`sample_latent`), one core | {f['encoder_ms_one_core']:.2f} |",
+        "",
+        "The rest of the decoder is the LSTM gates and the mixture sampling, about 30 small "
+        "elementwise operations per step.",
+        "",
+        "## Narrow calls padded to 16 rows (`most_likely`)",
+        "",
+        "MKL's float32 matmul takes a slow path for 2 to 15 columns (a 512x130 by 130x10 product "
+        "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16.",
+        "",
+        "| agents | padded ms | unpadded ms | speed-up |",
+        "|---:|---:|---:|---:|",
+    ]
+    for r in s["narrow"]:
+        lines.append(f"| {r['agents']} | {r['padded_ms']:.2f} | {r['unpadded_ms']:.2f} | x{r['speedup']:.2f} |")
+    lines += [
+        "",
+        "## Decoder parts (several standard scenes in one call, decoder in 2 threads)",
+        "",
+        "A call's samples are decoded in parts of at most 256, taken by the 2 threads from a shared "
+        "queue; one part per thread works on over 1 MB per step for large calls, more than the L2 cache.",
+        "",
+        "| scenes | samples | ms per scene, parts of <= 256 | ms per scene, one part per thread | speed-up |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for r in s["parts"]:
+        n = r["scenes"]
+        lines.append(
+            f"| {n} | {r['samples']} | {r['parts_ms'] / n:.2f} | {r['one_part_per_thread_ms'] / n:.2f} | "
+            f"x{r['one_part_per_thread_ms'] / r['parts_ms']:.2f} |"
+        )
+    (RESULTS / "decoder.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="few runs, no results written (a smoke test)")
+    args = parser.parse_args()
+    runs = 10 if args.quick else 300
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    config = ModelConfig()
+    model = NHumanModel(config).eval()
+    f = floor(ScenePredictor(script(model), config), config, runs)
+    print(json.dumps(f, indent=1))
+    summary = {
+        "machine": {
+            "torch": torch.__version__,
+            "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+        },
+        "floor": f,
+        "narrow": narrow(model, config, runs),
+        "parts": parts(model, config, runs),
+    }
+    if not args.quick:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / "decoder.json").write_text(json.dumps(summary, indent=1) + "\n")
+        write_markdown(summary)
+
+
+if __name__ == "__main__":
+    main()
