@@ -9,6 +9,8 @@
 2. Narrow calls: `most_likely` with 2-15 rows, padded to 16 rows (the default) or not.
 3. Parts: one call over 1-10 standard scenes, in parts of at most 256 samples (the
    default) or in one part per thread.
+4. Idle gaps: the standard scene on one core and with the decoder in 2 threads, each call
+   after 0, 2, 20 or 50 ms of sleep (a planner asking at 10 Hz leaves the machine idle).
 
 Every A/B pair is timed interleaved in one process (this VM's speed drifts by tens of
 percent within minutes). Writes benchmarks/results/decoder.{json,md}. A seeded random
@@ -63,6 +65,19 @@ def interleaved(a, b, runs: int) -> tuple[float, float]:
             t = time.perf_counter()
             fn()
             out.append(time.perf_counter() - t)
+    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
+
+
+def in_blocks(a, b, runs: int, rounds: int = 3) -> tuple[float, float]:
+    """p50 ms of a and of b, each in blocks of back-to-back calls, the blocks taking turns."""
+    ta, tb = [], []
+    for _ in range(rounds):
+        for fn, out in ((a, ta), (b, tb)):
+            for i in range(3 + max(1, runs // rounds)):
+                t = time.perf_counter()
+                fn()
+                if i >= 3:
+                    out.append(time.perf_counter() - t)
     return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
 
 
@@ -144,6 +159,26 @@ def parts(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
     return out
 
 
+def gaps(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
+    one = ScenePredictor(script(model), config)
+    split = ScenePredictor(script(model), config, decoder_threads=2)
+    req = Request(crowd(10, seed=0), num_samples=20, seed=0)
+    out = []
+    for gap_ms in (0, 2, 20, 50):
+
+        def after_gap(predictor: ScenePredictor, gap_s: float = gap_ms / 1e3) -> None:
+            if gap_s:
+                time.sleep(gap_s)
+            predictor.predict([req])
+
+        # the sleep is inside the timed call here; it is taken off below
+        a, b = in_blocks(lambda: after_gap(one), lambda: after_gap(split), max(20, runs // 3))
+        a, b = a - gap_ms, b - gap_ms
+        out.append({"gap_ms": gap_ms, "one_core_ms": a, "split_ms": b})
+        print(f"after {gap_ms:2d} ms idle: one core {a:6.2f} ms, decoder in 2 threads {b:6.2f} ms")
+    return out
+
+
 def write_markdown(s: dict) -> None:
     f, m = s["floor"], s["machine"]
     lines = [
@@ -196,6 +231,21 @@ def write_markdown(s: dict) -> None:
             f"| {n} | {r['samples']} | {r['parts_ms'] / n:.2f} | {r['one_part_per_thread_ms'] / n:.2f} | "
             f"x{r['one_part_per_thread_ms'] / r['parts_ms']:.2f} |"
         )
+    lines += [
+        "",
+        "## Idle gaps (standard scene)",
+        "",
+        "Each call follows a sleep of the given length (a planner asking at 10 Hz leaves the "
+        "machine idle between its requests); the sleep is not counted. After 20 ms or more of "
+        "idleness this VM runs the two decoder threads at about half speed each, as if both vCPUs "
+        "shared one core, so the split gains nothing for sporadic requests here "
+        "(`NHUMAN_DECODER_THREADS=1` then serves them as fast).",
+        "",
+        "| idle before each call | one core, ms | decoder in 2 threads, ms |",
+        "|---:|---:|---:|",
+    ]
+    for r in s["gaps"]:
+        lines.append(f"| {r['gap_ms']} ms | {r['one_core_ms']:.2f} | {r['split_ms']:.2f} |")
     (RESULTS / "decoder.md").write_text("\n".join(lines) + "\n")
 
 
@@ -220,6 +270,7 @@ def main() -> None:
         "floor": f,
         "narrow": narrow(model, config, runs),
         "parts": parts(model, config, runs),
+        "gaps": gaps(model, config, runs),
     }
     if not args.quick:
         RESULTS.mkdir(parents=True, exist_ok=True)

@@ -147,14 +147,14 @@ def profile_standard(predictor: ScenePredictor) -> list[dict]:
     return rows
 
 
-def standard_settings(preds: dict[str, ScenePredictor], rounds: int) -> tuple[dict, dict, dict]:
+def standard_settings(preds: dict[str, ScenePredictor], calls: int) -> tuple[dict, dict, dict]:
     """The standard scene under three thread settings, float32 and bfloat16: p50 ms of each.
 
-    One core, and one torch thread with the decoder's samples split between 2 threads (the
-    service's default), are timed round-robin, one call of each per round, so that this VM's
-    drifting speed weighs on all alike. torch's own intra-op threads on both cores come in a
-    block of their own: OpenMP's threads spin for a while after each parallel region and
-    would take a core from whatever ran next.
+    One core; torch's own intra-op threads on both cores; one torch thread with the decoder's
+    samples split between 2 threads (the service's default). Each setting runs in blocks of
+    back-to-back calls, the blocks taking turns over 4 rounds so that this VM's drifting speed
+    weighs on all alike; each block's first 3 calls are warm-up, and a pause follows torch's
+    2-thread blocks (OpenMP's threads spin for a while and would take a core from the next).
     """
     req = request(10, "20")
     backends = ("torchscript", "torchscript_bf16")
@@ -162,27 +162,24 @@ def standard_settings(preds: dict[str, ScenePredictor], rounds: int) -> tuple[di
         b: ScenePredictor(preds[b].network, preds[b].config, precision=preds[b].precision, decoder_threads=2)
         for b in backends
     }
-    runners = {(b, "one"): preds[b] for b in backends} | {(b, "split"): split_preds[b] for b in backends}
-
-    def timed(predictor: ScenePredictor) -> float:
-        t = time.perf_counter()
-        predictor.predict([req])
-        return time.perf_counter() - t
-
-    torch.set_num_threads(1)
-    times: dict[tuple[str, str], list[float]] = {key: [] for key in runners}
-    for i in range(rounds + 3):
-        for key, predictor in runners.items():
-            took = timed(predictor)
-            if i >= 3:  # warm-up rounds
-                times[key].append(took)
-    torch.set_num_threads(2)
-    for b in backends:
-        for i in range(rounds + 3):
-            took = timed(preds[b])
-            if i >= 3:
-                times.setdefault((b, "two_torch"), []).append(took)
-    torch.set_num_threads(1)
+    settings = [
+        (b, name, predictor, threads)
+        for b in backends
+        for name, predictor, threads in (("one", preds[b], 1), ("two_torch", preds[b], 2), ("split", split_preds[b], 1))
+    ]
+    times: dict[tuple[str, str], list[float]] = {(b, name): [] for b, name, _, _ in settings}
+    rounds = 4
+    for _ in range(rounds):
+        for b, name, predictor, threads in settings:
+            torch.set_num_threads(threads)
+            for i in range(3 + max(1, calls // rounds)):
+                t = time.perf_counter()
+                predictor.predict([req])
+                if i >= 3:
+                    times[(b, name)].append(time.perf_counter() - t)
+            torch.set_num_threads(1)
+            if threads > 1:
+                time.sleep(0.5)
     p50 = {key: float(np.percentile(v, 50) * 1e3) for key, v in times.items()}
     pick = lambda name: {b: p50[(b, name)] for b in backends}  # noqa: E731
     return pick("one"), pick("two_torch"), pick("split")
@@ -322,10 +319,11 @@ def write_markdown(s: dict) -> None:
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
-        "One core and the service's default are timed round-robin (one call of each in turn, so "
-        "that this VM's drifting speed weighs on both alike); torch's 2 intra-op threads in a block "
-        "of their own (OpenMP's spinning threads would slow whatever ran next); the sweep below "
-        "times each size on its own.",
+        "Each setting runs in blocks of back-to-back calls; the blocks take turns over 4 rounds, so "
+        "that this VM's drifting speed weighs on all alike (the sweep below times each size once). "
+        "Back to back matters here: after 20 ms or more of idleness this VM runs the two decoder "
+        "threads at about half speed each for the next call (as if both vCPUs shared a core), "
+        "which takes away the split's gain for sporadic requests.",
         "",
         "| backend | p50 ms, one core | p50 ms, torch's 2 intra-op threads | "
         "p50 ms, 1 torch thread, decoder in 2 threads (the service's default) | vs paper's 0.25 s "
