@@ -47,8 +47,10 @@ class Settings(BaseSettings):
     # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
     torch_threads: int = Field(1, ge=0)
     # Threads a model call's decoder samples are split between (each at torch_threads): 2 puts
-    # both cores on one scene (a standard scene ~25% faster), without the spin-wait of 2 torch
-    # threads; calls with fewer than 64 samples per thread stay on one.
+    # both cores on one scene (a standard scene ~25% faster back to back), without the
+    # spin-wait of 2 torch threads; calls with fewer than 64 samples per thread stay on one.
+    # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
+    # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
     decoder_threads: int = Field(2, ge=1, le=64)
     # The decoder's recurrent matmul: float32, bfloat16, or auto (bfloat16 where the CPU has
     # it natively: AVX-512 BF16 or AMX). bfloat16 is ~25% faster with the same accuracy on
@@ -89,9 +91,10 @@ class Settings(BaseSettings):
     # Gather concurrent requests into one model call; false: one request per call.
     batching: bool = True
     # Most rows x samples (predicted agents x plans x num_samples) in one model call.
-    # Per-row model cost stops falling long before this (measured on 2 cores, 1 thread: a
-    # 2-agent scene costs 2.8 ms alone, 1.5 ms in a batch of 32; a 10-agent scene, 200 rows,
-    # costs the same alone or batched), while every request in a batch waits for all of it.
+    # Per-row model cost stops falling long before this (a 2-agent scene costs 2.8 ms alone,
+    # 1.5 ms in a batch of 32; a 10-agent scene, 200 rows, already fills the vector units
+    # and costs ~25% less per scene in a batch of 5 than alone: benchmarks/results/decoder.md),
+    # while every request in a batch waits for all of it.
     batch_max_rows: int = Field(1024, ge=1)
     # Longest a request waits for others to join its batch, in milliseconds.
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
