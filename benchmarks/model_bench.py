@@ -378,7 +378,9 @@ def write_markdown(s: dict) -> None:
         "## Scaling with nodes + edges (TorchScript, 20 samples)",
         "",
         f"- time: {ft['slope'] * 1e3:.1f} us per node-or-edge + {ft['intercept']:.2f} ms, R^2 = {ft['r2']:.3f}",
-        f"- memory rise: {fm['slope'] * 1e3:.0f} KB per node-or-edge + {fm['intercept']:.1f} MB, R^2 = {fm['r2']:.3f}",
+        f"- memory rise: {fm['slope'] * 1e3:.0f} KB per node-or-edge + {fm['intercept']:.1f} MB, R^2 = {fm['r2']:.3f} "
+        "(less than linear: the decoder works on at most 256 samples per part, so its working memory "
+        "stops growing once a call has more; the encoders' memory grows with nodes + edges)",
         "- parameters (constant in the number of nodes and edges, growing with the number of types):",
     ]
     for name, count in s["parameters"].items():
