@@ -32,12 +32,7 @@ def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact
     a, b, c = one.predict(requests), split.predict(requests), split.predict(requests)
     assert len(calls) == 6  # 3 parts per call, taken by whichever thread is free
     assert any(name.startswith("nhuman-decoder") for name in calls)
-    for x, y, z in zip(a, b, c, strict=True):
-        assert x.edges == y.edges
-        for p, q, r in zip(x.predictions, y.predictions, z.predictions, strict=True):
-            np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
-            np.testing.assert_array_equal(p.latent, q.latent)
-            np.testing.assert_array_equal(q.samples, r.samples)
+    assert_rounding_close_and_replayed(a, b, c)
 
 
 def test_small_calls_and_most_likely_stay_on_one_thread(artifact) -> None:
@@ -89,11 +84,7 @@ def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, thr
     a = whole.predict(requests)  # one network call
     assert len(calls) == 2 * parts and max(calls) <= MAX_PART_ROWS
     assert sum(calls) == 2 * samples
-    for x, y, z in zip(a, b, c, strict=True):
-        for p, q, r in zip(x.predictions, y.predictions, z.predictions, strict=True):
-            np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
-            np.testing.assert_array_equal(p.latent, q.latent)
-            np.testing.assert_array_equal(q.samples, r.samples)
+    assert_rounding_close_and_replayed(a, b, c)
 
 
 def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact) -> None:
@@ -127,6 +118,16 @@ def test_the_service_setting_reaches_the_model(artifact) -> None:
         predictor.load()
         assert predictor.ready, predictor.error
         assert predictor.model.decoder_threads == threads
+
+
+def assert_rounding_close_and_replayed(reference, first, again) -> None:
+    """first agrees with reference to float rounding, with the same latents; again replays first."""
+    for x, y, z in zip(reference, first, again, strict=True):
+        assert x.edges == y.edges
+        for p, q, r in zip(x.predictions, y.predictions, z.predictions, strict=True):
+            np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
+            np.testing.assert_array_equal(p.latent, q.latent)
+            np.testing.assert_array_equal(q.samples, r.samples)
 
 
 class _Spy:
