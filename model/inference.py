@@ -174,9 +174,14 @@ class ScenePredictor:
                     if i is None:
                         return
                     a, b = pieces[i]
-                    done[i] = self.network.decode_samples(
-                        x, row_type, sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b]
-                    )
+                    part = (sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b])
+                    try:
+                        done[i] = self.network.decode_samples(x, row_type, *part)
+                    except BaseException:
+                        with lock:  # the call has failed: the other threads take no more parts
+                            for _ in todo:
+                                pass
+                        raise
 
         helpers = [self._pool.submit(work) for _ in range(threads - 1)] if self._pool is not None else []
         try:

@@ -91,7 +91,7 @@ def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(art
     split = load(artifact)
     split.set_decoder_threads(2)
     decode = split.network.decode_samples
-    request = Request(crowd(10, seed=1), num_samples=40, seed=2)  # 400 samples: 2 parts
+    request = Request(crowd(10, seed=1), num_samples=60, seed=2)  # 600 samples: 4 parts
 
     def failing(*args):
         if threading.current_thread().name.startswith("nhuman-decoder"):
@@ -99,9 +99,11 @@ def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(art
         time.sleep(0.05)  # the helper takes a part before this thread takes the second
         return decode(*args)
 
-    split.network = _Spy(split.network, failing)
+    calls: list[str] = []
+    split.network = _Spy(split.network, lambda *a: calls.append(threading.current_thread().name) or failing(*a))
     with pytest.raises(RuntimeError, match="decoder thread failed"):
         split.predict([request])
+    assert len(calls) == 2  # no part was decoded after the failure
     split.network = split.network.inner
     [again] = split.predict([request])
     assert len(again.predictions) == 10
