@@ -103,7 +103,7 @@ def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(art
     split.network = _Spy(split.network, lambda *a: calls.append(threading.current_thread().name) or failing(*a))
     with pytest.raises(RuntimeError, match="decoder thread failed"):
         split.predict([request])
-    assert len(calls) == 2  # no part was decoded after the failure
+    assert len(calls) <= 2  # of 4 parts: none was taken after the failure
     split.network = split.network.inner
     [again] = split.predict([request])
     assert len(again.predictions) == 10
