@@ -24,6 +24,15 @@ RUN if [ -d build/wheelhouse ]; then \
       && /opt/nhuman/bin/pip install -c constraints.txt . ; \
     fi \
     && /opt/nhuman/bin/python -c "import torch, service.settings as s; assert torch.__version__.startswith('2.13.0'); print(s.default_model_path())"
+# The C++ decoder loop (model/native/), compiled into the environment when the base image
+# has a C++ compiler or apt can install one here (this stage only). Without it the image
+# serves with the TorchScript decoder (GET /model says which).
+# hadolint ignore=DL3008
+RUN if ! command -v c++ >/dev/null; then \
+      (apt-get update -q && apt-get install -y -q --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*) \
+        || echo "no C++ compiler to be had"; \
+    fi; \
+    /opt/nhuman/bin/python -m model.native || echo "no native decoder: the image serves with the TorchScript decoder"
 
 # --- runtime: the environment only, as a non-root user ---------------------------------
 FROM ${BASE_IMAGE} AS runtime

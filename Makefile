@@ -10,6 +10,8 @@ $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	@# The C++ decoder loop (model/native/, ~10 s to compile); without a compiler the TorchScript one serves.
+	$(PY) -m model.native || echo "no native decoder: the TorchScript decoder will serve"
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -119,6 +119,7 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
         edge_radius=info.edge_radius,
         parameters=info.parameters,
         precision=info.precision,
+        decoder=info.decoder,
         limits=Limits(
             lim.max_agents,
             lim.max_plans,

@@ -11,7 +11,7 @@ same objects to protobuf messages.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -143,10 +143,12 @@ class ModelInfo:
     parameters: int
     precision: str  # the decoder's matmul precision: "float32" or "bfloat16"
     limits: Limits
+    decoder: str = ""  # the code running the decoder's loop: "native" or "torchscript" ("": an older server)
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any]) -> ModelInfo:
-        values = dict(body)
+        known = {f.name for f in fields(cls)}
+        values = {k: v for k, v in body.items() if k in known}  # a newer server may say more
         values["node_types"] = tuple(values["node_types"])
         values["limits"] = Limits(**values["limits"])
         return cls(**values)

@@ -84,10 +84,11 @@ def export(
     return metadata
 
 
-def load(path: str | Path, *, precision: str = "float32") -> ScenePredictor:
+def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto") -> ScenePredictor:
     """Load an artifact written by `export`: a ready predictor with ``.metadata``.
 
-    ``precision`` is the decoder's matmul precision (see `ScenePredictor.set_precision`).
+    ``precision`` is the decoder's matmul precision (see `ScenePredictor.set_precision`),
+    ``decoder`` the code that runs its loop (see `ScenePredictor.set_decoder`).
     """
     path = Path(path)
     if not path.is_file():
@@ -107,7 +108,9 @@ def load(path: str | Path, *, precision: str = "float32") -> ScenePredictor:
             f"this code reads {FORMAT_VERSION}"
         )
     network.eval()
-    return ScenePredictor(network, ModelConfig.from_dict(metadata["config"]), metadata, precision=precision)
+    return ScenePredictor(
+        network, ModelConfig.from_dict(metadata["config"]), metadata, precision=precision, decoder=decoder
+    )
 
 
 def rebuild(source: str | Path, out: str | Path) -> dict:

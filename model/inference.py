@@ -20,10 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from model import native
 from model.config import ModelConfig
 from model.graph import GraphBatch, Scene, build_batch
+from model.native import NativeDecoder
 
 PRECISIONS = ("float32", "bfloat16")
+DECODERS = ("auto", "native", "torchscript")
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
 # Most decoder samples per part: a call over more is cut into parts, taken one at a time
 # by the decoder threads. A 1,000-sample call works on 2 MB per step, more than a core's
@@ -90,13 +93,43 @@ class ScenePredictor:
         *,
         precision: str = "float32",
         decoder_threads: int = 1,
+        decoder: str = "auto",
     ) -> None:
         self.network = network
         self.config = config
         self.metadata = metadata or {}
+        self._native: NativeDecoder | None = None
+        self._decoder_wanted = "torchscript"
         self.set_precision(precision)
+        self.set_decoder(decoder)
         self._pool: ThreadPoolExecutor | None = None
         self.set_decoder_threads(decoder_threads)
+
+    def set_decoder(self, decoder: str) -> None:
+        """Which code runs the sampling decoder's loop: "native" (C++, `model.native`: about
+        20% less time per sample; float32 only), "torchscript" (the network's own code) or
+        "auto" (native where it builds and the precision is float32). The two give the same
+        answer to float rounding; a predictor always uses one, so a request replays exactly.
+        Raises RuntimeError for "native" where the C++ decoder cannot be built."""
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder: {decoder!r} is not one of {DECODERS}")
+        if decoder == "native" and self.precision != "float32":
+            raise ValueError(f"decoder: native runs float32 only, the precision is {self.precision}")
+        if decoder == "native" and not hasattr(self.network, "decode_samples"):
+            raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
+        self._decoder_wanted = decoder
+        wanted = decoder == "native" or (
+            decoder == "auto"
+            and self.precision == "float32"
+            and hasattr(self.network, "decode_samples")
+            and native.available()
+        )
+        self._native = NativeDecoder(self.network) if wanted else None
+
+    @property
+    def decoder(self) -> str:
+        """The decoder in use: "native" or "torchscript"."""
+        return "native" if self._native is not None else "torchscript"
 
     def set_decoder_threads(self, threads: int) -> None:
         """Split the decoder's samples between this many threads (each at torch's intra-op
@@ -120,9 +153,13 @@ class ScenePredictor:
         (benchmarks/results/precision.md). It is an inference option: the model is unchanged.
         """
         precision = resolve_precision(precision)
+        if precision != "float32" and self._decoder_wanted == "native":
+            raise ValueError(f"precision: {precision} needs the torchscript decoder (native runs float32 only)")
         for node_model in self.network.node_models.children():
             node_model.bfloat16_decoder = precision == "bfloat16"
         self.precision = precision
+        if self._decoder_wanted == "auto":
+            self.set_decoder("auto")
 
     def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.
@@ -153,10 +190,13 @@ class ScenePredictor:
         sample_row, latent_noise, component_noise, gaussian_noise = noise
         total = sample_row.shape[0]
         threads, parts = decoder_parts(total, self.decoder_threads if self._pool is not None else 1)
-        if parts <= 1 or not hasattr(self.network, "decode_samples"):  # older artifacts: one call
-            return self.network(*inputs, *noise)
+        if not hasattr(self.network, "decode_samples") or (parts <= 1 and self._native is None):
+            return self.network(*inputs, *noise)  # one call (older artifacts have no other)
+        decode = self.network.decode_samples if self._native is None else self._native.decode_samples
         x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
         row_type = inputs[5]
+        if parts <= 1:
+            return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent
         bounds = [total * i // parts for i in range(parts + 1)]
         pieces = list(itertools.pairwise(bounds))
         done: list[torch.Tensor | None] = [None] * parts
@@ -176,7 +216,7 @@ class ScenePredictor:
                     a, b = pieces[i]
                     part = (sample_row[a:b], latent[a:b], start[a:b], component_noise[a:b], gaussian_noise[a:b])
                     try:
-                        done[i] = self.network.decode_samples(x, row_type, *part)
+                        done[i] = decode(x, row_type, *part)
                     except BaseException:
                         with lock:  # the call has failed: the other threads take no more parts
                             for _ in todo:

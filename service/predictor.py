@@ -174,6 +174,7 @@ class Predictor:
             "edge_radius": float(meta.get("edge_radius", self.model.config.edge_radius)),
             "parameters": int(meta.get("parameters", 0)),
             "precision": self.model.precision,
+            "decoder": self.model.decoder,
             "limits": self.limits(),
         }
 
@@ -206,6 +207,7 @@ class Predictor:
             self._verify(Path(self.settings.model))
             model = self._loader(Path(self.settings.model))
             model.set_precision(self.settings.precision)
+            model.set_decoder(self.settings.decoder)
             model.set_decoder_threads(self.settings.decoder_threads)
             self._model = model
             if self.settings.warmup:

@@ -113,6 +113,7 @@ class ModelInfo(BaseModel):
     edge_radius: float = Field(description="Metres: agents closer than this at the present share an edge.")
     parameters: int
     precision: str = Field(description='The decoder\'s matmul precision: "float32" or "bfloat16".')
+    decoder: str = Field(description='The code running the decoder\'s loop: "native" (C++) or "torchscript".')
     limits: Limits
 
 

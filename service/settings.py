@@ -58,6 +58,11 @@ class Settings(BaseSettings):
     # float32 last-bit differences of other batch sizes: a scene's samples then move by ~mm
     # with the scenes it is batched with. float32 keeps "same seed, same answer" under load.
     precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    # Which code runs the sampling decoder's loop: native (C++, model/native/: ~20% less
+    # time per sample, float32 only), torchscript (the artifact's own code), or auto
+    # (native where it can be built, else torchscript, with a warning in the log). Both give
+    # the same answer to float rounding (~1e-6 m); GET /model says which one serves.
+    decoder: Literal["auto", "native", "torchscript"] = "auto"
 
     # Limits of one request -------------------------------------------------------
     # Agents per request, the conditioning agent included.
@@ -139,4 +144,6 @@ class Settings(BaseSettings):
             raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
+        if self.decoder == "native" and self.precision == "bfloat16":
+            raise ValueError("decoder: native runs float32 only; set precision to float32 (or decoder to auto)")
         return self

@@ -1,4 +1,7 @@
-"""A model call's decoder samples split between threads: the same answer, the setting reaches the model."""
+"""A model call's decoder samples split between threads: the same answer, the setting reaches the model.
+
+Each test of the split runs with both decoders (model.native's C++ loop and the artifact's
+TorchScript code): the parts machinery is theirs alike."""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from model import inference
+from model import inference, native
 from model.export import load
 from model.inference import MAX_PART_ROWS, MIN_PART_ROWS, Request, decoder_parts
 from service.predictor import Predictor
@@ -16,33 +19,41 @@ from service.settings import Settings
 from tests.scenes import crowd
 
 
-def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact) -> None:
-    one, split = load(artifact), load(artifact)
+DECODERS = [
+    "torchscript",
+    pytest.param("native", marks=pytest.mark.skipif(not native.available(), reason="no C++ compiler here")),
+]
+
+
+@pytest.mark.parametrize("decoder", DECODERS)
+def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact, decoder) -> None:
+    one, split = load(artifact, decoder=decoder), load(artifact, decoder=decoder)
     split.set_decoder_threads(3)
     requests = [Request(crowd(10, seed=1), num_samples=30, seed=4), Request(crowd(3, seed=2), num_samples=7, seed=5)]
     assert sum(len(r.scene.agents) - 1 for r in requests) * 30 >= 3 * MIN_PART_ROWS  # it does split
     calls: list[str] = []
-    decode = split.network.decode_samples
 
-    def counting(*args):
+    def counting(decode, *args):
         calls.append(threading.current_thread().name)
         return decode(*args)
 
-    split.network = _Spy(split.network, counting)
+    spy_on_decoder(split, counting)
     a, b, c = one.predict(requests), split.predict(requests), split.predict(requests)
     assert len(calls) == 6  # 3 parts per call, taken by whichever thread is free
     assert any(name.startswith("nhuman-decoder") for name in calls)
     assert_rounding_close_and_replayed(a, b, c)
 
 
-def test_small_calls_and_most_likely_stay_on_one_thread(artifact) -> None:
-    split = load(artifact)
+@pytest.mark.parametrize("decoder", DECODERS)
+def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder) -> None:
+    split = load(artifact, decoder=decoder)
     split.set_decoder_threads(2)
     calls: list[str] = []
-    split.network = _Spy(split.network, lambda *a: calls.append("split") or split.network.inner.decode_samples(*a))
+    spy_on_decoder(split, lambda decode, *a: calls.append(threading.current_thread().name) or decode(*a))
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
     split.predict([Request(crowd(10), most_likely=True)])
-    assert calls == []
+    # TorchScript: one network call, no part; native: the one part, on the calling thread.
+    assert calls == ([] if decoder == "torchscript" else [threading.current_thread().name])
 
 
 @pytest.mark.parametrize(
@@ -66,45 +77,46 @@ def test_decoder_parts_bound_the_samples_per_thread_and_per_part(samples, thread
     assert -(-samples // parts) <= MAX_PART_ROWS
 
 
+@pytest.mark.parametrize("decoder", DECODERS)
 @pytest.mark.parametrize("threads", [1, 2])
-def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, threads, monkeypatch) -> None:
+def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, threads, decoder, monkeypatch) -> None:
     """Over MAX_PART_ROWS samples per thread, a call is decoded part by part (each part fits
     the CPU's cache): the same answer to float rounding, and the same bits again."""
-    whole, parted = load(artifact), load(artifact)
+    whole, parted = load(artifact, decoder=decoder), load(artifact, decoder=decoder)
     parted.set_decoder_threads(threads)
     requests = [Request(crowd(10, seed=s), num_samples=40, seed=s) for s in range(2)]
     samples = 40 * sum(len(r.scene.agents) - 1 for r in requests)  # all but the conditioning agent
     _, parts = decoder_parts(samples, threads)
     assert parts > threads  # more than one part per thread
     calls: list[int] = []
-    decode = parted.network.decode_samples
-    parted.network = _Spy(parted.network, lambda *a: calls.append(a[2].shape[0]) or decode(*a))
+    spy_on_decoder(parted, lambda decode, *a: calls.append(a[2].shape[0]) or decode(*a))
     b, c = parted.predict(requests), parted.predict(requests)
     monkeypatch.setattr(inference, "MAX_PART_ROWS", 10**6)
-    a = whole.predict(requests)  # one network call
+    a = whole.predict(requests)  # one part
     assert len(calls) == 2 * parts and max(calls) <= MAX_PART_ROWS
     assert sum(calls) == 2 * samples
     assert_rounding_close_and_replayed(a, b, c)
 
 
-def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact) -> None:
-    split = load(artifact)
+@pytest.mark.parametrize("decoder", DECODERS)
+def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact, decoder) -> None:
+    split = load(artifact, decoder=decoder)
     split.set_decoder_threads(2)
-    decode = split.network.decode_samples
     request = Request(crowd(10, seed=1), num_samples=60, seed=2)  # 600 samples: 4 parts
 
-    def failing(*args):
+    def failing(decode, *args):
+        calls.append(threading.current_thread().name)
         if threading.current_thread().name.startswith("nhuman-decoder"):
             raise RuntimeError("decoder thread failed")
         time.sleep(0.05)  # the helper takes a part before this thread takes the second
         return decode(*args)
 
     calls: list[str] = []
-    split.network = _Spy(split.network, lambda *a: calls.append(threading.current_thread().name) or failing(*a))
+    restore = spy_on_decoder(split, failing)
     with pytest.raises(RuntimeError, match="decoder thread failed"):
         split.predict([request])
     assert len(calls) <= 2  # of 4 parts: none was taken after the failure
-    split.network = split.network.inner
+    restore()
     [again] = split.predict([request])
     assert len(again.predictions) == 10
 
@@ -130,6 +142,19 @@ def assert_rounding_close_and_replayed(reference, first, again) -> None:
             np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
             np.testing.assert_array_equal(p.latent, q.latent)
             np.testing.assert_array_equal(q.samples, r.samples)
+
+
+def spy_on_decoder(predictor, spy):
+    """Route the predictor's part decoding through ``spy(decode, *args)``; returns an undo."""
+    if predictor.decoder == "native":
+        decoder = predictor._native
+        decode = decoder.decode_samples
+        decoder.decode_samples = lambda *args: spy(decode, *args)
+        return lambda: delattr(decoder, "decode_samples")
+    network = predictor.network
+    decode = network.decode_samples
+    predictor.network = _Spy(network, lambda *args: spy(decode, *args))
+    return lambda: setattr(predictor, "network", network)
 
 
 class _Spy:

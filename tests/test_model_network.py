@@ -115,7 +115,8 @@ def test_torchscript_matches_eager_for_samples_and_most_likely():
     model = make_model(TWO_TYPES)
     scripted = script(model)
     scene = crowd(9, kinds=("PEDESTRIAN", "BIKE"), plans=2)
-    eager_p, script_p = ScenePredictor(model, TWO_TYPES), ScenePredictor(scripted, TWO_TYPES)
+    eager_p = ScenePredictor(model, TWO_TYPES, decoder="torchscript")
+    script_p = ScenePredictor(scripted, TWO_TYPES, decoder="torchscript")
     for request in (Request(scene, num_samples=11, seed=5), Request(scene, most_likely=True)):
         [a], [b] = eager_p.predict([request]), script_p.predict([request])
         for x, y in zip(a.predictions, b.predictions, strict=True):
@@ -179,9 +180,9 @@ def test_narrow_decoder_calls_are_padded_and_give_the_unpadded_answer(agents):
     for node_model in model.node_models.values():
         decode = node_model.decode
         node_model.decode = lambda *a, decode=decode: widths.append(a[2].shape[0]) or decode(*a)
-    padded = [ScenePredictor(model, CFG).predict([r]) for r in requests]
+    padded = [ScenePredictor(model, CFG, decoder="torchscript").predict([r]) for r in requests]
     model.min_decoder_rows = 1  # no padding
-    plain = [ScenePredictor(model, CFG).predict([r]) for r in requests]
+    plain = [ScenePredictor(model, CFG, decoder="torchscript").predict([r]) for r in requests]
     assert widths == [16, 16, agents, agents]
     for [a], [b] in zip(padded, plain, strict=True):
         assert len(a.predictions) == agents
@@ -269,8 +270,8 @@ def test_every_ablation_is_a_config_value_that_trains_and_scripts(changes):
     model.loss(batch.network_inputs(), batch.future)["loss"].backward()
     scripted = script(model)
     request = Request(crowd(5), num_samples=3, seed=2)
-    [a] = ScenePredictor(model.eval(), config).predict([request])
-    [b] = ScenePredictor(scripted, config).predict([request])
+    [a] = ScenePredictor(model.eval(), config, decoder="torchscript").predict([request])
+    [b] = ScenePredictor(scripted, config, decoder="torchscript").predict([request])
     np.testing.assert_allclose(a.predictions[0].samples, b.predictions[0].samples, atol=1e-4)
     assert a.predictions[0].latent.max() < config.num_latents
 

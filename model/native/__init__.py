@@ -1,0 +1,217 @@
+"""The sampling decoder's loop in C++: an optional accelerator for a loaded network.
+
+The TorchScript artifact stays self-contained and is always enough to serve. Where a C++
+compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
+install` and the Docker image do it ahead of time; otherwise the first load does, in about
+10 s) and `NativeDecoder` then runs the decoder's loop with its ~30 small operations per
+step fused into two passes. It reads the weights of the network it is given, eager or
+TorchScript, and gives the TorchScript decoder's answer to float rounding (its exp
+differs in the last bits; tests/test_native_decoder.py).
+
+The library is named by a hash of its source, the compiler flags and the torch version,
+so a changed source or torch gets a fresh build, and a build is written to a temporary
+name and renamed into place (concurrent builders cannot leave a torn file). Where:
+``$NHUMAN_NATIVE_DIR``, by default ``model/native/build/`` next to this file.
+
+    python -m model.native        # build it now; prints the library's path, or why it cannot
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("decoder.cpp")
+# Calls of 2 to 15 rows are padded to 16: MKL's float32 matmul takes a slow path for 2 to
+# 15 columns (the same as model.network.MIN_DECODER_ROWS).
+MIN_ROWS = 16
+
+_lock = threading.Lock()
+_state: dict[str, str | None] = {}  # "error": why the library is unavailable (None: loaded)
+
+
+def _flags() -> list[str]:
+    """Compiler flags for the vector units torch itself uses on this CPU: AVX-512 (the
+    cell's pass takes 40% less time than with AVX2) or AVX2 with FMA. No fast-math: only
+    -fno-trapping-math, which lets the clamps in the cell's loop vectorize."""
+    flags = ["-O3", "-fno-trapping-math", "-std=c++20", "-fPIC", "-shared"]
+    capability = torch.backends.cpu.get_cpu_capability()
+    if capability == "AVX512":
+        flags += ["-march=x86-64-v4", "-mprefer-vector-width=512"]
+    elif capability == "AVX2":
+        flags += ["-march=x86-64-v3"]
+    return flags
+
+
+def library_path() -> Path:
+    """Where the library for this source, these flags and this torch is (or goes)."""
+    digest = hashlib.sha256()
+    digest.update(SOURCE.read_bytes())
+    digest.update(" ".join(_flags()).encode())
+    digest.update(torch.__version__.encode())
+    folder = Path(os.environ.get("NHUMAN_NATIVE_DIR") or Path(__file__).with_name("build"))
+    return folder / f"nhuman_decoder_{digest.hexdigest()[:16]}.so"
+
+
+def build() -> Path:
+    """Compile the library unless it is there already; returns its path. Raises on failure."""
+    target = library_path()
+    if target.is_file():
+        return target
+    from torch.utils import cpp_extension
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    includes = [arg for path in cpp_extension.include_paths() for arg in ("-isystem", path)]
+    libs = [f"-L{path}" for path in cpp_extension.library_paths()] + ["-lc10", "-ltorch_cpu"]
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        out = Path(tmp) / target.name
+        command = [os.environ.get("CXX", "c++"), *_flags(), *includes, str(SOURCE), "-o", str(out), *libs]
+        try:
+            done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        except FileNotFoundError:
+            raise RuntimeError(f"no C++ compiler ({command[0]!r}; set CXX)") from None
+        if done.returncode != 0:
+            raise RuntimeError(f"compiling {SOURCE.name} failed:\n{done.stderr.strip()[-2000:]}")
+        os.replace(out, target)
+    return target
+
+
+def unavailable_reason() -> str | None:
+    """None once the library is loaded (built first if need be), else why it cannot be.
+    Tried once per process; the answer is kept."""
+    with _lock:
+        if "error" not in _state:
+            try:
+                torch.ops.load_library(str(build()))
+                _state["error"] = None
+            except Exception as exc:  # no compiler, a failed build: the TorchScript decoder serves
+                _state["error"] = str(exc).strip() or type(exc).__name__
+                log.warning("native decoder unavailable, using the TorchScript decoder: %s", _state["error"])
+        return _state["error"]
+
+
+def available() -> bool:
+    return unavailable_reason() is None
+
+
+class NativeDecoder:
+    """`decode_samples` of a network (`model.network.NHumanModel` or its TorchScript export),
+    with each node type's decoder loop in C++. Float32 only."""
+
+    def __init__(self, network: torch.nn.Module) -> None:
+        reason = unavailable_reason()
+        if reason is not None:
+            raise RuntimeError(f"native decoder: {reason}")
+        self.network = network
+        self.node_models = list(network.node_models.children())
+        self._cache: dict[int, tuple[tuple[tuple[int, int], ...], tuple[torch.Tensor, ...]]] = {}
+
+    def _weights(self, i: int) -> tuple[torch.Tensor, ...]:
+        """Node type i's decoder weights as decoder.cpp takes them (cell parts doubled, see
+        `model.network._lstm_cell`), with the latent's input projections done for all 25
+        values at once. Cached, and redone when a weight changes (an eager network being
+        trained), as told by the tensors' storage and version counter."""
+        node_model = self.node_models[i]
+        sources = (
+            node_model.decoder_input.weight,
+            node_model.decoder_input.bias,
+            node_model.decoder_init.weight,
+            node_model.decoder_init.bias,
+            node_model.decoder_recurrent.weight,
+            node_model.mixture_head.weight,
+            node_model.mixture_head.bias,
+            self.network.latent_onehots,
+        )
+        key = tuple((t.data_ptr(), t._version) for t in sources)
+        cached = self._cache.get(i)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.inference_mode():
+            weights = self._prepare(node_model)
+        self._cache[i] = (key, weights)
+        return weights
+
+    def _prepare(self, node_model: torch.nn.Module) -> tuple[torch.Tensor, ...]:
+        scale, x_dim = node_model.gate_scale, node_model.x_dim
+        onehots = self.network.latent_onehots
+        w_in, w_init = node_model.decoder_input.weight * scale, node_model.decoder_init.weight
+        return (
+            w_in[:, :x_dim],
+            node_model.decoder_input.bias.unsqueeze(1) * scale,
+            torch.mm(w_in[:, x_dim:], onehots.t()),  # (4H, Z)
+            w_init[:, :x_dim],
+            node_model.decoder_init.bias.unsqueeze(1),
+            torch.mm(w_init[:, x_dim:], onehots.t()),  # (H, Z)
+            node_model.decoder_recurrent.weight * scale,
+            node_model.mixture_head.weight.contiguous(),
+            node_model.mixture_head.bias.unsqueeze(1).contiguous(),
+        )
+
+    def decode_samples(
+        self,
+        x: torch.Tensor,
+        row_type: torch.Tensor,
+        sample_row: torch.Tensor,
+        latent: torch.Tensor,
+        start_action: torch.Tensor,
+        component_noise: torch.Tensor,
+        gaussian_noise: torch.Tensor,
+    ) -> torch.Tensor:
+        """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2)."""
+        net = self.network
+        velocity_scale = float(net.state_scale[2])
+        counts = torch.bincount(row_type, minlength=len(self.node_models)).tolist()
+        dec_counts = torch.bincount(row_type[sample_row], minlength=len(self.node_models)).tolist()
+        parts: list[torch.Tensor] = []
+        start = dstart = 0
+        for i, (node_model, n, m) in enumerate(zip(self.node_models, counts, dec_counts, strict=True)):
+            if m > 0:
+                part = slice(dstart, dstart + m)
+                rows, lat, act = sample_row[part] - start, latent[part], start_action[part]
+                uniform, normal = component_noise[part], gaussian_noise[part]
+                if 1 < m < MIN_ROWS:  # repeat the last row; its copies are dropped below
+                    take = torch.arange(MIN_ROWS).clamp(max=m - 1)
+                    rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
+                w_x, b_g, g_z, w_hx, b_h, h_z, w_rec, w_head, b_head = self._weights(i)
+                xs = x[start : start + n].t()
+                gates = torch.addmm(b_g, w_x, xs).index_select(1, rows) + g_z.index_select(1, lat)
+                h0 = torch.addmm(b_h, w_hx, xs).index_select(1, rows) + h_z.index_select(1, lat)
+                actions = torch.ops.nhuman.decode(
+                    gates,
+                    h0,
+                    act.t() / velocity_scale,
+                    w_rec,
+                    w_head,
+                    b_head,
+                    uniform.t(),
+                    normal.permute(1, 2, 0),
+                    node_model.log_sigma_min,
+                    node_model.log_sigma_max,
+                    node_model.max_speed / velocity_scale,
+                    False,
+                )  # (S, 2, rows)
+                parts.append(actions[:, :, :m].permute(2, 0, 1))
+            start += n
+            dstart += m
+        actions = torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
+        return torch.cumsum(actions * net.dt, dim=1)
+
+
+def main() -> None:
+    try:
+        print(f"native decoder: {build()}")
+    except Exception as exc:
+        raise SystemExit(f"native decoder: cannot build {SOURCE}: {exc}") from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,3 @@
+from model.native import main
+
+main()

@@ -1,0 +1,198 @@
+// The sampling decoder's autoregressive loop for one node type, one call per part.
+//
+// Per step: the recurrent matmul (MKL, through ATen), ONE fused pass for the LSTM cell,
+// the mixture head's matmul, and ONE pass per row that picks a component, draws the
+// correlated Gaussian and caps the speed. The TorchScript decoder spends ~45% of its time
+// in ~30 separate small operations per step (benchmarks/results/decoder.md); here they
+// are two loops. Everything is feature-major (features, rows), like the TorchScript code,
+// so the cell pass runs along contiguous rows and vectorizes.
+//
+// Rows never interact: each is computed by the same operations wherever it sits (the
+// loops' vector bodies and their remainders do the same arithmetic per element), so a
+// row's answer does not depend on how many rows share the call (tests pin this).
+
+#include <ATen/ATen.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+namespace {
+
+// exp for float on the range the gates use: n = round(x / ln 2), exp(x) = 2^n exp(r) with
+// |r| <= ln(2)/2 and exp(r) by its degree-6 Taylor polynomial (relative error < 2e-7).
+// Plain arithmetic (rounding by adding and taking away 1.5 x 2^23, no library call), so
+// the compiler vectorizes the loops that call it.
+inline float exp_gate(float x) {
+  constexpr float kRound = 12582912.0f;  // 1.5 x 2^23
+  x = std::min(std::max(x, -87.0f), 88.0f);
+  const float n = (x * 1.44269504088896341f + kRound) - kRound;
+  const float r = std::fma(n, -6.93145752e-1f, std::fma(n, -1.42860677e-6f, x));
+  float p = 1.0f / 720.0f;
+  p = std::fma(p, r, 1.0f / 120.0f);
+  p = std::fma(p, r, 1.0f / 24.0f);
+  p = std::fma(p, r, 1.0f / 6.0f);
+  p = std::fma(p, r, 0.5f);
+  p = std::fma(p, r, 1.0f);
+  p = std::fma(p, r, 1.0f);
+  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+inline float sigmoid(float x) { return 1.0f / (1.0f + exp_gate(-x)); }
+
+// The LSTM cell on this step's pre-activations: the recurrent product (4H, R) plus the
+// constant input gates (4H, R) plus the previous action's part (two weights per gate
+// times the action's two rows), laid out (input, forget, output, 2 x cell); the cell
+// part comes doubled, tanh(x) = 2 sigmoid(2x) - 1. Updates c (H, R) in place, writes h.
+void lstm_cell(const float* __restrict product, const float* __restrict constant, const float* __restrict w_action,
+               const float* __restrict action, float* __restrict c, float* __restrict h, int64_t hidden,
+               int64_t rows) {
+  const float* __restrict a0 = action;
+  const float* __restrict a1 = action + rows;
+  for (int64_t j = 0; j < hidden; ++j) {
+    const int64_t gate[4] = {j, hidden + j, 2 * hidden + j, 3 * hidden + j};
+    const float* __restrict pi = product + gate[0] * rows;
+    const float* __restrict pf = product + gate[1] * rows;
+    const float* __restrict po = product + gate[2] * rows;
+    const float* __restrict pg = product + gate[3] * rows;
+    const float* __restrict ki = constant + gate[0] * rows;
+    const float* __restrict kf = constant + gate[1] * rows;
+    const float* __restrict ko = constant + gate[2] * rows;
+    const float* __restrict kg = constant + gate[3] * rows;
+    const float wi0 = w_action[2 * gate[0]], wi1 = w_action[2 * gate[0] + 1];
+    const float wf0 = w_action[2 * gate[1]], wf1 = w_action[2 * gate[1] + 1];
+    const float wo0 = w_action[2 * gate[2]], wo1 = w_action[2 * gate[2] + 1];
+    const float wg0 = w_action[2 * gate[3]], wg1 = w_action[2 * gate[3] + 1];
+    float* __restrict cj = c + j * rows;
+    float* __restrict hj = h + j * rows;
+    for (int64_t r = 0; r < rows; ++r) {
+      const float i = sigmoid(std::fma(wi1, a1[r], std::fma(wi0, a0[r], pi[r] + ki[r])));
+      const float f = sigmoid(std::fma(wf1, a1[r], std::fma(wf0, a0[r], pf[r] + kf[r])));
+      const float o = sigmoid(std::fma(wo1, a1[r], std::fma(wo0, a0[r], po[r] + ko[r])));
+      const float g = sigmoid(std::fma(wg1, a1[r], std::fma(wg0, a0[r], pg[r] + kg[r])));
+      const float cn = std::fma(2.0f * i, g, f * cj[r]) - i;
+      cj[r] = cn;
+      hj[r] = std::fma(2.0f * o, sigmoid(2.0f * cn), -o);
+    }
+  }
+}
+
+at::Tensor decode(
+    const at::Tensor& gates_const,  // (4H, R) constant input gates, cell part doubled
+    const at::Tensor& h0,           // (H, R) initial hidden state
+    const at::Tensor& action0,      // (2, R) present velocity / velocity scale
+    const at::Tensor& w_rec,        // (4H, H + 2) recurrent weights, cell part doubled
+    const at::Tensor& w_head,       // (6M, H) mixture head
+    const at::Tensor& b_head,       // (6M, 1)
+    const at::Tensor& uniform,      // (S, R) in [0, 1): mixture component by inverse CDF
+    const at::Tensor& normal,       // (S, 2, R) standard normal
+    double log_sigma_min,
+    double log_sigma_max,
+    double speed_limit,             // max speed / velocity scale
+    bool mode) {                    // most probable component's mean, noise ignored
+  TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2, "decode: gates_const and h0 must be 2-D");
+  const int64_t hidden = h0.size(0), rows = h0.size(1);
+  const int64_t m = w_head.size(0) / 6, steps = uniform.size(0);
+  TORCH_CHECK(gates_const.size(0) == 4 * hidden && gates_const.size(1) == rows, "decode: gates_const must be (4H, R)");
+  TORCH_CHECK(w_rec.size(0) == 4 * hidden && w_rec.size(1) == hidden + 2, "decode: w_rec must be (4H, H + 2)");
+  TORCH_CHECK(w_head.size(0) == 6 * m && w_head.size(1) == hidden && m > 0, "decode: w_head must be (6M, H)");
+  TORCH_CHECK(action0.size(0) == 2 && action0.size(1) == rows, "decode: action0 must be (2, R)");
+  TORCH_CHECK(uniform.size(1) == rows && normal.size(0) == steps && normal.size(1) == 2 && normal.size(2) == rows,
+              "decode: uniform must be (S, R) and normal (S, 2, R)");
+  for (const at::Tensor* t : {&gates_const, &h0, &action0, &w_rec, &w_head, &b_head, &uniform, &normal}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "decode: float32 CPU tensors only");
+  }
+  const at::Tensor gc = gates_const.contiguous(), un = uniform.contiguous(), no = normal.contiguous();
+  const at::Tensor wr = w_rec.contiguous(), wh = w_head.contiguous(), bh = b_head.contiguous();
+
+  // The recurrent weights' hidden part for the matmul; their action part (4H, 2) goes
+  // into the cell's pass (two multiply-adds per gate) and keeps the matmul's depth at H.
+  const at::Tensor w_hidden = wr.narrow(1, 0, hidden).contiguous();
+  const at::Tensor w_action = wr.narrow(1, hidden, 2).contiguous();
+  const at::Tensor bias = bh.reshape({-1}).contiguous();
+  at::Tensor h = h0.contiguous().clone();
+  at::Tensor action = action0.contiguous().clone();
+  at::Tensor c = at::zeros({hidden, rows}, gc.options());
+  at::Tensor gates = at::empty({4 * hidden, rows}, gc.options());
+  at::Tensor raw = at::empty({6 * m, rows}, gc.options());
+  at::Tensor out = at::empty({steps, 2, rows}, gc.options());
+
+  float* hp = h.data_ptr<float>();
+  float* ap = action.data_ptr<float>();
+  float* cp = c.data_ptr<float>();
+  const float* gp = gates.data_ptr<float>();
+  const float* kp = gc.data_ptr<float>();
+  const float* wap = w_action.data_ptr<float>();
+  const float* bp = bias.data_ptr<float>();
+  const float* rp = raw.data_ptr<float>();
+  const float* up = un.data_ptr<float>();
+  const float* np_ = no.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const float lo = static_cast<float>(log_sigma_min), hi = static_cast<float>(log_sigma_max);
+  const float limit = static_cast<float>(speed_limit);
+  std::vector<float> weight(static_cast<size_t>(m));
+
+  for (int64_t s = 0; s < steps; ++s) {
+    at::mm_out(gates, w_hidden, h);
+    lstm_cell(gp, kp, wap, ap, cp, hp, hidden, rows);
+    at::mm_out(raw, wh, h);
+    const float* u = up + s * rows;
+    const float* e = np_ + s * 2 * rows;
+    float* o = op + s * 2 * rows;
+    for (int64_t r = 0; r < rows; ++r) {
+      // raw (6M, R) lacks the head's bias: added here to the 16 logits and the chosen 5.
+      const auto head = [&](int64_t k) { return rp[k * rows + r] + bp[k]; };
+      int64_t pick = 0;
+      float top = head(0);
+      for (int64_t k = 0; k < m; ++k) {
+        const float v = weight[k] = head(k);
+        if (v > top) { top = v; pick = k; }  // the first of equal maxima, as argmax
+      }
+      if (!mode) {
+        float total = 0.0f;
+        for (int64_t k = 0; k < m; ++k) total += weight[k] = std::exp(weight[k] - top);
+        const float target = u[r] * total;  // first component whose CDF reaches u
+        float cdf = 0.0f;
+        pick = m - 1;
+        for (int64_t k = 0; k < m; ++k) {
+          cdf += weight[k];
+          if (!(cdf < target)) { pick = k; break; }
+        }
+      }
+      float a0 = head(m + pick);
+      float a1 = head(2 * m + pick);
+      if (!mode) {
+        const float s0 = std::exp(std::min(std::max(head(3 * m + pick), lo), hi));
+        const float s1 = std::exp(std::min(std::max(head(4 * m + pick), lo), hi));
+        const float rho = std::tanh(head(5 * m + pick)) * 0.999f;
+        const float e0 = e[r], e1 = e[rows + r];
+        const float ey = std::fma(std::sqrt(1.0f - rho * rho), e1, rho * e0);
+        a0 = std::fma(s0, e0, a0);
+        a1 = std::fma(s1, ey, a1);
+      }
+      const float scale = limit / std::max(std::hypot(a0, a1), limit);
+      a0 *= scale;
+      a1 *= scale;
+      ap[r] = a0;
+      ap[rows + r] = a1;
+      o[r] = a0;
+      o[rows + r] = a1;
+    }
+  }
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY(nhuman, lib) {
+  lib.def(
+      "decode(Tensor gates_const, Tensor h0, Tensor action0, Tensor w_rec, Tensor w_head, Tensor b_head, "
+      "Tensor uniform, Tensor normal, float log_sigma_min, float log_sigma_max, float speed_limit, bool mode) "
+      "-> Tensor",
+      &decode);
+}

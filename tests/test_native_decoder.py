@@ -1,0 +1,199 @@
+"""model.native: the C++ decoder loop gives the TorchScript decoder's answer, and is chosen well."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model import native
+from model.config import ModelConfig
+from model.export import load, script
+from model.inference import Request, ScenePredictor
+from model.network import NHumanModel
+from service.settings import Settings
+from tests.scenes import crowd
+
+ARTIFACT = Path(__file__).resolve().parent.parent / "model" / "artifacts" / "pedestrians.pt"
+CFG = ModelConfig()
+TWO_TYPES = ModelConfig(node_types=("PEDESTRIAN", "BIKE"))
+needs_native = pytest.mark.skipif(not native.available(), reason=f"no native decoder: {native.unavailable_reason()}")
+
+
+def make_model(config: ModelConfig = CFG, seed: int = 0) -> NHumanModel:
+    torch.manual_seed(seed)
+    return NHumanModel(config).eval()
+
+
+def counted(predictor: ScenePredictor) -> list[int]:
+    """Count the native decoder's calls (the samples of each) on this predictor."""
+    calls: list[int] = []
+    decode = predictor._native.decode_samples
+    predictor._native.decode_samples = lambda *a: calls.append(a[2].shape[0]) or decode(*a)
+    return calls
+
+
+def assert_same_to_rounding(a, b, atol: float = 1e-5) -> None:
+    assert a.edges == b.edges
+    for x, y in zip(a.predictions, b.predictions, strict=True):
+        assert (x.agent_id, x.plan_index) == (y.agent_id, y.plan_index)
+        np.testing.assert_allclose(x.samples, y.samples, rtol=0, atol=atol)
+        np.testing.assert_array_equal(x.latent, y.latent)
+
+
+def test_ci_machines_build_the_native_decoder() -> None:
+    """Where CI runs there is a compiler: the fast path must not vanish there unnoticed."""
+    if not os.environ.get("CI"):
+        pytest.skip("outside CI a machine may lack a C++ compiler")
+    assert native.available(), native.unavailable_reason()
+
+
+@needs_native
+@pytest.mark.parametrize("scripted", [False, True], ids=["eager", "torchscript"])
+def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
+    """Two node types, several plans, 1 to 23 samples (1 and 2-15 rows: the padded calls)."""
+    model = make_model(TWO_TYPES)
+    network = script(model) if scripted else model
+    reference = ScenePredictor(network, TWO_TYPES, decoder="torchscript")
+    fast = ScenePredictor(network, TWO_TYPES, decoder="native")
+    assert (reference.decoder, fast.decoder) == ("torchscript", "native")
+    calls = counted(fast)
+    kinds = ("PEDESTRIAN", "BIKE")
+    requests = [
+        Request(crowd(9, kinds=kinds, plans=2), num_samples=23, seed=5),
+        Request(crowd(4, kinds=kinds), num_samples=1, seed=6),
+        Request(crowd(2), num_samples=3, seed=7),
+    ]
+    for request in requests:
+        [a], [b] = reference.predict([request]), fast.predict([request])
+        assert_same_to_rounding(a, b)
+        assert sum(calls) == len(b.predictions) * request.num_samples  # every sample went through it
+        calls.clear()
+
+
+@needs_native
+def test_native_gives_the_shipped_models_torchscript_answer() -> None:
+    """The trained model (non-trivial weights, mixture picks that matter), 100 samples."""
+    reference, fast = load(ARTIFACT, decoder="torchscript"), load(ARTIFACT, decoder="native")
+    request = Request(crowd(10, seed=3), num_samples=100, seed=11)
+    [a], [b] = reference.predict([request]), fast.predict([request])
+    spread = max(float(np.ptp(x.samples[:, -1], axis=0).max()) for x in a.predictions)
+    assert spread > 0.5  # the samples really differ from one another, so a wrong draw would show
+    # A component is picked by comparing a CDF with uniform noise: a last-bit difference can
+    # flip a pick that sits on the boundary. None did here; allow 1 sample in 1,000.
+    far = [np.abs(x.samples - y.samples).max(axis=(1, 2)) > 1e-4 for x, y in zip(a.predictions, b.predictions)]
+    assert np.concatenate(far).mean() <= 1e-3
+    for x, y in zip(a.predictions, b.predictions, strict=True):
+        np.testing.assert_array_equal(x.latent, y.latent)
+
+
+@needs_native
+def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None:
+    """decoder.cpp computes each row by the same operations wherever it sits (vector body or
+    remainder), and MKL's products are column by column: bit for bit, any slice."""
+    torch.manual_seed(0)
+    rows = 203
+    gates = torch.randn(512, rows)
+    h0 = torch.randn(128, rows) * 0.3
+    a0 = torch.randn(2, rows) * 0.3
+    w_rec, w_head, b_head = torch.randn(512, 130) * 0.1, torch.randn(96, 128) * 0.3, torch.randn(96, 1)
+    uniform, normal = torch.rand(12, rows), torch.randn(12, 2, rows)
+
+    def decode(sl: slice, mode: bool) -> torch.Tensor:
+        return torch.ops.nhuman.decode(
+            gates[:, sl], h0[:, sl], a0[:, sl], w_rec, w_head, b_head, uniform[:, sl], normal[:, :, sl], -5.0, 2.0, 3.0, mode
+        )
+
+    for mode in (False, True):
+        whole = decode(slice(0, rows), mode)
+        assert torch.isfinite(whole).all()
+        for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 199), (190, 203)):
+            assert torch.equal(decode(slice(a, b), mode), whole[:, :, a:b]), (a, b, mode)
+
+
+@needs_native
+def test_the_speed_cap_holds_and_mode_ignores_the_noise() -> None:
+    torch.manual_seed(1)
+    rows = 32
+    args = (torch.randn(512, rows), torch.randn(128, rows), torch.zeros(2, rows))
+    w_rec, w_head, b_head = torch.randn(512, 130) * 0.1, torch.randn(96, 128) * 3.0, torch.randn(96, 1) * 3.0
+    uniform, normal = torch.rand(12, rows), torch.randn(12, 2, rows) * 10.0
+    limit = 0.5
+    sampled = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform, normal, -5.0, 2.0, limit, False)
+    speeds = sampled.pow(2).sum(dim=1).sqrt()
+    assert speeds.max() <= limit * (1 + 1e-6) and speeds.max() > 0.9 * limit  # capped, and the cap bites
+    mode_a = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform, normal, -5.0, 2.0, limit, True)
+    mode_b = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform * 0, normal * 0, -5.0, 2.0, limit, True)
+    assert torch.equal(mode_a, mode_b)
+
+
+@needs_native
+def test_bad_inputs_to_the_op_are_refused_with_the_reason() -> None:
+    rows = 16
+    good = [torch.zeros(512, rows), torch.zeros(128, rows), torch.zeros(2, rows), torch.zeros(512, 130)]
+    head = [torch.zeros(96, 128), torch.zeros(96, 1), torch.zeros(12, rows), torch.zeros(12, 2, rows)]
+    with pytest.raises(RuntimeError, match=r"w_rec must be \(4H, H \+ 2\)"):
+        torch.ops.nhuman.decode(*good[:3], torch.zeros(512, 129), *head, -5.0, 2.0, 3.0, False)
+    with pytest.raises(RuntimeError, match="float32 CPU tensors only"):
+        torch.ops.nhuman.decode(*good[:3], good[3].double(), *head, -5.0, 2.0, 3.0, False)
+    with pytest.raises(RuntimeError, match=r"uniform must be \(S, R\)"):
+        torch.ops.nhuman.decode(*good, *head[:2], torch.zeros(12, rows + 1), head[3], -5.0, 2.0, 3.0, False)
+
+
+@needs_native
+def test_weights_changed_in_place_are_read_anew() -> None:
+    """An eager network being trained: after an optimiser step, the native decoder answers
+    with the new weights (its prepared copies are keyed by the tensors' versions)."""
+    model = make_model()
+    fast = ScenePredictor(model, CFG, decoder="native")
+    reference = ScenePredictor(model, CFG, decoder="torchscript")
+    request = Request(crowd(5), num_samples=20, seed=3)
+    [before] = fast.predict([request])
+    with torch.no_grad():
+        for node_model in model.node_models.values():
+            node_model.decoder_recurrent.weight.mul_(1.5)
+            node_model.mixture_head.bias.add_(0.3)
+    [after], [expected] = fast.predict([request]), reference.predict([request])
+    assert not np.allclose(before.predictions[0].samples, after.predictions[0].samples, atol=1e-3)
+    assert_same_to_rounding(expected, after)
+
+
+def test_decoder_choice_follows_the_setting_and_the_precision() -> None:
+    model = make_model()
+    with pytest.raises(ValueError, match="decoder: 'fast' is not one of"):
+        ScenePredictor(model, CFG, decoder="fast")
+    with pytest.raises(ValueError, match="decoder: native runs float32 only"):
+        ScenePredictor(model, CFG, precision="bfloat16", decoder="native")
+    predictor = ScenePredictor(model, CFG, decoder="torchscript")
+    assert predictor.decoder == "torchscript"
+    predictor = ScenePredictor(model, CFG, precision="bfloat16")  # auto: bfloat16 is TorchScript's
+    assert predictor.decoder == "torchscript"
+    predictor.set_precision("float32")
+    assert predictor.decoder == ("native" if native.available() else "torchscript")
+    if native.available():
+        pinned = ScenePredictor(model, CFG, decoder="native")
+        with pytest.raises(ValueError, match="precision: bfloat16 needs the torchscript decoder"):
+            pinned.set_precision("bfloat16")
+        assert (pinned.precision, pinned.decoder) == ("float32", "native")
+    with pytest.raises(ValueError, match="decoder: native runs float32 only"):
+        Settings(decoder="native", precision="bfloat16")
+
+
+def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, caplog, tmp_path) -> None:
+    """No compiler: "auto" serves with the TorchScript decoder and says why; "native" fails."""
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setenv("NHUMAN_NATIVE_DIR", str(tmp_path))  # nothing built here
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    model = make_model()
+    with caplog.at_level(logging.WARNING, logger="model.native"):
+        predictor = ScenePredictor(model, CFG)
+    assert predictor.decoder == "torchscript"
+    assert "no C++ compiler" in caplog.text and "no-such-compiler" in caplog.text
+    [out] = predictor.predict([Request(crowd(3), num_samples=4, seed=1)])
+    assert out.predictions[0].samples.shape == (4, 12, 2)
+    with pytest.raises(RuntimeError, match="native decoder: no C\\+\\+ compiler"):
+        ScenePredictor(model, CFG, decoder="native")
