@@ -18,7 +18,6 @@ from service.predictor import Predictor
 from service.settings import Settings
 from tests.scenes import crowd
 
-
 DECODERS = [
     "torchscript",
     pytest.param("native", marks=pytest.mark.skipif(not native.available(), reason="no C++ compiler here")),

@@ -104,8 +104,9 @@ def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None
     uniform, normal = torch.rand(12, rows), torch.randn(12, 2, rows)
 
     def decode(sl: slice, mode: bool) -> torch.Tensor:
+        state = (gates[:, sl], h0[:, sl], a0[:, sl])
         return torch.ops.nhuman.decode(
-            gates[:, sl], h0[:, sl], a0[:, sl], w_rec, w_head, b_head, uniform[:, sl], normal[:, :, sl], -5.0, 2.0, 3.0, mode
+            *state, w_rec, w_head, b_head, uniform[:, sl], normal[:, :, sl], -5.0, 2.0, 3.0, mode
         )
 
     for mode in (False, True):
