@@ -38,6 +38,7 @@ from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
 from model.inference import Request, ScenePredictor  # noqa: E402
+from model.native import NativeDecoder  # noqa: E402
 from model.network import NHumanModel  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 
@@ -91,15 +92,17 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
     sample_row, latent_noise, uniform, normal = noise
     rows, hid, steps = sample_row.shape[0], config.decoder_hidden, config.horizon
     net = predictor.network
+    fast = NativeDecoder(net)
     with torch.inference_mode():
         x, latent, start = net.sample_latent(*inputs, sample_row, latent_noise)
         half = rows // 2
-        decoder_ms = p50_ms(lambda: net.decode_samples(x, inputs[5], sample_row, latent, start, uniform, normal), runs)
-        half_ms = p50_ms(
-            lambda: net.decode_samples(
-                x, inputs[5], sample_row[:half], latent[:half], start[:half], uniform[:half], normal[:half]
-            ),
-            runs,
+        whole_args = (x, inputs[5], sample_row, latent, start, uniform, normal)
+        half_args = (x, inputs[5], sample_row[:half], latent[:half], start[:half], uniform[:half], normal[:half])
+        decoder_ms, native_ms = interleaved(
+            lambda: net.decode_samples(*whole_args), lambda: fast.decode_samples(*whole_args), runs
+        )
+        half_ms, native_half_ms = interleaved(
+            lambda: net.decode_samples(*half_args), lambda: fast.decode_samples(*half_args), runs
         )
         encoder_ms = p50_ms(lambda: net.sample_latent(*inputs, sample_row, latent_noise), runs)
     heads = 6 * config.mixture_components
@@ -119,6 +122,8 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
         "products_ms_two_cores": products_ms / 2,
         "decoder_ms_one_core": decoder_ms,
         "decoder_half_ms_one_core": half_ms,
+        "native_decoder_ms_one_core": native_ms,
+        "native_decoder_half_ms_one_core": native_half_ms,
         "encoder_ms_one_core": encoder_ms,
     }
 
@@ -194,16 +199,22 @@ def write_markdown(s: dict) -> None:
         f"{f['flops_per_scene'] / 1e6:.0f} MFLOP per scene. At these shapes this CPU's float32 matmul "
         f"runs at {f['matmul_gflops_one_core']:.0f} GFLOP/s on one core (about its FMA peak).",
         "",
-        "| | ms |",
-        "|---|---:|",
-        f"| the products alone, one core | {f['products_ms_one_core']:.2f} |",
-        f"| the products alone, two cores | {f['products_ms_two_cores']:.2f} |",
-        f"| the whole decoder, one core | {f['decoder_ms_one_core']:.2f} |",
-        f"| half the samples, one core (what each of 2 decoder threads does) | {f['decoder_half_ms_one_core']:.2f} |",
-        f"| encoders and latent draw (`sample_latent`), one core | {f['encoder_ms_one_core']:.2f} |",
+        "| | TorchScript loop, ms | C++ loop (model/native/), ms |",
+        "|---|---:|---:|",
+        f"| the products alone, one core | {f['products_ms_one_core']:.2f} | |",
+        f"| the products alone, two cores | {f['products_ms_two_cores']:.2f} | |",
+        f"| the whole decoder, one core | {f['decoder_ms_one_core']:.2f} | {f['native_decoder_ms_one_core']:.2f} |",
+        f"| half the samples, one core (what each of 2 decoder threads does) | {f['decoder_half_ms_one_core']:.2f} | "
+        f"{f['native_decoder_half_ms_one_core']:.2f} |",
+        f"| encoders and latent draw (`sample_latent`), one core | {f['encoder_ms_one_core']:.2f} | |",
         "",
-        "The rest of the decoder is the LSTM gates and the mixture sampling, about 30 small "
-        "elementwise operations per step.",
+        "In the TorchScript loop the rest of the decoder is the LSTM gates and the mixture sampling, "
+        "about 30 small elementwise operations per step, each a separate pass over memory with its "
+        "own dispatch. The C++ loop (the service's default, `NHUMAN_DECODER=auto`) does them in two "
+        "passes per step: one over the gates (vectorized, AVX-512 here) that also adds the constant "
+        "input and the previous action's part, so the recurrent product's depth is 128 rather than "
+        "130, and one per row that picks the component, draws the Gaussian and caps the speed. The "
+        "two products per step stay MKL's. A/B timed interleaved.",
         "",
         "## Narrow calls padded to 16 rows (`most_likely`)",
         "",
@@ -258,7 +269,7 @@ def main() -> None:
     torch.manual_seed(0)
     config = ModelConfig()
     model = NHumanModel(config).eval()
-    f = floor(ScenePredictor(script(model), config), config, runs)
+    f = floor(ScenePredictor(script(model), config, decoder="torchscript"), config, runs)
     print(json.dumps(f, indent=1))
     summary = {
         "machine": {

@@ -27,6 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from model import native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
@@ -42,14 +43,21 @@ PAPER_MB = 458.0
 
 
 def predictors() -> dict[str, ScenePredictor]:
-    """A seeded random model of the paper's configuration, eager and TorchScript."""
+    """A seeded random model of the paper's configuration, eager and TorchScript.
+
+    "torchscript" is what the service runs: the TorchScript network with the decoder's loop
+    in C++ (model.native; NHUMAN_DECODER=auto picks it where it builds). "torchscript_loop"
+    is the same network with its own TorchScript decoder loop (NHUMAN_DECODER=torchscript)."""
     torch.manual_seed(0)
     config = ModelConfig()
     model = NHumanModel(config).eval()
     scripted = script(model)
+    if not native.available():
+        raise SystemExit(f"model_bench: the native decoder is unavailable: {native.unavailable_reason()}")
     return {
-        "eager": ScenePredictor(model, config),
-        "torchscript": ScenePredictor(scripted, config),
+        "eager": ScenePredictor(model, config, decoder="torchscript"),
+        "torchscript": ScenePredictor(scripted, config, decoder="native"),
+        "torchscript_loop": ScenePredictor(scripted, config, decoder="torchscript"),
         # The same scripted network with its decoder matmul in bfloat16 (NHUMAN_PRECISION=bfloat16,
         # or auto where the CPU has native bfloat16); its accuracy: benchmarks/results/precision.md.
         "torchscript_bf16": ScenePredictor(script(model), config, precision="bfloat16"),
@@ -83,7 +91,7 @@ def network_only(predictor: ScenePredictor, req: Request):
 
     def run():
         with torch.inference_mode():
-            predictor.network(*inputs, *noise)
+            predictor._sample(inputs, noise)  # the encoders, then the predictor's decoder
 
     return run
 
@@ -157,9 +165,15 @@ def standard_settings(preds: dict[str, ScenePredictor], calls: int) -> tuple[dic
     2-thread blocks (OpenMP's threads spin for a while and would take a core from the next).
     """
     req = request(10, "20")
-    backends = ("torchscript", "torchscript_bf16")
+    backends = ("torchscript", "torchscript_loop", "torchscript_bf16")
     split_preds = {
-        b: ScenePredictor(preds[b].network, preds[b].config, precision=preds[b].precision, decoder_threads=2)
+        b: ScenePredictor(
+            preds[b].network,
+            preds[b].config,
+            precision=preds[b].precision,
+            decoder=preds[b].decoder,
+            decoder_threads=2,
+        )
         for b in backends
     }
     settings = [
@@ -280,6 +294,8 @@ def main() -> None:
             "torchscript_p50_ms": standard["torchscript"]["p50_ms"],
             "eager_p50_ms": standard["eager"]["p50_ms"],
             "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
+            "torchscript_loop_p50_ms": standard["torchscript_loop"]["p50_ms"],
+            "torchscript_loop_network_p50_ms": standard["torchscript_loop"]["network_p50_ms"],
             "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
             "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
             "one_core_interleaved_p50_ms": one,
@@ -315,7 +331,8 @@ def write_markdown(s: dict) -> None:
         "",
         f"`python benchmarks/model_bench.py` (`make bench`) on {m['cpu']}, torch {m['torch']}, "
         f"{m['threads']} threads, Python {m['python']}. Time of one `ScenePredictor.predict` call "
-        "(graph building + seeded noise + network + unpacking); `net` = the network call alone.",
+        "(graph building + seeded noise + network + unpacking); `net` = the network alone (encoders, "
+        "then the backend's decoder).",
         "",
         "## Standard scene (10 agents + conditioning agent, 20 samples, horizon 12)",
         "",
@@ -329,16 +346,29 @@ def write_markdown(s: dict) -> None:
         "p50 ms, 1 torch thread, decoder in 2 threads (the service's default) | vs paper's 0.25 s "
         "(service default) | network p50 ms, one core (sweep) |",
         "|---|---:|---:|---:|---:|---:|",
-        f"| TorchScript, float32 | {std['one_core_interleaved_p50_ms']['torchscript']:.2f} | "
+        f"| TorchScript, float32, decoder loop in C++ (the service's default) | "
+        f"{std['one_core_interleaved_p50_ms']['torchscript']:.2f} | "
         f"{std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
-        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f} | "
+        f"**{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f}** | "
         f"{std['speedup_vs_paper_service_default']:.0f}x faster | {std['torchscript_network_p50_ms']:.2f} |",
+        f"| TorchScript, float32, TorchScript decoder loop | "
+        f"{std['one_core_interleaved_p50_ms']['torchscript_loop']:.2f} | "
+        f"{std['two_torch_threads_p50_ms']['torchscript_loop']:.2f} | "
+        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.2f} | "
+        f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.0f}x faster | "
+        f"{std['torchscript_loop_network_p50_ms']:.2f} |",
         f"| TorchScript, bfloat16 decoder matmul | {std['one_core_interleaved_p50_ms']['torchscript_bf16']:.2f} | "
         f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
         f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} | "
         f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.0f}x faster | "
         f"{std['torchscript_bf16_network_p50_ms']:.2f} |",
         f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
+        "",
+        "The C++ decoder loop (model/native/, `NHUMAN_DECODER`) runs the TorchScript network's "
+        "encoders and decoder weights, and fuses the ~30 small operations of each decoder step into "
+        "two passes; its answers are the TorchScript loop's to float rounding "
+        "(tests/test_native_decoder.py). Where no C++ compiler is, the artifact alone serves with "
+        "the TorchScript loop.",
         "",
         f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
         f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "

@@ -62,6 +62,7 @@ def test_http_and_grpc_clients_give_the_same_futures_for_the_same_seed(server: R
 def test_model_info_is_the_same_over_http_and_grpc(server: RunningServer) -> None:
     with Client(server.http_url) as http, GrpcClient(server.grpc_target) as grpc_client:
         assert http.model() == grpc_client.model()
+        assert http.model().decoder in ("native", "torchscript")
         assert http.ready() and http.healthy()
 
 

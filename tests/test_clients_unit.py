@@ -18,6 +18,7 @@ from clients import (
     AsyncClient,
     Client,
     InvalidRequest,
+    ModelInfo,
     Prediction,
     Retry,
     ServerError,
@@ -320,3 +321,30 @@ def test_importing_the_clients_and_their_command_line_loads_no_torch_model_or_se
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "[]"
+
+
+def test_model_info_reads_what_it_knows_of_a_newer_or_older_server() -> None:
+    limits = {
+        "max_agents": 256,
+        "max_plans": 16,
+        "max_samples": 1000,
+        "max_horizon": 100,
+        "max_history_points": 1000,
+        "max_output_points": 10**7,
+    }
+    body = {
+        "name": "pedestrians",
+        "version": "1",
+        "dt": 0.4,
+        "horizon": 12,
+        "history_length": 8,
+        "node_types": ["PEDESTRIAN"],
+        "edge_radius": 3.0,
+        "parameters": 100,
+        "precision": "float32",
+        "limits": limits,
+    }
+    older = ModelInfo.from_json(body)  # before servers said which decoder serves
+    assert older.decoder == "" and older.limits.max_agents == 256
+    newer = ModelInfo.from_json({**body, "decoder": "native", "field_of_tomorrow": 1})
+    assert newer.decoder == "native" and newer.node_types == ("PEDESTRIAN",)

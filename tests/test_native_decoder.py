@@ -198,3 +198,15 @@ def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, capl
     assert out.predictions[0].samples.shape == (4, 12, 2)
     with pytest.raises(RuntimeError, match="native decoder: no C\\+\\+ compiler"):
         ScenePredictor(model, CFG, decoder="native")
+
+
+def test_the_service_setting_reaches_the_model(artifact) -> None:
+    from service.predictor import Predictor
+
+    wanted = ["torchscript", "auto"] + (["native"] if native.available() else [])
+    for decoder in wanted:
+        predictor = Predictor(Settings(model=artifact, decoder=decoder, warmup=False))
+        predictor.load()
+        assert predictor.ready, predictor.error
+        expected = "native" if decoder == "native" or (decoder == "auto" and native.available()) else "torchscript"
+        assert predictor.model.decoder == predictor.info()["decoder"] == expected

@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
+from model import native
 from service.settings import Settings
 from service.testing import RunningServer, running_server, scene_body
 
@@ -103,6 +104,7 @@ def test_probes_model_metrics_and_docs_answer(client: httpx.Client) -> None:
     info = client.get("/model").json()
     assert info["dt"] == 0.4 and info["horizon"] == 12 and info["node_types"] == ["PEDESTRIAN"]
     assert info["limits"]["max_agents"] == 32 and info["parameters"] > 0
+    assert info["decoder"] == ("native" if native.available() else "torchscript")  # NHUMAN_DECODER=auto
     client.post("/predict", json=small_body())
     text = client.get("/metrics").text
     for name in ("nhuman_requests_total", "nhuman_request_seconds_bucket", "nhuman_batch_size_bucket"):
