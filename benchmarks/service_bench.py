@@ -211,14 +211,19 @@ def main() -> None:
     per_scene = reference["ms_per_scene_by_batch"]
     print("in-process ms per scene by scenes per call: " + ", ".join(f"{k}: {v:.2f}" for k, v in per_scene.items()))
 
+    # Both servers stay up and every configuration runs on one, then on the other (the order
+    # alternating), so that this VM's drifting speed weighs on batching on and off alike.
     rows = []
-    memory = {}
-    for batching in (True, False):
-        server = ServerProcess(model, batching, extra_env)
-        try:
-            for transport in ("http", "grpc"):
-                for scene, clients in RUNS:
-                    row = asyncio.run(load(server, transport, clients, args.seconds, scene))
+    servers = {True: ServerProcess(model, True, extra_env), False: ServerProcess(model, False, extra_env)}
+    # The decoder A/B: the same server with the TorchScript decoder loop, one client.
+    loop_server = ServerProcess(model, True, {**extra_env, "NHUMAN_DECODER": "torchscript"})
+    decoder_ab = {}
+    try:
+        turn = 0
+        for transport in ("http", "grpc"):
+            for scene, clients in RUNS:
+                for batching in (True, False) if turn % 2 == 0 else (False, True):
+                    row = asyncio.run(load(servers[batching], transport, clients, args.seconds, scene))
                     row["batching"] = batching
                     rows.append(row)
                     print(
@@ -228,11 +233,23 @@ def main() -> None:
                         f"server p50={row['server_p50_ms']:.2f} ms",
                         flush=True,
                     )
-            memory["batching" if batching else "no_batching"] = server.peak_rss_mb()
-        finally:
-            exit_code = server.stop()
-        label = "batching" if batching else "no_batching"
-        print(f"server peak RSS ({label}): {memory.get(label, 0):.0f} MB, exit code {exit_code}")
+                turn += 1
+        for transport in ("http", "grpc"):
+            p50 = {"native": [], "torchscript": []}
+            for order in (("native", "torchscript"), ("torchscript", "native")):
+                for decoder in order:
+                    server = servers[True] if decoder == "native" else loop_server
+                    row = asyncio.run(load(server, transport, 1, args.seconds / 2, "standard"))
+                    p50[decoder].append(row["p50_ms"])
+            decoder_ab[transport] = {k: float(np.mean(v)) for k, v in p50.items()}
+            print(
+                f"decoder A/B, {transport}, 1 client: "
+                + ", ".join(f"{k} {v:.2f} ms" for k, v in decoder_ab[transport].items())
+            )
+        memory = {"batching": servers[True].peak_rss_mb(), "no_batching": servers[False].peak_rss_mb()}
+    finally:
+        codes = [s.stop() for s in (*servers.values(), loop_server)]
+    print(f"server peak RSS: {memory}, exit codes {codes}")
 
     def find(transport: str, batching: bool, clients: int, scene: str = "standard") -> dict:
         key = (scene, transport, batching, clients)
@@ -254,6 +271,7 @@ def main() -> None:
         "rows": rows,
         "server_peak_rss_mb": memory,
         "batching_gain_at_32_clients": gains,
+        "one_client_p50_ms_by_decoder": decoder_ab,
         "batching_gain_at_32_clients_small_scene": small_gains,
         "goals": {
             "single_client_http_p50_ms<=10": find("http", True, 1)["p50_ms"] <= 10.0,
@@ -292,6 +310,18 @@ def main() -> None:
         f"Batching gain at 32 clients, standard scene: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}; "
         f"small scene (2 people + robot): HTTP x{small_gains['http']:.2f}, gRPC x{small_gains['grpc']:.2f}.",
         f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
+        "",
+        "Batching on and off are two live servers; each configuration ran on one, then the other, "
+        "the order alternating.",
+        "",
+        "One client, standard scene, the decoder's loop in C++ (the default, `NHUMAN_DECODER=auto`) "
+        "against the TorchScript loop (`NHUMAN_DECODER=torchscript`), two live servers timed in turns "
+        "(A, B, B, A; the mean of the two p50s): "
+        + "; ".join(
+            f"{t.upper() if t == 'http' else 'gRPC'} {v['native']:.2f} vs {v['torchscript']:.2f} ms"
+            for t, v in decoder_ab.items()
+        )
+        + ".",
         "",
         "p50/p99: latency the client measures; server p50: receipt to answer inside the server (`timing.total_ms`).",
         "",
