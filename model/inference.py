@@ -30,7 +30,9 @@ DECODERS = ("auto", "native", "torchscript")
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
 # Most decoder samples per part: a call over more is cut into parts, taken one at a time
 # by the decoder threads. A 1,000-sample call works on 2 MB per step, more than a core's
-# 1 MB L2 cache; in parts of at most 256 it is 10-25% faster (benchmarks/results/decoder.md).
+# 1 MB L2 cache; in parts of at most 256 the TorchScript loop is 10-25% faster (the C++
+# loop gains nothing measurable), and the decoder's working memory stays bounded
+# (benchmarks/results/decoder.md).
 MAX_PART_ROWS = 256
 
 
