@@ -108,8 +108,8 @@ class ScenePredictor:
         self.set_decoder_threads(decoder_threads)
 
     def set_decoder(self, decoder: str) -> None:
-        """Which code runs the sampling decoder's loop: "native" (C++, `model.native`: about
-        20% less time per sample; float32 only), "torchscript" (the network's own code) or
+        """Which code runs the decoder's loop, for samples and for `most_likely`: "native" (C++,
+        `model.native`: about 20% less time per sample; float32 only), "torchscript" (the network's own code) or
         "auto" (native where it builds and the precision is float32). The two give the same
         answer to float rounding; a predictor always uses one, so a request replays exactly.
         Raises RuntimeError for "native" where the C++ decoder cannot be built."""
@@ -178,7 +178,11 @@ class ScenePredictor:
         batch = build_batch([r.scene for r in requests], self.config, horizon=horizon)
         with torch.inference_mode():
             if mode:
-                positions, latent = self.network.most_likely(*batch.network_inputs(), horizon)
+                inputs = batch.network_inputs()
+                if self._native is not None:
+                    positions, latent = self._native.most_likely(*inputs, horizon=horizon)
+                else:
+                    positions, latent = self.network.most_likely(*inputs, horizon)
                 per_row = np.ones(batch.num_rows, dtype=np.int64)
             else:
                 per_row = np.array([requests[s].num_samples for s in batch.row_scene], dtype=np.int64)

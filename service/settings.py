@@ -58,7 +58,7 @@ class Settings(BaseSettings):
     # float32 last-bit differences of other batch sizes: a scene's samples then move by ~mm
     # with the scenes it is batched with. float32 keeps "same seed, same answer" under load.
     precision: Literal["auto", "float32", "bfloat16"] = "float32"
-    # Which code runs the sampling decoder's loop: native (C++, model/native/: ~20% less
+    # Which code runs the decoder's loop (samples and most_likely): native (C++, model/native/: ~20% less
     # time per sample, float32 only), torchscript (the artifact's own code), or auto
     # (native where it can be built, else torchscript, with a warning in the log). Both give
     # the same answer to float rounding (~1e-6 m); GET /model says which one serves.

@@ -76,6 +76,30 @@ def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
 
 
 @needs_native
+@pytest.mark.parametrize("scripted", [False, True], ids=["eager", "torchscript"])
+def test_native_most_likely_is_the_torchscript_most_likely(scripted) -> None:
+    """The deterministic output: one row per agent and plan (1, 2-15: padded, and 16+ rows)."""
+    model = make_model(TWO_TYPES)
+    network = script(model) if scripted else model
+    reference = ScenePredictor(network, TWO_TYPES, decoder="torchscript")
+    fast = ScenePredictor(network, TWO_TYPES, decoder="native")
+    calls: list[int] = []
+    most_likely = fast._native.most_likely
+    fast._native.most_likely = lambda *a, **k: calls.append(a[0].shape[0]) or most_likely(*a, **k)
+    kinds = ("PEDESTRIAN", "BIKE")
+    scenes = [crowd(9, kinds=kinds, plans=2), crowd(4, kinds=kinds), crowd(2), crowd(20, seed=2)]
+    for scene in scenes:
+        request = Request(scene, most_likely=True)
+        [a], [b] = reference.predict([request]), fast.predict([request])
+        assert_same_to_rounding(a, b)
+    assert len(calls) == len(scenes)  # every call went through the C++ loop
+    short = Request(crowd(9, kinds=kinds, plans=2, horizon=5), most_likely=True, horizon=5)
+    [a], [b] = reference.predict([short]), fast.predict([short])
+    assert b.predictions[0].samples.shape == (1, 5, 2)
+    assert_same_to_rounding(a, b)
+
+
+@needs_native
 def test_native_gives_the_shipped_models_torchscript_answer() -> None:
     """The trained model (non-trivial weights, mixture picks that matter), 100 samples."""
     reference, fast = load(ARTIFACT, decoder="torchscript"), load(ARTIFACT, decoder="native")

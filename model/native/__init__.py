@@ -167,16 +167,45 @@ class NativeDecoder:
         gaussian_noise: torch.Tensor,
     ) -> torch.Tensor:
         """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2)."""
+        actions = self._decode(x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False)
+        return torch.cumsum(actions * self.network.dt, dim=1)
+
+    def most_likely(self, *inputs: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network's `most_likely` (its encoders, then this decoder with the most probable
+        component's mean at each step) -> positions (B, S, 2), latent (B,)."""
         net = self.network
-        velocity_scale = float(net.state_scale[2])
+        x = net.encode(*inputs)
+        row_type = inputs[5]
+        digits = net.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
+        latent = (digits * net.latent_digits).sum(dim=-1)
+        rows = torch.arange(x.shape[0])
+        unused = x.new_zeros(x.shape[0], horizon)  # the mode takes no noise
+        actions = self._decode(
+            x, row_type, rows, latent, inputs[0][:, -1, 2:4], unused, unused.unsqueeze(-1).expand(-1, -1, 2), True
+        )
+        return torch.cumsum(actions * net.dt, dim=1), latent
+
+    def _decode(
+        self,
+        x: torch.Tensor,
+        row_type: torch.Tensor,
+        rows_of: torch.Tensor,
+        latent: torch.Tensor,
+        start_action: torch.Tensor,
+        component_noise: torch.Tensor,
+        gaussian_noise: torch.Tensor,
+        mode: bool,
+    ) -> torch.Tensor:
+        """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s."""
+        velocity_scale = float(self.network.state_scale[2])
         counts = torch.bincount(row_type, minlength=len(self.node_models)).tolist()
-        dec_counts = torch.bincount(row_type[sample_row], minlength=len(self.node_models)).tolist()
+        dec_counts = torch.bincount(row_type[rows_of], minlength=len(self.node_models)).tolist()
         parts: list[torch.Tensor] = []
         start = dstart = 0
         for i, (node_model, n, m) in enumerate(zip(self.node_models, counts, dec_counts, strict=True)):
             if m > 0:
                 part = slice(dstart, dstart + m)
-                rows, lat, act = sample_row[part] - start, latent[part], start_action[part]
+                rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
                 uniform, normal = component_noise[part], gaussian_noise[part]
                 if 1 < m < MIN_ROWS:  # repeat the last row; its copies are dropped below
                     take = torch.arange(MIN_ROWS).clamp(max=m - 1)
@@ -197,13 +226,12 @@ class NativeDecoder:
                     node_model.log_sigma_min,
                     node_model.log_sigma_max,
                     node_model.max_speed / velocity_scale,
-                    False,
+                    mode,
                 )  # (S, 2, rows)
                 parts.append(actions[:, :, :m].permute(2, 0, 1))
             start += n
             dstart += m
-        actions = torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
-        return torch.cumsum(actions * net.dt, dim=1)
+        return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
 
 
 def main() -> None:
