@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model import inference  # noqa: E402
+from model import inference, native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
@@ -129,16 +129,41 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
 
 
 def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
-    padded = ScenePredictor(script(model), config)
+    """`most_likely` padded to 16 rows or not, with the TorchScript loop (the network's
+    min_decoder_rows) and with the C++ loop (model.native.MIN_ROWS)."""
+    padded = ScenePredictor(script(model), config, decoder="torchscript")
     plain_net = script(model)
     plain_net.min_decoder_rows = 1  # no padding
-    plain = ScenePredictor(plain_net, config)
+    plain = ScenePredictor(plain_net, config, decoder="torchscript")
+    fast = ScenePredictor(script(model), config, decoder="native")
+
+    def native_rows(rows: int, req: Request) -> None:
+        native.MIN_ROWS = rows
+        try:
+            fast.predict([req])
+        finally:
+            native.MIN_ROWS = 16
+
     out = []
     for agents in (1, 2, 5, 10, 15, 20):
         req = Request(crowd(agents, seed=agents), most_likely=True)
         a, b = interleaved(lambda r=req: padded.predict([r]), lambda r=req: plain.predict([r]), runs)
-        out.append({"agents": agents, "padded_ms": a, "unpadded_ms": b, "speedup": b / a})
-        print(f"most_likely, {agents:2d} agents: padded {a:6.2f} ms, unpadded {b:6.2f} ms, x{b / a:.2f}")
+        c, d = interleaved(lambda r=req: native_rows(16, r), lambda r=req: native_rows(1, r), runs)
+        out.append(
+            {
+                "agents": agents,
+                "padded_ms": a,
+                "unpadded_ms": b,
+                "speedup": b / a,
+                "native_padded_ms": c,
+                "native_unpadded_ms": d,
+                "native_speedup": d / c,
+            }
+        )
+        print(
+            f"most_likely, {agents:2d} agents: TorchScript loop padded {a:6.2f} ms, unpadded {b:6.2f} ms, "
+            f"x{b / a:.2f}; C++ loop padded {c:6.2f} ms, unpadded {d:6.2f} ms, x{d / c:.2f}"
+        )
     return out
 
 
@@ -221,11 +246,15 @@ def write_markdown(s: dict) -> None:
         "MKL's float32 matmul takes a slow path for 2 to 15 columns (a 512x130 by 130x10 product "
         "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16.",
         "",
-        "| agents | padded ms | unpadded ms | speed-up |",
-        "|---:|---:|---:|---:|",
+        "| agents | TorchScript loop: padded ms | unpadded ms | speed-up | C++ loop: padded ms | unpadded ms "
+        "| speed-up |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in s["narrow"]:
-        lines.append(f"| {r['agents']} | {r['padded_ms']:.2f} | {r['unpadded_ms']:.2f} | x{r['speedup']:.2f} |")
+        lines.append(
+            f"| {r['agents']} | {r['padded_ms']:.2f} | {r['unpadded_ms']:.2f} | x{r['speedup']:.2f} | "
+            f"{r['native_padded_ms']:.2f} | {r['native_unpadded_ms']:.2f} | x{r['native_speedup']:.2f} |"
+        )
     lines += [
         "",
         "## Decoder parts (several standard scenes in one call, decoder in 2 threads)",

@@ -234,3 +234,22 @@ def test_the_service_setting_reaches_the_model(artifact) -> None:
         assert predictor.ready, predictor.error
         expected = "native" if decoder == "native" or (decoder == "auto" and native.available()) else "torchscript"
         assert predictor.model.decoder == predictor.info()["decoder"] == expected
+
+
+def test_the_library_is_found_or_built_where_it_can_be(monkeypatch, tmp_path) -> None:
+    """NHUMAN_NATIVE_DIR wins; else the package's folder, or the user's cache where the
+    package's folder cannot be written; a library already in either is used."""
+    package, cache = tmp_path / "package", tmp_path / "cache"
+    monkeypatch.setattr(native, "PACKAGE_DIR", package)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
+    monkeypatch.delenv("NHUMAN_NATIVE_DIR", raising=False)
+    assert native.library_path().parent == package
+    monkeypatch.setattr(native, "_writable", lambda folder: folder != package)  # a read-only install
+    target = native.library_path()
+    assert target.parent == cache / "nhuman" / "native"
+    target.parent.mkdir(parents=True)
+    target.write_bytes(b"")  # built there before
+    monkeypatch.setattr(native, "_writable", lambda folder: True)
+    assert native.library_path() == target  # found, though the package's folder is writable now
+    monkeypatch.setenv("NHUMAN_NATIVE_DIR", str(tmp_path / "mine"))
+    assert native.library_path().parent == tmp_path / "mine"

@@ -11,7 +11,10 @@ differs in the last bits; tests/test_native_decoder.py).
 The library is named by a hash of its source, the compiler flags and the torch version,
 so a changed source or torch gets a fresh build, and a build is written to a temporary
 name and renamed into place (concurrent builders cannot leave a torn file). Where:
-``$NHUMAN_NATIVE_DIR``, by default ``model/native/build/`` next to this file.
+``$NHUMAN_NATIVE_DIR`` if set; else ``model/native/build/`` next to this file, or, where
+that is not writable (a system-wide install run by another user), the user's cache
+(``$XDG_CACHE_HOME`` or ``~/.cache``, then ``nhuman/native/``); a library already built in
+either is used.
 
     python -m model.native        # build it now; prints the library's path, or why it cannot
 """
@@ -52,14 +55,43 @@ def _flags() -> list[str]:
     return flags
 
 
+PACKAGE_DIR = Path(__file__).with_name("build")
+
+
+def _folders() -> list[Path]:
+    """Where to look for the library, in order (see the module's docstring)."""
+    if os.environ.get("NHUMAN_NATIVE_DIR"):
+        return [Path(os.environ["NHUMAN_NATIVE_DIR"])]
+    folders = [PACKAGE_DIR]
+    try:
+        cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+        folders.append(cache / "nhuman" / "native")
+    except RuntimeError:  # no home directory
+        pass
+    return folders
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(folder, os.W_OK)
+
+
 def library_path() -> Path:
-    """Where the library for this source, these flags and this torch is (or goes)."""
+    """Where the library for this source, these flags and this torch is: the first of the
+    folders that holds it, else the first writable one (where `build` puts it)."""
     digest = hashlib.sha256()
     digest.update(SOURCE.read_bytes())
     digest.update(" ".join(_flags()).encode())
     digest.update(torch.__version__.encode())
-    folder = Path(os.environ.get("NHUMAN_NATIVE_DIR") or Path(__file__).with_name("build"))
-    return folder / f"nhuman_decoder_{digest.hexdigest()[:16]}.so"
+    name = f"nhuman_decoder_{digest.hexdigest()[:16]}.so"
+    folders = _folders()
+    for folder in folders:
+        if (folder / name).is_file():
+            return folder / name
+    return next((f for f in folders if _writable(f)), folders[0]) / name
 
 
 def build() -> Path:
