@@ -165,6 +165,10 @@ def test_bad_inputs_to_the_op_are_refused_with_the_reason() -> None:
         torch.ops.nhuman.decode(*good[:3], torch.zeros(512, 129), *head, -5.0, 2.0, 3.0, False)
     with pytest.raises(RuntimeError, match="float32 CPU tensors only"):
         torch.ops.nhuman.decode(*good[:3], good[3].double(), *head, -5.0, 2.0, 3.0, False)
+    with pytest.raises(RuntimeError, match="b_head must hold 6M values"):
+        torch.ops.nhuman.decode(*good, head[0], torch.zeros(95, 1), *head[2:], -5.0, 2.0, 3.0, False)
+    with pytest.raises(RuntimeError, match="normal 3-D"):
+        torch.ops.nhuman.decode(*good, *head[:3], torch.zeros(12, 2 * rows), -5.0, 2.0, 3.0, False)
     with pytest.raises(RuntimeError, match=r"uniform must be \(S, R\)"):
         torch.ops.nhuman.decode(*good, *head[:2], torch.zeros(12, rows + 1), head[3], -5.0, 2.0, 3.0, False)
 

@@ -95,12 +95,15 @@ at::Tensor decode(
     double log_sigma_max,
     double speed_limit,             // max speed / velocity scale
     bool mode) {                    // most probable component's mean, noise ignored
-  TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2, "decode: gates_const and h0 must be 2-D");
+  TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2 && action0.dim() == 2 && w_rec.dim() == 2 &&
+                  w_head.dim() == 2 && uniform.dim() == 2 && normal.dim() == 3,
+              "decode: gates_const, h0, action0, w_rec, w_head and uniform must be 2-D, normal 3-D");
   const int64_t hidden = h0.size(0), rows = h0.size(1);
   const int64_t m = w_head.size(0) / 6, steps = uniform.size(0);
   TORCH_CHECK(gates_const.size(0) == 4 * hidden && gates_const.size(1) == rows, "decode: gates_const must be (4H, R)");
   TORCH_CHECK(w_rec.size(0) == 4 * hidden && w_rec.size(1) == hidden + 2, "decode: w_rec must be (4H, H + 2)");
   TORCH_CHECK(w_head.size(0) == 6 * m && w_head.size(1) == hidden && m > 0, "decode: w_head must be (6M, H)");
+  TORCH_CHECK(b_head.numel() == 6 * m, "decode: b_head must hold 6M values");
   TORCH_CHECK(action0.size(0) == 2 && action0.size(1) == rows, "decode: action0 must be (2, R)");
   TORCH_CHECK(uniform.size(1) == rows && normal.size(0) == steps && normal.size(1) == 2 && normal.size(2) == rows,
               "decode: uniform must be (S, R) and normal (S, 2, R)");
