@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -45,10 +46,11 @@ def assert_same_to_rounding(a, b, atol: float = 1e-5) -> None:
         np.testing.assert_array_equal(x.latent, y.latent)
 
 
-def test_ci_machines_build_the_native_decoder() -> None:
-    """Where CI runs there is a compiler: the fast path must not vanish there unnoticed."""
-    if not os.environ.get("CI"):
-        pytest.skip("outside CI a machine may lack a C++ compiler")
+def test_where_a_compiler_is_the_native_decoder_builds() -> None:
+    """The fast path must not vanish unnoticed where it could be had (CI has a compiler)."""
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        pytest.skip(f"no C++ compiler ({compiler}) here")
     assert native.available(), native.unavailable_reason()
 
 
