@@ -30,6 +30,16 @@ def make_model(config: ModelConfig = CFG, seed: int = 0) -> NHumanModel:
     return NHumanModel(config).eval()
 
 
+def both_decoders(scripted: bool) -> tuple[ScenePredictor, ScenePredictor]:
+    """A two-type network (eager or TorchScript) with the TorchScript loop and with the C++ loop."""
+    model = make_model(TWO_TYPES)
+    network = script(model) if scripted else model
+    reference = ScenePredictor(network, TWO_TYPES, decoder="torchscript")
+    fast = ScenePredictor(network, TWO_TYPES, decoder="native")
+    assert (reference.decoder, fast.decoder) == ("torchscript", "native")
+    return reference, fast
+
+
 def counted(predictor: ScenePredictor) -> list[int]:
     """Count the native decoder's calls (the samples of each) on this predictor."""
     calls: list[int] = []
@@ -58,11 +68,7 @@ def test_where_a_compiler_is_the_native_decoder_builds() -> None:
 @pytest.mark.parametrize("scripted", [False, True], ids=["eager", "torchscript"])
 def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
     """Two node types, several plans, 1 to 23 samples (1 and 2-15 rows: the padded calls)."""
-    model = make_model(TWO_TYPES)
-    network = script(model) if scripted else model
-    reference = ScenePredictor(network, TWO_TYPES, decoder="torchscript")
-    fast = ScenePredictor(network, TWO_TYPES, decoder="native")
-    assert (reference.decoder, fast.decoder) == ("torchscript", "native")
+    reference, fast = both_decoders(scripted)
     calls = counted(fast)
     kinds = ("PEDESTRIAN", "BIKE")
     requests = [
@@ -81,10 +87,7 @@ def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
 @pytest.mark.parametrize("scripted", [False, True], ids=["eager", "torchscript"])
 def test_native_most_likely_is_the_torchscript_most_likely(scripted) -> None:
     """The deterministic output: one row per agent and plan (1, 2-15: padded, and 16+ rows)."""
-    model = make_model(TWO_TYPES)
-    network = script(model) if scripted else model
-    reference = ScenePredictor(network, TWO_TYPES, decoder="torchscript")
-    fast = ScenePredictor(network, TWO_TYPES, decoder="native")
+    reference, fast = both_decoders(scripted)
     calls: list[int] = []
     most_likely = fast._native.most_likely
     fast._native.most_likely = lambda *a, **k: calls.append(a[0].shape[0]) or most_likely(*a, **k)
