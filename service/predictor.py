@@ -224,11 +224,13 @@ class Predictor:
             self.metrics.ready.set(1)
         meta = model.metadata
         log.info(
-            "model %s %s loaded from %s in %.2f s",
+            "model %s %s loaded from %s in %.2f s (decoder loop: %s, precision: %s)",
             meta.get("name"),
             meta.get("version"),
             self.settings.model,
             time.monotonic() - started,
+            model.decoder,
+            model.precision,
         )
 
     def _verify(self, path: Path) -> None:
