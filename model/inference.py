@@ -108,9 +108,9 @@ class ScenePredictor:
         self.set_decoder_threads(decoder_threads)
 
     def set_decoder(self, decoder: str) -> None:
-        """Which code runs the decoder's loop, for samples and for `most_likely`: "native" (C++,
-        `model.native`: about 20% less time per sample; float32 only), "torchscript" (the network's own code) or
-        "auto" (native where it builds and the precision is float32). The two give the same
+        """Which code runs the decoder's loop, for samples and for `most_likely`: "native"
+        (C++, `model.native`: about 20% less time per sample; float32 only), "torchscript"
+        (the network's own code) or "auto" (native where it builds and the precision is float32). The two give the same
         answer to float rounding; a predictor always uses one, so a request replays exactly.
         Raises RuntimeError for "native" where the C++ decoder cannot be built."""
         if decoder not in DECODERS:

@@ -1,4 +1,5 @@
-"""The sampling decoder's loop in C++: an optional accelerator for a loaded network.
+"""The decoder's loop in C++ (sampled futures and `most_likely`): an optional accelerator
+for a loaded network.
 
 The TorchScript artifact stays self-contained and is always enough to serve. Where a C++
 compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
@@ -136,8 +137,8 @@ def available() -> bool:
 
 
 class NativeDecoder:
-    """`decode_samples` of a network (`model.network.NHumanModel` or its TorchScript export),
-    with each node type's decoder loop in C++. Float32 only."""
+    """`decode_samples` and `most_likely` of a network (`model.network.NHumanModel` or its
+    TorchScript export), with each node type's decoder loop in C++. Float32 only."""
 
     def __init__(self, network: torch.nn.Module) -> None:
         reason = unavailable_reason()
