@@ -24,20 +24,25 @@ RUN if [ -d build/wheelhouse ]; then \
       && /opt/nhuman/bin/pip install -c constraints.txt . ; \
     fi \
     && /opt/nhuman/bin/python -c "import torch, service.settings as s; assert torch.__version__.startswith('2.13.0'); print(s.default_model_path())"
-# The C++ decoder loop (model/native/), compiled into the environment when the base image
-# has a C++ compiler or apt can install one here (this stage only). Without it the image
-# serves with the TorchScript decoder (GET /model says which).
+# The C++ decoder loop (model/native/), compiled into /opt/nhuman/native (copied to the
+# runtime stage with the environment) when the base image has a C++ compiler or apt can
+# install one here (this stage only). Built from / so that the installed package is the one
+# imported, for this machine's vector units (a runtime CPU without them gets the TorchScript
+# loop). Without it the image serves with the TorchScript loop (GET /model says which).
+ENV NHUMAN_NATIVE_DIR=/opt/nhuman/native
+WORKDIR /
 # hadolint ignore=DL3008
 RUN if ! command -v c++ >/dev/null; then \
       (apt-get update -q && apt-get install -y -q --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*) \
         || echo "no C++ compiler to be had"; \
     fi; \
-    /opt/nhuman/bin/python -m model.native || echo "no native decoder: the image serves with the TorchScript decoder"
+    /opt/nhuman/bin/python -m model.native || echo "no native decoder: the image serves with the TorchScript loop"
 
 # --- runtime: the environment only, as a non-root user ---------------------------------
 FROM ${BASE_IMAGE} AS runtime
 ENV PATH=/opt/nhuman/bin:$PATH \
     PYTHONUNBUFFERED=1 \
+    NHUMAN_NATIVE_DIR=/opt/nhuman/native \
     NHUMAN_HOST=0.0.0.0 \
     NHUMAN_HTTP_PORT=8000 \
     NHUMAN_GRPC_PORT=50051

@@ -119,14 +119,14 @@ class ScenePredictor:
             raise ValueError(f"decoder: native runs float32 only, the precision is {self.precision}")
         if decoder == "native" and not hasattr(self.network, "decode_samples"):
             raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
-        self._decoder_wanted = decoder
         wanted = decoder == "native" or (
             decoder == "auto"
             and self.precision == "float32"
             and hasattr(self.network, "decode_samples")
             and native.available()
         )
-        self._native = NativeDecoder(self.network) if wanted else None
+        self._native = NativeDecoder(self.network) if wanted else None  # may raise: nothing set yet
+        self._decoder_wanted = decoder
 
     @property
     def decoder(self) -> str:
@@ -179,8 +179,9 @@ class ScenePredictor:
         with torch.inference_mode():
             if mode:
                 inputs = batch.network_inputs()
-                if self._native is not None:
-                    positions, latent = self._native.most_likely(*inputs, horizon=horizon)
+                fast = self._native  # read once: set_decoder may run on another thread
+                if fast is not None:
+                    positions, latent = fast.most_likely(*inputs, horizon=horizon)
                 else:
                     positions, latent = self.network.most_likely(*inputs, horizon)
                 per_row = np.ones(batch.num_rows, dtype=np.int64)
@@ -196,9 +197,10 @@ class ScenePredictor:
         sample_row, latent_noise, component_noise, gaussian_noise = noise
         total = sample_row.shape[0]
         threads, parts = decoder_parts(total, self.decoder_threads if self._pool is not None else 1)
-        if not hasattr(self.network, "decode_samples") or (parts <= 1 and self._native is None):
+        fast = self._native  # read once: set_decoder may run on another thread
+        if not hasattr(self.network, "decode_samples") or (parts <= 1 and fast is None):
             return self.network(*inputs, *noise)  # one call (older artifacts have no other)
-        decode = self.network.decode_samples if self._native is None else self._native.decode_samples
+        decode = self.network.decode_samples if fast is None else fast.decode_samples
         x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
         row_type = inputs[5]
         if parts <= 1:

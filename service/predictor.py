@@ -124,12 +124,12 @@ class Predictor:
         self,
         settings: Settings,
         *,
-        loader: Callable[[Path], ScenePredictor] = load,
+        loader: Callable[[Path], ScenePredictor] | None = None,
         metrics: Metrics | None = None,
     ) -> None:
         self.settings = settings
         self.metrics = metrics or Metrics()
-        self._loader = loader  # a seam: tests gate or fail loading
+        self._loader = loader or self._load_artifact  # a seam: tests gate or fail loading
         self._model: ScenePredictor | None = None
         self.state = "idle"  # idle -> loading -> ready | failed; ready -> draining
         self.error: str | None = None  # why loading failed
@@ -232,6 +232,11 @@ class Predictor:
             model.decoder,
             model.precision,
         )
+
+    def _load_artifact(self, path: Path) -> ScenePredictor:
+        """The artifact with the settings' decoder and precision from the start (so that
+        NHUMAN_DECODER=torchscript never builds the C++ loop)."""
+        return load(path, precision=self.settings.precision, decoder=self.settings.decoder)
 
     def _verify(self, path: Path) -> None:
         """The file's sha256 against the configured value or its model card (IntegrityError if not)."""

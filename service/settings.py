@@ -144,6 +144,9 @@ class Settings(BaseSettings):
             raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
-        if self.decoder == "native" and self.precision == "bfloat16":
-            raise ValueError("decoder: native runs float32 only; set precision to float32 (or decoder to auto)")
+        if self.decoder == "native" and self.precision != "float32":
+            # "auto" too: it is bfloat16 on CPUs with native bfloat16, and the model would fail to load there only
+            raise ValueError(
+                f"decoder: native runs float32 only; set precision to float32 (not {self.precision}) or decoder to auto"
+            )
         return self

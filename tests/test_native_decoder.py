@@ -108,8 +108,10 @@ def test_native_most_likely_is_the_torchscript_most_likely(scripted) -> None:
 def test_native_gives_the_shipped_models_torchscript_answer() -> None:
     """The trained model (non-trivial weights, mixture picks that matter), 100 samples."""
     reference, fast = load(ARTIFACT, decoder="torchscript"), load(ARTIFACT, decoder="native")
+    calls = counted(fast)
     request = Request(crowd(10, seed=3), num_samples=100, seed=11)
     [a], [b] = reference.predict([request]), fast.predict([request])
+    assert sum(calls) == 10 * 100
     spread = max(float(np.ptp(x.samples[:, -1], axis=0).max()) for x in a.predictions)
     assert spread > 0.5  # the samples really differ from one another, so a wrong draw would show
     # A component is picked by comparing a CDF with uniform noise: a last-bit difference can
@@ -123,7 +125,8 @@ def test_native_gives_the_shipped_models_torchscript_answer() -> None:
 @needs_native
 def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None:
     """decoder.cpp computes each row by the same operations wherever it sits (vector body or
-    remainder), and MKL's products are column by column: bit for bit, any slice."""
+    remainder), and MKL's products are column by column: bit for bit, any slice of 16 or more
+    rows (the wrapper pads narrower calls to 16; MKL's narrow path may round otherwise)."""
     torch.manual_seed(0)
     rows = 203
     gates = torch.randn(512, rows)
@@ -141,7 +144,7 @@ def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None
     for mode in (False, True):
         whole = decode(slice(0, rows), mode)
         assert torch.isfinite(whole).all()
-        for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 199), (190, 203)):
+        for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 200), (187, 203)):
             assert torch.equal(decode(slice(a, b), mode), whole[:, :, a:b]), (a, b, mode)
 
 
@@ -194,6 +197,24 @@ def test_weights_changed_in_place_are_read_anew() -> None:
     [after], [expected] = fast.predict([request]), reference.predict([request])
     assert not np.allclose(before.predictions[0].samples, after.predictions[0].samples, atol=1e-3)
     assert_same_to_rounding(expected, after)
+    for node_model in model.node_models.values():  # through .data: no version counter bump
+        node_model.mixture_head.bias.data.add_(0.5)
+    [again], [expected] = fast.predict([request]), reference.predict([request])
+    assert not np.allclose(after.predictions[0].samples, again.predictions[0].samples, atol=1e-3)
+    assert_same_to_rounding(expected, again)
+
+
+@needs_native
+def test_a_network_made_under_inference_mode_decodes_natively() -> None:
+    """Inference tensors have no version counter: the weights are still read, and right."""
+    with torch.inference_mode():
+        model = make_model()
+        scripted = script(model)
+    request = Request(crowd(5), num_samples=20, seed=3)
+    for network in (model, scripted):
+        [a] = ScenePredictor(network, CFG, decoder="torchscript").predict([request])
+        [b] = ScenePredictor(network, CFG, decoder="native").predict([request])
+        assert_same_to_rounding(a, b)
 
 
 def test_decoder_choice_follows_the_setting_and_the_precision() -> None:
@@ -213,8 +234,9 @@ def test_decoder_choice_follows_the_setting_and_the_precision() -> None:
         with pytest.raises(ValueError, match="precision: bfloat16 needs the torchscript decoder"):
             pinned.set_precision("bfloat16")
         assert (pinned.precision, pinned.decoder) == ("float32", "native")
-    with pytest.raises(ValueError, match="decoder: native runs float32 only"):
-        Settings(decoder="native", precision="bfloat16")
+    for precision in ("bfloat16", "auto"):  # auto is bfloat16 on some CPUs: refused up front, everywhere
+        with pytest.raises(ValueError, match="decoder: native runs float32 only"):
+            Settings(decoder="native", precision=precision)
 
 
 def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, caplog, tmp_path) -> None:
@@ -231,10 +253,25 @@ def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, capl
     assert out.predictions[0].samples.shape == (4, 12, 2)
     with pytest.raises(RuntimeError, match="native decoder: no C\\+\\+ compiler"):
         ScenePredictor(model, CFG, decoder="native")
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
+        predictor.set_decoder("native")
+    assert predictor.decoder == "torchscript"  # the failed choice left the predictor as it was
+    predictor.set_precision("bfloat16")
+    assert (predictor.precision, predictor.decoder) == ("bfloat16", "torchscript")
 
 
-def test_the_service_setting_reaches_the_model(artifact) -> None:
+def test_the_service_setting_reaches_the_model(artifact, monkeypatch) -> None:
     from service.predictor import Predictor
+
+    def must_not_build() -> bool:
+        raise AssertionError("NHUMAN_DECODER=torchscript must not build or load the C++ loop")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(native, "available", must_not_build)
+        predictor = Predictor(Settings(model=artifact, decoder="torchscript", warmup=False))
+        predictor.load()
+        assert predictor.ready, predictor.error
+        assert predictor.model.decoder == "torchscript"
 
     wanted = ["torchscript", "auto"] + (["native"] if native.available() else [])
     for decoder in wanted:

@@ -48,6 +48,7 @@ def _flags() -> list[str]:
     cell's pass takes 40% less time than with AVX2) or AVX2 with FMA. No fast-math: only
     -fno-trapping-math, which lets the clamps in the cell's loop vectorize."""
     flags = ["-O3", "-fno-trapping-math", "-std=c++20", "-fPIC", "-shared"]
+    flags.append(f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}")  # torch's C++ ABI
     capability = torch.backends.cpu.get_cpu_capability()
     if capability == "AVX512":
         flags += ["-march=x86-64-v4", "-mprefer-vector-width=512"]
@@ -151,9 +152,14 @@ class NativeDecoder:
     def _weights(self, i: int) -> tuple[torch.Tensor, ...]:
         """Node type i's decoder weights as decoder.cpp takes them (cell parts doubled, see
         `model.network._lstm_cell`), with the latent's input projections done for all 25
-        values at once. Cached, and redone when a weight changes (an eager network being
-        trained), as told by the tensors' storage and version counter."""
+        values at once. For a TorchScript network (a loaded artifact) they are prepared once
+        and redone only when a weight's storage or version counter changes; for an eager
+        network (one being trained, whose weights may change through ``.data`` without a
+        version bump) on every call: a few small products."""
         node_model = self.node_models[i]
+        if not isinstance(self.network, torch.jit.ScriptModule):
+            with torch.inference_mode():
+                return self._prepare(node_model)
         sources = (
             node_model.decoder_input.weight,
             node_model.decoder_input.bias,
@@ -164,7 +170,8 @@ class NativeDecoder:
             node_model.mixture_head.bias,
             self.network.latent_onehots,
         )
-        key = tuple((t.data_ptr(), t._version) for t in sources)
+        # Inference tensors have no version counter, and cannot be changed in place either.
+        key = tuple((t.data_ptr(), -1 if t.is_inference() else t._version) for t in sources)
         cached = self._cache.get(i)
         if cached is not None and cached[0] == key:
             return cached[1]
@@ -189,6 +196,7 @@ class NativeDecoder:
             node_model.mixture_head.bias.unsqueeze(1).contiguous(),
         )
 
+    @torch.inference_mode()
     def decode_samples(
         self,
         x: torch.Tensor,
@@ -203,6 +211,7 @@ class NativeDecoder:
         actions = self._decode(x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False)
         return torch.cumsum(actions * self.network.dt, dim=1)
 
+    @torch.inference_mode()
     def most_likely(self, *inputs: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's `most_likely` (its encoders, then this decoder with the most probable
         component's mean at each step) -> positions (B, S, 2), latent (B,)."""
@@ -268,10 +277,10 @@ class NativeDecoder:
 
 
 def main() -> None:
-    try:
-        print(f"native decoder: {build()}")
-    except Exception as exc:
-        raise SystemExit(f"native decoder: cannot build {SOURCE}: {exc}") from None
+    reason = unavailable_reason()  # builds, then loads: a library that cannot be loaded fails here
+    if reason is not None:
+        raise SystemExit(f"native decoder: cannot build or load {SOURCE}: {reason}")
+    print(f"native decoder: {library_path()}")
 
 
 if __name__ == "__main__":

@@ -22,14 +22,17 @@
 namespace {
 
 // exp for float on the range the gates use: n = round(x / ln 2), exp(x) = 2^n exp(r) with
-// |r| <= ln(2)/2 and exp(r) by its degree-6 Taylor polynomial (relative error < 2e-7).
-// Plain arithmetic (rounding by adding and taking away 1.5 x 2^23, no library call), so
-// the compiler vectorizes the loops that call it.
+// |r| <= ln(2)/2 (ln 2 taken away in a high and a low part, the high first) and exp(r) by
+// its degree-6 Taylor polynomial: relative error about 2e-7 over the whole range. Plain
+// arithmetic (rounding by adding 1.5 x 2^23, whose low mantissa bits are then n), so the
+// compiler vectorizes the loops that call it. A NaN stays NaN (no float-to-int conversion).
 inline float exp_gate(float x) {
   constexpr float kRound = 12582912.0f;  // 1.5 x 2^23
+  constexpr uint32_t kRoundBits = 0x4B400000u;
   x = std::min(std::max(x, -87.0f), 88.0f);
-  const float n = (x * 1.44269504088896341f + kRound) - kRound;
-  const float r = std::fma(n, -6.93145752e-1f, std::fma(n, -1.42860677e-6f, x));
+  const float shifted = x * 1.44269504088896341f + kRound;
+  const float n = shifted - kRound;
+  const float r = std::fma(n, -1.42860677e-6f, std::fma(n, -6.93145752e-1f, x));
   float p = 1.0f / 720.0f;
   p = std::fma(p, r, 1.0f / 120.0f);
   p = std::fma(p, r, 1.0f / 24.0f);
@@ -37,7 +40,9 @@ inline float exp_gate(float x) {
   p = std::fma(p, r, 0.5f);
   p = std::fma(p, r, 1.0f);
   p = std::fma(p, r, 1.0f);
-  const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+  uint32_t bits;
+  std::memcpy(&bits, &shifted, sizeof bits);
+  bits = (bits - kRoundBits + 127u) << 23;  // 2^n (unsigned: wraps, never undefined)
   float scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
