@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model import inference, native  # noqa: E402
+from model import inference  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
@@ -130,25 +130,19 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
 
 def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
     """`most_likely` padded to 16 rows or not, with the TorchScript loop (the network's
-    min_decoder_rows) and with the C++ loop (model.native.MIN_ROWS)."""
+    min_decoder_rows, which the C++ loop follows too)."""
     padded = ScenePredictor(script(model), config, decoder="torchscript")
     plain_net = script(model)
     plain_net.min_decoder_rows = 1  # no padding
     plain = ScenePredictor(plain_net, config, decoder="torchscript")
     fast = ScenePredictor(script(model), config, decoder="native")
-
-    def native_rows(rows: int, req: Request) -> None:
-        native.MIN_ROWS = rows
-        try:
-            fast.predict([req])
-        finally:
-            native.MIN_ROWS = 16
+    fast_plain = ScenePredictor(plain_net, config, decoder="native")
 
     out = []
     for agents in (1, 2, 5, 10, 15, 20):
         req = Request(crowd(agents, seed=agents), most_likely=True)
         a, b = interleaved(lambda r=req: padded.predict([r]), lambda r=req: plain.predict([r]), runs)
-        c, d = interleaved(lambda r=req: native_rows(16, r), lambda r=req: native_rows(1, r), runs)
+        c, d = interleaved(lambda r=req: fast.predict([r]), lambda r=req: fast_plain.predict([r]), runs)
         out.append(
             {
                 "agents": agents,

@@ -184,7 +184,7 @@ def test_bad_inputs_to_the_op_are_refused_with_the_reason() -> None:
 @needs_native
 def test_weights_changed_in_place_are_read_anew() -> None:
     """An eager network being trained: after an optimiser step, the native decoder answers
-    with the new weights (its prepared copies are keyed by the tensors' versions)."""
+    with the new weights (it reads them on every call), also after a change through .data."""
     model = make_model()
     fast = ScenePredictor(model, CFG, decoder="native")
     reference = ScenePredictor(model, CFG, decoder="torchscript")
@@ -206,7 +206,7 @@ def test_weights_changed_in_place_are_read_anew() -> None:
 
 @needs_native
 def test_a_network_made_under_inference_mode_decodes_natively() -> None:
-    """Inference tensors have no version counter: the weights are still read, and right."""
+    """Weights made as inference tensors (no version counter, no autograd) are read right."""
     with torch.inference_mode():
         model = make_model()
         scripted = script(model)

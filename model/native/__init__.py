@@ -35,10 +35,6 @@ import torch
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("decoder.cpp")
-# Calls of 2 to 15 rows are padded to 16: MKL's float32 matmul takes a slow path for 2 to
-# 15 columns (the same as model.network.MIN_DECODER_ROWS).
-MIN_ROWS = 16
-
 _lock = threading.Lock()
 _state: dict[str, str | None] = {}  # "error": why the library is unavailable (None: loaded)
 
@@ -147,54 +143,6 @@ class NativeDecoder:
             raise RuntimeError(f"native decoder: {reason}")
         self.network = network
         self.node_models = list(network.node_models.children())
-        self._cache: dict[int, tuple[tuple[tuple[int, int], ...], tuple[torch.Tensor, ...]]] = {}
-
-    def _weights(self, i: int) -> tuple[torch.Tensor, ...]:
-        """Node type i's decoder weights as decoder.cpp takes them (cell parts doubled, see
-        `model.network._lstm_cell`), with the latent's input projections done for all 25
-        values at once. For a TorchScript network (a loaded artifact) they are prepared once
-        and redone only when a weight's storage or version counter changes; for an eager
-        network (one being trained, whose weights may change through ``.data`` without a
-        version bump) on every call: a few small products."""
-        node_model = self.node_models[i]
-        if not isinstance(self.network, torch.jit.ScriptModule):
-            with torch.inference_mode():
-                return self._prepare(node_model)
-        sources = (
-            node_model.decoder_input.weight,
-            node_model.decoder_input.bias,
-            node_model.decoder_init.weight,
-            node_model.decoder_init.bias,
-            node_model.decoder_recurrent.weight,
-            node_model.mixture_head.weight,
-            node_model.mixture_head.bias,
-            self.network.latent_onehots,
-        )
-        # Inference tensors have no version counter, and cannot be changed in place either.
-        key = tuple((t.data_ptr(), -1 if t.is_inference() else t._version) for t in sources)
-        cached = self._cache.get(i)
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        with torch.inference_mode():
-            weights = self._prepare(node_model)
-        self._cache[i] = (key, weights)
-        return weights
-
-    def _prepare(self, node_model: torch.nn.Module) -> tuple[torch.Tensor, ...]:
-        scale, x_dim = node_model.gate_scale, node_model.x_dim
-        onehots = self.network.latent_onehots
-        w_in, w_init = node_model.decoder_input.weight * scale, node_model.decoder_init.weight
-        return (
-            w_in[:, :x_dim],
-            node_model.decoder_input.bias.unsqueeze(1) * scale,
-            torch.mm(w_in[:, x_dim:], onehots.t()),  # (4H, Z)
-            w_init[:, :x_dim],
-            node_model.decoder_init.bias.unsqueeze(1),
-            torch.mm(w_init[:, x_dim:], onehots.t()),  # (H, Z)
-            node_model.decoder_recurrent.weight * scale,
-            node_model.mixture_head.weight.contiguous(),
-            node_model.mixture_head.bias.unsqueeze(1).contiguous(),
-        )
 
     @torch.inference_mode()
     def decode_samples(
@@ -238,41 +186,43 @@ class NativeDecoder:
         gaussian_noise: torch.Tensor,
         mode: bool,
     ) -> torch.Tensor:
-        """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s."""
-        velocity_scale = float(self.network.state_scale[2])
-        counts = torch.bincount(row_type, minlength=len(self.node_models)).tolist()
-        dec_counts = torch.bincount(row_type[rows_of], minlength=len(self.node_models)).tolist()
+        """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s.
+
+        The network's own code for everything around the loop (its `_decode_all`'s spans
+        and padding rule, each type's `_start`), so that only the loop is written twice. The
+        weights are read on every call: an eager network being trained is read as it is now.
+        """
+        net = self.network
+        velocity_scale = net._velocity_scale()
+        min_rows = net.min_decoder_rows  # 2 to 15 rows: MKL's float32 matmul takes a slow path
         parts: list[torch.Tensor] = []
-        start = dstart = 0
-        for i, (node_model, n, m) in enumerate(zip(self.node_models, counts, dec_counts, strict=True)):
-            if m > 0:
-                part = slice(dstart, dstart + m)
-                rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
-                uniform, normal = component_noise[part], gaussian_noise[part]
-                if 1 < m < MIN_ROWS:  # repeat the last row; its copies are dropped below
-                    take = torch.arange(MIN_ROWS).clamp(max=m - 1)
-                    rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
-                w_x, b_g, g_z, w_hx, b_h, h_z, w_rec, w_head, b_head = self._weights(i)
-                xs = x[start : start + n].t()
-                gates = torch.addmm(b_g, w_x, xs).index_select(1, rows) + g_z.index_select(1, lat)
-                h0 = torch.addmm(b_h, w_hx, xs).index_select(1, rows) + h_z.index_select(1, lat)
-                actions = torch.ops.nhuman.decode(
-                    gates,
-                    h0,
-                    act.t() / velocity_scale,
-                    w_rec,
-                    w_head,
-                    b_head,
-                    uniform.t(),
-                    normal.permute(1, 2, 0),
-                    node_model.log_sigma_min,
-                    node_model.log_sigma_max,
-                    node_model.max_speed / velocity_scale,
-                    mode,
-                )  # (S, 2, rows)
-                parts.append(actions[:, :, :m].permute(2, 0, 1))
-            start += n
-            dstart += m
+        spans = zip(net._spans(row_type), net._spans(row_type[rows_of]), strict=True)
+        for node_model, ((start, n), (dstart, m)) in zip(self.node_models, spans, strict=True):
+            if m == 0:
+                continue
+            part = slice(dstart, dstart + m)
+            rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
+            uniform, normal = component_noise[part], gaussian_noise[part]
+            if 1 < m < min_rows:  # repeat the last row; its copies are dropped below
+                take = torch.arange(min_rows).clamp(max=m - 1)
+                rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
+            gates, h0 = node_model._start(x[start : start + n], net.latent_onehots, rows, lat)
+            head = node_model.mixture_head
+            actions = torch.ops.nhuman.decode(
+                gates,
+                h0,
+                act.t() / velocity_scale,
+                node_model.decoder_recurrent.weight * node_model.gate_scale,  # cell part doubled
+                head.weight,
+                head.bias.unsqueeze(1),
+                uniform.t(),
+                normal.permute(1, 2, 0),
+                node_model.log_sigma_min,
+                node_model.log_sigma_max,
+                node_model.max_speed / velocity_scale,
+                mode,
+            )  # (S, 2, rows)
+            parts.append(actions[:, :, :m].permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
 
 
