@@ -101,31 +101,31 @@ class ScenePredictor:
         self.config = config
         self.metadata = metadata or {}
         self._native: NativeDecoder | None = None
-        self._decoder_wanted = "torchscript"
-        self.set_precision(precision)
-        self.set_decoder(decoder)
+        self._decoder_wanted = decoder
+        self.set_precision(precision)  # and the decoder
         self._pool: ThreadPoolExecutor | None = None
         self.set_decoder_threads(decoder_threads)
 
     def set_decoder(self, decoder: str) -> None:
         """Which code runs the decoder's loop, for samples and for `most_likely`: "native"
-        (C++, `model.native`: about 20% less time per sample; float32 only), "torchscript"
-        (the network's own code) or "auto" (native where it builds and the precision is float32). The two give the same
-        answer to float rounding; a predictor always uses one, so a request replays exactly.
-        Raises RuntimeError for "native" where the C++ decoder cannot be built."""
+        (C++, `model.native`: about 20% less time per sample in float32, and its own
+        bfloat16 kernel, about 40% less), "torchscript" (the network's own code) or "auto"
+        (native where it builds, and for bfloat16 where the CPU has AVX-512 BF16). In
+        float32 the two give the same answer to float rounding; a predictor always uses
+        one, so a request replays exactly. Raises RuntimeError for "native" where the C++
+        decoder cannot be built or cannot run this precision."""
         if decoder not in DECODERS:
             raise ValueError(f"decoder: {decoder!r} is not one of {DECODERS}")
-        if decoder == "native" and self.precision != "float32":
-            raise ValueError(f"decoder: native runs float32 only, the precision is {self.precision}")
         if decoder == "native" and not hasattr(self.network, "decode_samples"):
             raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
+        bfloat16 = self.precision == "bfloat16"
         wanted = decoder == "native" or (
             decoder == "auto"
-            and self.precision == "float32"
             and hasattr(self.network, "decode_samples")
-            and native.available()
+            and (native.bfloat16_available() if bfloat16 else native.available())
         )
-        self._native = NativeDecoder(self.network) if wanted else None  # may raise: nothing set yet
+        # May raise: nothing is set yet.
+        self._native = NativeDecoder(self.network, bfloat16=bfloat16) if wanted else None
         self._decoder_wanted = decoder
 
     @property
@@ -147,21 +147,27 @@ class ScenePredictor:
         self.decoder_threads = threads
 
     def set_precision(self, precision: str) -> None:
-        """ "float32" (default), "bfloat16" or "auto" for the decoder's recurrent matmul.
+        """ "float32" (default), "bfloat16" or "auto" for the decoder's matmuls.
 
-        bfloat16 uses the CPU's AMX/AVX-512-BF16 units where present (without them it is
-        emulated and slower: "auto" picks it only where it is native). A sample moves by
-        about 1 cm on average, and accuracy on held-out data does not change
-        (benchmarks/results/precision.md). It is an inference option: the model is unchanged.
+        bfloat16 needs the CPU's AVX-512 BF16 or AMX units (without them it is emulated and
+        slower: "auto" picks it only where it is native). With the native decoder both of
+        the loop's matmuls run in bfloat16 (float32 sums) in its own kernel; with the
+        TorchScript one, the recurrent matmul through oneDNN. A sample moves by a few mm
+        to cm, and accuracy on held-out data does not change
+        (benchmarks/results/precision.md). It is an inference option: the model is
+        unchanged. Raises (and changes nothing) where the decoder in use cannot run it.
         """
         precision = resolve_precision(precision)
-        if precision != "float32" and self._decoder_wanted == "native":
-            raise ValueError(f"precision: {precision} needs the torchscript decoder (native runs float32 only)")
+        before = getattr(self, "precision", None)
+        self.precision = precision
+        try:
+            self.set_decoder(self._decoder_wanted)
+        except Exception:
+            if before is not None:
+                self.precision = before
+            raise
         for node_model in self.network.node_models.children():
             node_model.bfloat16_decoder = precision == "bfloat16"
-        self.precision = precision
-        if self._decoder_wanted == "auto":
-            self.set_decoder("auto")
 
     def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.

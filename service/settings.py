@@ -52,16 +52,18 @@ class Settings(BaseSettings):
     # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
     # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
     decoder_threads: int = Field(2, ge=1, le=64)
-    # The decoder's recurrent matmul: float32, bfloat16, or auto (bfloat16 where the CPU has
-    # it natively: AVX-512 BF16 or AMX). bfloat16 is ~25% faster with the same accuracy on
-    # held-out data (benchmarks/results/precision.md), but bfloat16 rounding magnifies the
-    # float32 last-bit differences of other batch sizes: a scene's samples then move by ~mm
-    # with the scenes it is batched with. float32 keeps "same seed, same answer" under load.
+    # The decoder's matmuls: float32, bfloat16, or auto (bfloat16 where the CPU has it
+    # natively: AVX-512 BF16 or AMX). With the native decoder bfloat16 takes ~40% off the
+    # decoder with the same accuracy on held-out data (benchmarks/results/precision.md), but
+    # bfloat16 rounding magnifies the float32 last-bit differences of other batch sizes: a
+    # scene's samples then move by ~mm with the scenes it is batched with. float32 keeps
+    # "same seed, same answer" under load.
     precision: Literal["auto", "float32", "bfloat16"] = "float32"
     # Which code runs the decoder's loop (samples and most_likely): native (C++, model/native/: ~20% less
-    # time per sample, float32 only), torchscript (the artifact's own code), or auto
-    # (native where it can be built, else torchscript, with a warning in the log). Both give
-    # the same answer to float rounding (~1e-6 m); GET /model says which one serves.
+    # time per sample in float32; bfloat16 needs AVX-512 BF16), torchscript (the artifact's own code),
+    # or auto (native where it can be built and run the precision, else torchscript, with a warning in
+    # the log). In float32 both give the same answer to float rounding (~1e-6 m); GET /model says which
+    # one serves.
     decoder: Literal["auto", "native", "torchscript"] = "auto"
 
     # Limits of one request -------------------------------------------------------
@@ -144,9 +146,4 @@ class Settings(BaseSettings):
             raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
-        if self.decoder == "native" and self.precision != "float32":
-            # "auto" too: it is bfloat16 on CPUs with native bfloat16, and the model would fail to load there only
-            raise ValueError(
-                f"decoder: native runs float32 only; set precision to float32 (not {self.precision}) or decoder to auto"
-            )
         return self

@@ -23,6 +23,8 @@ ARTIFACT = Path(__file__).resolve().parent.parent / "model" / "artifacts" / "ped
 CFG = ModelConfig()
 TWO_TYPES = ModelConfig(node_types=("PEDESTRIAN", "BIKE"))
 needs_native = pytest.mark.skipif(not native.available(), reason=f"no native decoder: {native.unavailable_reason()}")
+needs_bf16 = pytest.mark.skipif(not native.bfloat16_available(), reason="no native bfloat16 (AVX-512 BF16) here")
+BOTH_PRECISIONS = pytest.mark.parametrize("bf16", [False, pytest.param(True, marks=needs_bf16)], ids=["f32", "bf16"])
 
 
 def make_model(config: ModelConfig = CFG, seed: int = 0) -> NHumanModel:
@@ -123,10 +125,12 @@ def test_native_gives_the_shipped_models_torchscript_answer() -> None:
 
 
 @needs_native
-def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None:
+@BOTH_PRECISIONS
+def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call(bf16) -> None:
     """decoder.cpp computes each row by the same operations wherever it sits (vector body or
     remainder), and MKL's products are column by column: bit for bit, any slice of 16 or more
-    rows (the wrapper pads narrower calls to 16; MKL's narrow path may round otherwise)."""
+    rows (the wrapper pads narrower calls to 16; MKL's narrow path may round otherwise). The
+    bfloat16 kernel pads every call to whole vectors of 16 rows itself: any slice at all."""
     torch.manual_seed(0)
     rows = 203
     gates = torch.randn(512, rows)
@@ -138,29 +142,32 @@ def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call() -> None
     def decode(sl: slice, mode: bool) -> torch.Tensor:
         state = (gates[:, sl], h0[:, sl], a0[:, sl])
         return torch.ops.nhuman.decode(
-            *state, w_rec, w_head, b_head, uniform[:, sl], normal[:, :, sl], -5.0, 2.0, 3.0, mode
+            *state, w_rec, w_head, b_head, uniform[:, sl], normal[:, :, sl], -5.0, 2.0, 3.0, mode, bf16
         )
 
+    narrow = ((0, 1), (3, 5), (40, 55), (190, 203)) if bf16 else ()
     for mode in (False, True):
         whole = decode(slice(0, rows), mode)
         assert torch.isfinite(whole).all()
-        for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 200), (187, 203)):
+        for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 200), (187, 203), *narrow):
             assert torch.equal(decode(slice(a, b), mode), whole[:, :, a:b]), (a, b, mode)
 
 
 @needs_native
-def test_the_speed_cap_holds_and_mode_ignores_the_noise() -> None:
+@BOTH_PRECISIONS
+def test_the_speed_cap_holds_and_mode_ignores_the_noise(bf16) -> None:
     torch.manual_seed(1)
     rows = 32
     args = (torch.randn(512, rows), torch.randn(128, rows), torch.zeros(2, rows))
     w_rec, w_head, b_head = torch.randn(512, 130) * 0.1, torch.randn(96, 128) * 3.0, torch.randn(96, 1) * 3.0
     uniform, normal = torch.rand(12, rows), torch.randn(12, 2, rows) * 10.0
     limit = 0.5
-    sampled = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform, normal, -5.0, 2.0, limit, False)
+    sampled = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform, normal, -5.0, 2.0, limit, False, bf16)
     speeds = sampled.pow(2).sum(dim=1).sqrt()
     assert speeds.max() <= limit * (1 + 1e-6) and speeds.max() > 0.9 * limit  # capped, and the cap bites
-    mode_a = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform, normal, -5.0, 2.0, limit, True)
-    mode_b = torch.ops.nhuman.decode(*args, w_rec, w_head, b_head, uniform * 0, normal * 0, -5.0, 2.0, limit, True)
+    weights = (w_rec, w_head, b_head)
+    mode_a = torch.ops.nhuman.decode(*args, *weights, uniform, normal, -5.0, 2.0, limit, True, bf16)
+    mode_b = torch.ops.nhuman.decode(*args, *weights, uniform * 0, normal * 0, -5.0, 2.0, limit, True, bf16)
     assert torch.equal(mode_a, mode_b)
 
 
@@ -179,6 +186,10 @@ def test_bad_inputs_to_the_op_are_refused_with_the_reason() -> None:
         torch.ops.nhuman.decode(*good, *head[:3], torch.zeros(12, 2 * rows), -5.0, 2.0, 3.0, False)
     with pytest.raises(RuntimeError, match=r"uniform must be \(S, R\)"):
         torch.ops.nhuman.decode(*good, *head[:2], torch.zeros(12, rows + 1), head[3], -5.0, 2.0, 3.0, False)
+    odd = [torch.zeros(4 * 7, rows), torch.zeros(7, rows), torch.zeros(2, rows), torch.zeros(4 * 7, 9)]
+    expected = "bfloat16 needs an even hidden size" if native.bfloat16_available() else "bfloat16 needs a CPU"
+    with pytest.raises(RuntimeError, match=expected):
+        torch.ops.nhuman.decode(*odd, torch.zeros(96, 7), *head[1:], -5.0, 2.0, 3.0, False, True)
 
 
 @needs_native
@@ -217,26 +228,30 @@ def test_a_network_made_under_inference_mode_decodes_natively() -> None:
         assert_same_to_rounding(a, b)
 
 
-def test_decoder_choice_follows_the_setting_and_the_precision() -> None:
+def test_decoder_choice_follows_the_setting_and_the_precision(monkeypatch) -> None:
     model = make_model()
     with pytest.raises(ValueError, match="decoder: 'fast' is not one of"):
         ScenePredictor(model, CFG, decoder="fast")
-    with pytest.raises(ValueError, match="decoder: native runs float32 only"):
-        ScenePredictor(model, CFG, precision="bfloat16", decoder="native")
     predictor = ScenePredictor(model, CFG, decoder="torchscript")
     assert predictor.decoder == "torchscript"
-    predictor = ScenePredictor(model, CFG, precision="bfloat16")  # auto: bfloat16 is TorchScript's
-    assert predictor.decoder == "torchscript"
+    predictor = ScenePredictor(model, CFG, precision="bfloat16")  # auto: native where it runs bfloat16
+    assert predictor.decoder == ("native" if native.bfloat16_available() else "torchscript")
     predictor.set_precision("float32")
     assert predictor.decoder == ("native" if native.available() else "torchscript")
     if native.available():
+        assert not predictor._native.bfloat16
         pinned = ScenePredictor(model, CFG, decoder="native")
-        with pytest.raises(ValueError, match="precision: bfloat16 needs the torchscript decoder"):
+        if native.bfloat16_available():
             pinned.set_precision("bfloat16")
-        assert (pinned.precision, pinned.decoder) == ("float32", "native")
-    for precision in ("bfloat16", "auto"):  # auto is bfloat16 on some CPUs: refused up front, everywhere
-        with pytest.raises(ValueError, match="decoder: native runs float32 only"):
-            Settings(decoder="native", precision=precision)
+            assert (pinned.precision, pinned.decoder, pinned._native.bfloat16) == ("bfloat16", "native", True)
+            pinned.set_precision("float32")
+        monkeypatch.setattr(native, "bfloat16_available", lambda: False)  # a CPU without AVX-512 BF16
+        with pytest.raises(RuntimeError, match="bfloat16 needs a CPU with AVX-512 BF16"):
+            pinned.set_precision("bfloat16")
+        assert (pinned.precision, pinned.decoder, pinned._native.bfloat16) == ("float32", "native", False)
+        auto = ScenePredictor(model, CFG, precision="bfloat16")
+        assert (auto.precision, auto.decoder) == ("bfloat16", "torchscript")  # auto falls back there
+    assert Settings(decoder="native", precision="bfloat16").precision == "bfloat16"  # checked when loading
 
 
 def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, caplog, tmp_path) -> None:

@@ -133,16 +133,29 @@ def available() -> bool:
     return unavailable_reason() is None
 
 
+def bfloat16_available() -> bool:
+    """Whether the library runs its bfloat16 matmuls here (it is loaded and the CPU has
+    AVX-512 BF16)."""
+    return available() and bool(torch.ops.nhuman.bfloat16_supported())
+
+
 class NativeDecoder:
     """`decode_samples` and `most_likely` of a network (`model.network.NHumanModel` or its
-    TorchScript export), with each node type's decoder loop in C++. Float32 only."""
+    TorchScript export), with each node type's decoder loop in C++.
 
-    def __init__(self, network: torch.nn.Module) -> None:
+    ``bfloat16``: the loop's two matmuls take bfloat16 weights and hidden state (float32
+    sums) in the library's own kernel, about 2.5x MKL's float32 matmul; everything else
+    stays float32. Needs AVX-512 BF16 (`bfloat16_available`)."""
+
+    def __init__(self, network: torch.nn.Module, *, bfloat16: bool = False) -> None:
         reason = unavailable_reason()
         if reason is not None:
             raise RuntimeError(f"native decoder: {reason}")
+        if bfloat16 and not bfloat16_available():
+            raise RuntimeError("native decoder: bfloat16 needs a CPU with AVX-512 BF16")
         self.network = network
         self.node_models = list(network.node_models.children())
+        self.bfloat16 = bfloat16
 
     @torch.inference_mode()
     def decode_samples(
@@ -221,6 +234,7 @@ class NativeDecoder:
                 node_model.log_sigma_max,
                 node_model.max_speed / velocity_scale,
                 mode,
+                self.bfloat16,
             )  # (S, 2, rows)
             parts.append(actions[:, :, :m].permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)

@@ -10,6 +10,12 @@
 // Rows never interact: each is computed by the same operations wherever it sits (the
 // loops' vector bodies and their remainders do the same arithmetic per element), so a
 // row's answer does not depend on how many rows share the call (tests pin this).
+//
+// bfloat16 (an inference option): the two matmuls take bfloat16 weights and hidden state
+// and accumulate in float32, in this file's own kernel on the CPU's AVX-512 BF16
+// dot-product instruction (2.5x MKL's float32 matmul on one Zen 4 core); everything else
+// stays float32. Each output is one fixed sequence of dot products over its row, so here
+// too a row's answer does not depend on the call's width.
 
 #include <ATen/ATen.h>
 #include <torch/library.h>
@@ -19,7 +25,76 @@
 #include <cstdint>
 #include <cstring>
 
+#if defined(__x86_64__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 10))
+#include <immintrin.h>
+#define NHUMAN_BF16 1
+#define NHUMAN_BF16_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16")))
+#else
+#define NHUMAN_BF16 0
+#endif
+
 namespace {
+
+bool bfloat16_supported() {
+#if NHUMAN_BF16
+  return __builtin_cpu_supports("avx512bf16");
+#else
+  return false;
+#endif
+}
+
+#if NHUMAN_BF16
+// out (N, R) = W (N, K) . h (K, R) for R a multiple of 16: w (N, K/2) and h (K/2, R) hold
+// bfloat16 pairs along K (the low half the even k), the layout of the dot-product
+// instruction, which adds both products of a pair to a float32 lane. Blocks of NB outputs
+// by 16 * RV rows stay in registers over all of K.
+template <int NB, int RV>
+NHUMAN_BF16_TARGET inline void bf16_block(const int32_t* __restrict w, const int32_t* __restrict h,
+                                          float* __restrict out, int64_t pairs, int64_t rows, int64_t n0,
+                                          int64_t r0) {
+  __m512 acc[NB][RV];
+  for (int i = 0; i < NB; ++i)
+    for (int v = 0; v < RV; ++v) acc[i][v] = _mm512_setzero_ps();
+  for (int64_t p = 0; p < pairs; ++p) {
+    __m512bh a[RV];
+    for (int v = 0; v < RV; ++v) a[v] = (__m512bh)_mm512_loadu_si512(h + p * rows + r0 + 16 * v);
+    for (int i = 0; i < NB; ++i) {
+      const __m512bh b = (__m512bh)_mm512_set1_epi32(w[(n0 + i) * pairs + p]);
+      for (int v = 0; v < RV; ++v) acc[i][v] = _mm512_dpbf16_ps(acc[i][v], a[v], b);
+    }
+  }
+  for (int i = 0; i < NB; ++i)
+    for (int v = 0; v < RV; ++v) _mm512_storeu_ps(out + (n0 + i) * rows + r0 + 16 * v, acc[i][v]);
+}
+
+template <int RV>
+NHUMAN_BF16_TARGET void bf16_columns(const int32_t* w, const int32_t* h, float* out, int64_t n, int64_t pairs,
+                                     int64_t rows, int64_t r0) {
+  int64_t n0 = 0;
+  for (; n0 + 8 <= n; n0 += 8) bf16_block<8, RV>(w, h, out, pairs, rows, n0, r0);
+  for (; n0 < n; ++n0) bf16_block<1, RV>(w, h, out, pairs, rows, n0, r0);
+}
+
+NHUMAN_BF16_TARGET void bf16_mm(const int32_t* w, const int32_t* h, float* out, int64_t n, int64_t pairs,
+                                int64_t rows) {
+  int64_t r0 = 0;
+  for (; r0 + 32 <= rows; r0 += 32) bf16_columns<2>(w, h, out, n, pairs, rows, r0);
+  for (; r0 < rows; r0 += 16) bf16_columns<1>(w, h, out, n, pairs, rows, r0);
+}
+
+// h (K, R) float32 -> (K/2, R) bfloat16 pairs (round to nearest even), R a multiple of 16.
+NHUMAN_BF16_TARGET void bf16_pairs(const float* __restrict h, int32_t* __restrict out, int64_t k, int64_t rows) {
+  for (int64_t p = 0; p < k / 2; ++p) {
+    for (int64_t r = 0; r < rows; r += 16) {
+      const __m256i lo = (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(h + 2 * p * rows + r));
+      const __m256i hi = (__m256i)_mm512_cvtneps_pbh(_mm512_loadu_ps(h + (2 * p + 1) * rows + r));
+      const __m512i pair =
+          _mm512_or_si512(_mm512_cvtepu16_epi32(lo), _mm512_slli_epi32(_mm512_cvtepu16_epi32(hi), 16));
+      _mm512_storeu_si512(out + p * rows + r, pair);
+    }
+  }
+}
+#endif
 
 // exp for float on the range the gates use: n = round(x / ln 2), exp(x) = 2^n exp(r) with
 // |r| <= ln(2)/2 (ln 2 taken away in a high and a low part, the high first) and exp(r) by
@@ -54,7 +129,8 @@ inline float sigmoid(float x) { return 1.0f / (1.0f + exp_gate(-x)); }
 // constant input gates (4H, R) plus the previous action's part (two weights per gate
 // times the action's two rows), laid out (input, forget, output, 2 x cell); the cell
 // part comes doubled, tanh(x) = 2 sigmoid(2x) - 1. Updates c (H, R) in place, writes h.
-void lstm_cell(const float* __restrict product, const float* __restrict constant, const float* __restrict w_action,
+// Not inlined: inlined into `decode`, GCC 12 no longer vectorizes it (2.2x slower).
+__attribute__((noinline)) void lstm_cell(const float* __restrict product, const float* __restrict constant, const float* __restrict w_action,
                const float* __restrict action, float* __restrict c, float* __restrict h, int64_t hidden,
                int64_t rows) {
   const float* __restrict a0 = action;
@@ -99,7 +175,8 @@ at::Tensor decode(
     double log_sigma_min,
     double log_sigma_max,
     double speed_limit,             // max speed / velocity scale
-    bool mode) {                    // most probable component's mean, noise ignored
+    bool mode,                      // most probable component's mean, noise ignored
+    bool bfloat16) {                // the two matmuls in bfloat16 (see the top of the file)
   TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2 && action0.dim() == 2 && w_rec.dim() == 2 &&
                   w_head.dim() == 2 && uniform.dim() == 2 && normal.dim() == 3,
               "decode: gates_const, h0, action0, w_rec, w_head and uniform must be 2-D, normal 3-D");
@@ -115,20 +192,37 @@ at::Tensor decode(
   for (const at::Tensor* t : {&gates_const, &h0, &action0, &w_rec, &w_head, &b_head, &uniform, &normal}) {
     TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "decode: float32 CPU tensors only");
   }
-  const at::Tensor gc = gates_const.contiguous(), un = uniform.contiguous(), no = normal.contiguous();
+  TORCH_CHECK(!bfloat16 || bfloat16_supported(), "decode: bfloat16 needs a CPU with AVX-512 BF16");
+  TORCH_CHECK(!bfloat16 || hidden % 2 == 0, "decode: bfloat16 needs an even hidden size");
+  const at::Tensor un = uniform.contiguous(), no = normal.contiguous();
   const at::Tensor wr = w_rec.contiguous(), wh = w_head.contiguous(), bh = b_head.contiguous();
+  // The bfloat16 kernel works on whole vectors of 16 rows: the state is kept that wide,
+  // its extra columns start at zero and are never read out.
+  const int64_t width = bfloat16 ? (rows + 15) / 16 * 16 : rows;
+  const auto padded = [&](const at::Tensor& t) {
+    return width == rows ? t.contiguous().clone() : at::constant_pad_nd(t, {0, width - rows}).contiguous();
+  };
+  const at::Tensor gc = width == rows ? gates_const.contiguous() : padded(gates_const);
 
   // The recurrent weights' hidden part for the matmul; their action part (4H, 2) goes
   // into the cell's pass (two multiply-adds per gate) and keeps the matmul's depth at H.
   const at::Tensor w_hidden = wr.narrow(1, 0, hidden).contiguous();
   const at::Tensor w_action = wr.narrow(1, hidden, 2).contiguous();
   const at::Tensor bias = bh.reshape({-1}).contiguous();
-  at::Tensor h = h0.contiguous().clone();
-  at::Tensor action = action0.contiguous().clone();
-  at::Tensor c = at::zeros({hidden, rows}, gc.options());
-  at::Tensor gates = at::empty({4 * hidden, rows}, gc.options());
-  at::Tensor raw = at::empty({6 * m, rows}, gc.options());
+  at::Tensor h = padded(h0);
+  at::Tensor action = padded(action0);
+  at::Tensor c = at::zeros({hidden, width}, gc.options());
+  at::Tensor gates = at::empty({4 * hidden, width}, gc.options());
+  at::Tensor raw = at::empty({6 * m, width}, gc.options());
   at::Tensor out = at::empty({steps, 2, rows}, gc.options());
+  // bfloat16: both weights as pairs along their hidden dimension (round to nearest even),
+  // and the hidden state's pairs, refreshed after each cell pass.
+  at::Tensor w_hidden_pairs, w_head_pairs, h_pairs;
+  if (bfloat16) {
+    w_hidden_pairs = w_hidden.to(at::kBFloat16).contiguous().view(at::kInt);
+    w_head_pairs = wh.to(at::kBFloat16).contiguous().view(at::kInt);
+    h_pairs = at::empty({hidden / 2, width}, gc.options().dtype(at::kInt));
+  }
 
   float* hp = h.data_ptr<float>();
   float* ap = action.data_ptr<float>();
@@ -145,16 +239,28 @@ at::Tensor decode(
   const float limit = static_cast<float>(speed_limit);
   std::vector<float> weight(static_cast<size_t>(m));
 
+#if NHUMAN_BF16
+  const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
+  const auto bf16_product = [&](const at::Tensor& w, at::Tensor& result) {
+    bf16_mm(w.data_ptr<int32_t>(), h_pairs.data_ptr<int32_t>(), result.data_ptr<float>(), w.size(0), hidden / 2,
+            width);
+  };
+#else
+  const auto pairs = [] {};
+  const auto bf16_product = [](const at::Tensor&, at::Tensor&) {};
+#endif
+  if (bfloat16) pairs();
   for (int64_t s = 0; s < steps; ++s) {
-    at::mm_out(gates, w_hidden, h);
-    lstm_cell(gp, kp, wap, ap, cp, hp, hidden, rows);
-    at::mm_out(raw, wh, h);
+    bfloat16 ? bf16_product(w_hidden_pairs, gates) : (void)at::mm_out(gates, w_hidden, h);
+    lstm_cell(gp, kp, wap, ap, cp, hp, hidden, width);
+    if (bfloat16) pairs();
+    bfloat16 ? bf16_product(w_head_pairs, raw) : (void)at::mm_out(raw, wh, h);
     const float* u = up + s * rows;
     const float* e = np_ + s * 2 * rows;
     float* o = op + s * 2 * rows;
     for (int64_t r = 0; r < rows; ++r) {
       // raw (6M, R) lacks the head's bias: added here to the 16 logits and the chosen 5.
-      const auto head = [&](int64_t k) { return rp[k * rows + r] + bp[k]; };
+      const auto head = [&](int64_t k) { return rp[k * width + r] + bp[k]; };
       int64_t pick = 0;
       float top = head(0);
       for (int64_t k = 0; k < m; ++k) {
@@ -187,7 +293,7 @@ at::Tensor decode(
       a0 *= scale;
       a1 *= scale;
       ap[r] = a0;
-      ap[rows + r] = a1;
+      ap[width + r] = a1;
       o[r] = a0;
       o[rows + r] = a1;
     }
@@ -200,7 +306,8 @@ at::Tensor decode(
 TORCH_LIBRARY(nhuman, lib) {
   lib.def(
       "decode(Tensor gates_const, Tensor h0, Tensor action0, Tensor w_rec, Tensor w_head, Tensor b_head, "
-      "Tensor uniform, Tensor normal, float log_sigma_min, float log_sigma_max, float speed_limit, bool mode) "
-      "-> Tensor",
+      "Tensor uniform, Tensor normal, float log_sigma_min, float log_sigma_max, float speed_limit, bool mode, "
+      "bool bfloat16=False) -> Tensor",
       &decode);
+  lib.def("bfloat16_supported() -> bool", &bfloat16_supported);
 }
