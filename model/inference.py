@@ -206,8 +206,12 @@ class ScenePredictor:
         fast = self._native  # read once: set_decoder may run on another thread
         if not hasattr(self.network, "decode_samples") or (parts <= 1 and fast is None):
             return self.network(*inputs, *noise)  # one call (older artifacts have no other)
-        decode = self.network.decode_samples if fast is None else fast.decode_samples
-        x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
+        if fast is None:
+            decode = self.network.decode_samples
+            x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
+        else:
+            decode = fast.decode_samples
+            x, latent, start = fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
         row_type = inputs[5]
         if parts <= 1:
             return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent

@@ -14,10 +14,11 @@ import torch
 from model import native
 from model.config import ModelConfig
 from model.export import load, script
+from model.graph import Agent, Scene, build_batch
 from model.inference import Request, ScenePredictor
-from model.network import NHumanModel
+from model.network import NHumanModel, TypedLSTM
 from service.settings import Settings
-from tests.scenes import crowd
+from tests.scenes import crowd, walker
 
 ARTIFACT = Path(__file__).resolve().parent.parent / "model" / "artifacts" / "pedestrians.pt"
 CFG = ModelConfig()
@@ -72,17 +73,78 @@ def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
     """Two node types, several plans, 1 to 23 samples (1 and 2-15 rows: the padded calls)."""
     reference, fast = both_decoders(scripted)
     calls = counted(fast)
+    encodes: list[int] = []
+    encode = fast._native.encode
+    fast._native.encode = lambda *a: encodes.append(a[0].shape[0]) or encode(*a)
     kinds = ("PEDESTRIAN", "BIKE")
     requests = [
         Request(crowd(9, kinds=kinds, plans=2), num_samples=23, seed=5),
         Request(crowd(4, kinds=kinds), num_samples=1, seed=6),
         Request(crowd(2), num_samples=3, seed=7),
+        Request(ragged_scene(kinds), num_samples=17, seed=8),
     ]
     for request in requests:
         [a], [b] = reference.predict([request]), fast.predict([request])
         assert_same_to_rounding(a, b)
         assert sum(calls) == len(b.predictions) * request.num_samples  # every sample went through it
-        calls.clear()
+        assert encodes == [len(b.predictions)]  # and the C++ encoders
+        calls.clear(), encodes.clear()
+
+
+def ragged_scene(kinds: tuple[str, ...]) -> Scene:
+    """Histories of 1, 3 and 8 points (left-padded masks), two types, and an agent alone."""
+    base = crowd(6, kinds=kinds, seed=4)
+    short = [
+        walker("short1", (2.0, 2.0), (0.5, 0.1), steps=1, kind=kinds[-1]),
+        walker("short3", (3.0, 1.0), (-0.2, 0.6), steps=3),
+        Agent("alone", kinds[0], walker("x", (90.0, 90.0), (0.3, 0.3)).history),
+    ]
+    return Scene((*base.agents, *short), base.conditioning)
+
+
+@needs_native
+@pytest.mark.parametrize("scripted", [False, True], ids=["eager", "torchscript"])
+@pytest.mark.parametrize(
+    "config",
+    [TWO_TYPES, ModelConfig(edge_combine="mean"), ModelConfig(edge_influence="sum"), ModelConfig(edge_influence="max")],
+    ids=["bilstm-two-types", "mean", "sum", "max"],
+)
+def test_native_encoders_give_the_networks_encoding(scripted, config) -> None:
+    """The history, edge and edge-influence LSTMs in C++ (model.native.NativeDecoder.encode)
+    against the network's own `encode`, for each edge choice of the config, on short
+    histories, several plans and an agent without edges."""
+    model = make_model(config)
+    network = script(model) if scripted else model
+    fast = native.NativeDecoder(network)
+    batch = build_batch([ragged_scene(config.node_types), crowd(5, kinds=config.node_types, plans=3)], config)
+    assert not bool(batch.history_mask.all()) and not bool(batch.edge_mask.any(dim=1).all())  # both cases occur
+    with torch.inference_mode():
+        expected = network.encode(*batch.network_inputs())
+        got = fast.encode(*batch.network_inputs())
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=0, atol=2e-6)
+
+
+@needs_native
+def test_the_masked_lstm_op_is_typed_lstm() -> None:
+    """Random masks (not only left-padded ones), several groups, a row never observed."""
+    torch.manual_seed(2)
+    for groups, rows, steps, inputs, hidden in ((1, 10, 8, 4, 32), (3, 7, 5, 8, 8), (2, 1, 1, 3, 5)):
+        lstm = TypedLSTM(groups, inputs, hidden)
+        x, mask = torch.randn(groups, rows, steps, inputs), torch.rand(groups, rows, steps) > 0.4
+        mask[0, 0] = False
+        with torch.no_grad():
+            h, c = lstm(x, mask)
+            got = torch.ops.nhuman.masked_lstm(x, mask, lstm.weight_ih, lstm.weight_hh, lstm.bias, lstm.gate_scale)
+        torch.testing.assert_close(got[0], h, rtol=0, atol=1e-6)
+        torch.testing.assert_close(got[1], c, rtol=0, atol=1e-6)
+        assert torch.equal(got[0][0, 0], torch.zeros(hidden))  # never observed: the zero state
+    lstm = TypedLSTM(1, 4, 8)
+    weights = (lstm.weight_ih.detach(), lstm.weight_hh.detach(), lstm.bias.detach(), lstm.gate_scale)
+    with pytest.raises(RuntimeError, match=r"mask must be bool \(G, B, T\)"):
+        torch.ops.nhuman.masked_lstm(torch.zeros(1, 2, 3, 4), torch.ones(1, 2, 3), *weights)
+    with pytest.raises(RuntimeError, match=r"weight_ih must be \(G, In, 4H\)"):
+        torch.ops.nhuman.masked_lstm(torch.zeros(1, 2, 3, 5), torch.ones(1, 2, 3, dtype=torch.bool), *weights)
 
 
 @needs_native

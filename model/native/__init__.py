@@ -174,10 +174,10 @@ class NativeDecoder:
 
     @torch.inference_mode()
     def most_likely(self, *inputs: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The network's `most_likely` (its encoders, then this decoder with the most probable
+        """The network's `most_likely` (the encoders, then this decoder with the most probable
         component's mean at each step) -> positions (B, S, 2), latent (B,)."""
         net = self.network
-        x = net.encode(*inputs)
+        x = self.encode(*inputs)
         row_type = inputs[5]
         digits = net.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
         latent = (digits * net.latent_digits).sum(dim=-1)
@@ -187,6 +187,48 @@ class NativeDecoder:
             x, row_type, rows, latent, inputs[0][:, -1, 2:4], unused, unused.unsqueeze(-1).expand(-1, -1, 2), True
         )
         return torch.cumsum(actions * net.dt, dim=1), latent
+
+    @torch.inference_mode()
+    def sample_latent(
+        self, *inputs: torch.Tensor, sample_row: torch.Tensor, latent_noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The network's `sample_latent`: the encoders, then z ~ p(z|x) by Gumbel-max ->
+        x (B, X), latent (R,), start action (R, 2)."""
+        net = self.network
+        x = self.encode(*inputs)
+        log_p = torch.log_softmax(net.prior_logits(x, inputs[5]), dim=-1)  # (B, N_K, K_z)
+        digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
+        return x, (digits * net.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
+
+    def encode(
+        self,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        neighbors: torch.Tensor,
+        neighbor_count: torch.Tensor,
+        edge_mask: torch.Tensor,
+        row_type: torch.Tensor,
+        plan: torch.Tensor,
+        plan_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """The network's `encode` with its masked LSTMs (`model.network.TypedLSTM`: history,
+        edge and edge-influence encoders) in C++ -> x (B, X). The network's own code for the
+        plan encoder (one oneDNN call) and everything else."""
+        net = self.network
+        scale = net.state_scale
+        history_s, neighbors_s = history / scale, neighbors / scale
+        parts: list[torch.Tensor] = []
+        for node_model, (start, n) in zip(self.node_models, net._spans(row_type), strict=True):
+            if n == 0:
+                continue
+            sl = slice(start, start + n)
+            own, _ = _lstm(node_model.history_encoder, history_s[sl].unsqueeze(0), history_mask[sl].unsqueeze(0))
+            edges = _edges(
+                node_model, history_s[sl], history_mask[sl], neighbors_s[sl], neighbor_count[sl], edge_mask[sl]
+            )
+            parts.append(torch.cat([own[0], edges], dim=-1))
+        plan_code = net.encode_plan(plan / scale, plan_mask)
+        return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
 
     def _decode(
         self,
@@ -238,6 +280,38 @@ class NativeDecoder:
             )  # (S, 2, rows)
             parts.append(actions[:, :, :m].permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
+
+
+def _lstm(module: torch.nn.Module, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A `model.network.TypedLSTM` (its weights as they are now) over x, mask, in C++."""
+    return torch.ops.nhuman.masked_lstm(x, mask, module.weight_ih, module.weight_hh, module.bias, module.gate_scale)
+
+
+def _edges(
+    node_model: torch.nn.Module,
+    history: torch.Tensor,
+    history_mask: torch.Tensor,
+    neighbors: torch.Tensor,
+    neighbor_count: torch.Tensor,
+    edge_mask: torch.Tensor,
+) -> torch.Tensor:
+    """`model.network.NodeModel.encode_edges` with its LSTMs in C++: -> (B, edge influence dim)."""
+    if node_model.edge_combine_mean:
+        neighbors = neighbors / neighbor_count.clamp(min=1.0).unsqueeze(-1)
+    k = neighbors.shape[1]
+    own = history.unsqueeze(0).expand(k, -1, -1, -1)  # (K, B, T, D)
+    edge_in = torch.cat([own, neighbors.transpose(0, 1)], dim=-1)  # (K, B, T, 2D)
+    encoded, _ = _lstm(node_model.edge_encoders, edge_in, history_mask.unsqueeze(0).expand(k, -1, -1))
+    encoded = encoded.transpose(0, 1)  # (B, K, He)
+    present = edge_mask.unsqueeze(-1)  # (B, K, 1)
+    if node_model.edge_influence == "sum":
+        return (encoded * present).sum(dim=1)
+    if node_model.edge_influence == "max":
+        best = encoded.masked_fill(~present, -1e9).max(dim=1).values
+        return torch.where(edge_mask.any(dim=1, keepdim=True), best, torch.zeros_like(best))
+    fh, fc = _lstm(node_model.edge_influence_forward, encoded.unsqueeze(0), edge_mask.unsqueeze(0))
+    bh, bc = _lstm(node_model.edge_influence_backward, encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
+    return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)
 
 
 def main() -> None:

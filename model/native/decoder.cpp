@@ -24,6 +24,8 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <tuple>
+#include <vector>
 
 #if defined(__x86_64__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 10))
 #include <immintrin.h>
@@ -301,6 +303,83 @@ at::Tensor decode(
   return out;
 }
 
+// model.network.TypedLSTM.forward: G independent LSTMs over B rows and T steps, the state
+// carried over unchanged where the mask is False; the weights come unscaled, with the
+// gate scale (4H) that doubles the cell part. -> final (h, c), each (G, B, H). Row by
+// row: the weights are row-major (In or H, 4H), so each input or state value adds one
+// contiguous row of 4H to the gates (vectorized); then the cell as in `lstm_cell`.
+std::tuple<at::Tensor, at::Tensor> masked_lstm(const at::Tensor& x,          // (G, B, T, In)
+                                               const at::Tensor& mask,       // (G, B, T) bool
+                                               const at::Tensor& weight_ih,  // (G, In, 4H)
+                                               const at::Tensor& weight_hh,  // (G, H, 4H)
+                                               const at::Tensor& bias,       // (G, 1, 4H)
+                                               const at::Tensor& gate_scale) {  // (4H,)
+  TORCH_CHECK(x.dim() == 4 && mask.dim() == 3 && weight_ih.dim() == 3 && weight_hh.dim() == 3 && bias.dim() == 3,
+              "masked_lstm: x must be 4-D, mask, weight_ih, weight_hh and bias 3-D");
+  const int64_t groups = x.size(0), rows = x.size(1), steps = x.size(2), in = x.size(3);
+  const int64_t hidden = weight_hh.size(1), width = 4 * hidden;
+  TORCH_CHECK(mask.size(0) == groups && mask.size(1) == rows && mask.size(2) == steps && mask.scalar_type() == at::kBool,
+              "masked_lstm: mask must be bool (G, B, T)");
+  TORCH_CHECK(weight_ih.size(0) == groups && weight_ih.size(1) == in && weight_ih.size(2) == width,
+              "masked_lstm: weight_ih must be (G, In, 4H)");
+  TORCH_CHECK(weight_hh.size(0) == groups && weight_hh.size(2) == width, "masked_lstm: weight_hh must be (G, H, 4H)");
+  TORCH_CHECK(bias.size(0) == groups && bias.numel() == groups * width, "masked_lstm: bias must be (G, 1, 4H)");
+  TORCH_CHECK(gate_scale.numel() == width, "masked_lstm: gate_scale must hold 4H values");
+  for (const at::Tensor* t : {&x, &weight_ih, &weight_hh, &bias, &gate_scale}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "masked_lstm: float32 CPU tensors only");
+  }
+  const at::Tensor xc = x.contiguous(), m = mask.contiguous(), wi = weight_ih.contiguous();
+  const at::Tensor wh = weight_hh.contiguous(), bc = bias.contiguous(), sc = gate_scale.contiguous();
+  at::Tensor h = at::zeros({groups, rows, hidden}, x.options());
+  at::Tensor c = at::zeros({groups, rows, hidden}, x.options());
+  const float* xp = xc.data_ptr<float>();
+  const bool* mp = m.data_ptr<bool>();
+  const float* scale = sc.data_ptr<float>();
+  float* hp = h.data_ptr<float>();
+  float* cp = c.data_ptr<float>();
+  std::vector<float> w_in(static_cast<size_t>(in * width)), w_rec(static_cast<size_t>(hidden * width));
+  std::vector<float> b_in(static_cast<size_t>(width)), gates(static_cast<size_t>(width));
+  for (int64_t g = 0; g < groups; ++g) {
+    const float* wig = wi.data_ptr<float>() + g * in * width;
+    const float* whg = wh.data_ptr<float>() + g * hidden * width;
+    const float* bg = bc.data_ptr<float>() + g * width;
+    for (int64_t k = 0; k < in * width; ++k) w_in[k] = wig[k] * scale[k % width];
+    for (int64_t k = 0; k < hidden * width; ++k) w_rec[k] = whg[k] * scale[k % width];
+    for (int64_t n = 0; n < width; ++n) b_in[n] = bg[n] * scale[n];
+    for (int64_t b = 0; b < rows; ++b) {
+      const int64_t row = g * rows + b;
+      float* __restrict hr = hp + row * hidden;
+      float* __restrict cr = cp + row * hidden;
+      for (int64_t t = 0; t < steps; ++t) {
+        if (!mp[row * steps + t]) continue;
+        const float* xt = xp + (row * steps + t) * in;
+        float* __restrict gt = gates.data();
+        for (int64_t n = 0; n < width; ++n) gt[n] = b_in[n];
+        for (int64_t k = 0; k < in; ++k) {
+          const float v = xt[k];
+          const float* __restrict w = w_in.data() + k * width;
+          for (int64_t n = 0; n < width; ++n) gt[n] = std::fma(v, w[n], gt[n]);
+        }
+        for (int64_t k = 0; k < hidden; ++k) {
+          const float v = hr[k];
+          const float* __restrict w = w_rec.data() + k * width;
+          for (int64_t n = 0; n < width; ++n) gt[n] = std::fma(v, w[n], gt[n]);
+        }
+        for (int64_t j = 0; j < hidden; ++j) {
+          const float i = sigmoid(gt[j]);
+          const float f = sigmoid(gt[hidden + j]);
+          const float o = sigmoid(gt[2 * hidden + j]);
+          const float gg = sigmoid(gt[3 * hidden + j]);
+          const float cn = std::fma(2.0f * i, gg, f * cr[j]) - i;
+          cr[j] = cn;
+          hr[j] = std::fma(2.0f * o, sigmoid(2.0f * cn), -o);
+        }
+      }
+    }
+  }
+  return {h, c};
+}
+
 }  // namespace
 
 TORCH_LIBRARY(nhuman, lib) {
@@ -310,4 +389,8 @@ TORCH_LIBRARY(nhuman, lib) {
       "bool bfloat16=False) -> Tensor",
       &decode);
   lib.def("bfloat16_supported() -> bool", &bfloat16_supported);
+  lib.def(
+      "masked_lstm(Tensor x, Tensor mask, Tensor weight_ih, Tensor weight_hh, Tensor bias, Tensor gate_scale) "
+      "-> (Tensor, Tensor)",
+      &masked_lstm);
 }
