@@ -45,9 +45,11 @@ PAPER_MB = 458.0
 def predictors() -> dict[str, ScenePredictor]:
     """A seeded random model of the paper's configuration, eager and TorchScript.
 
-    "torchscript" is what the service runs: the TorchScript network with the decoder's loop
-    in C++ (model.native; NHUMAN_DECODER=auto picks it where it builds). "torchscript_loop"
-    is the same network with its own TorchScript decoder loop (NHUMAN_DECODER=torchscript)."""
+    "torchscript" is what the service runs: the TorchScript network with its encoders' LSTMs
+    and its decoder's loop in C++ (model.native; NHUMAN_DECODER=auto picks it where it
+    builds). "torchscript_loop" is the same network with its own TorchScript code throughout
+    (NHUMAN_DECODER=torchscript). "torchscript_bf16" is the service's NHUMAN_PRECISION=bfloat16:
+    the C++ loop with its own bfloat16 matmul kernel where the CPU has AVX-512 BF16."""
     torch.manual_seed(0)
     config = ModelConfig()
     model = NHumanModel(config).eval()
@@ -58,7 +60,7 @@ def predictors() -> dict[str, ScenePredictor]:
         "eager": ScenePredictor(model, config, decoder="torchscript"),
         "torchscript": ScenePredictor(scripted, config, decoder="native"),
         "torchscript_loop": ScenePredictor(scripted, config, decoder="torchscript"),
-        # The same scripted network with its decoder matmul in bfloat16 (NHUMAN_PRECISION=bfloat16,
+        # The same scripted network with its decoder matmuls in bfloat16 (NHUMAN_PRECISION=bfloat16,
         # or auto where the CPU has native bfloat16); its accuracy: benchmarks/results/precision.md.
         "torchscript_bf16": ScenePredictor(script(model), config, precision="bfloat16"),
     }
@@ -303,6 +305,7 @@ def main() -> None:
             "one_thread_two_decoder_threads_p50_ms": split,
             "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split["torchscript"],
             "bf16_native": native_bfloat16(),
+            "bf16_decoder": preds["torchscript_bf16"].decoder,
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
             "speedup_vs_paper_bf16": PAPER_SECONDS * 1e3 / standard["torchscript_bf16"]["p50_ms"],
@@ -326,6 +329,14 @@ def main() -> None:
 def write_markdown(s: dict) -> None:
     std = s["standard_scene"]
     m = s["machine"]
+    bf16_how = (
+        "C++ loop, its own AVX-512 BF16 kernel" if std.get("bf16_decoder") == "native" else "TorchScript loop, oneDNN"
+    )
+    default, fast = (std["one_thread_two_decoder_threads_p50_ms"][b] for b in ("torchscript", "torchscript_bf16"))
+    goal = (
+        f"float32 {'met' if default <= std['goal_ms'] else 'missed'} at {default:.2f} ms, "
+        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms (service default setting)"
+    )
     lines = [
         "# Model benchmark",
         "",
@@ -346,31 +357,33 @@ def write_markdown(s: dict) -> None:
         "p50 ms, 1 torch thread, decoder in 2 threads (the service's default) | vs paper's 0.25 s "
         "(service default) | network p50 ms, one core (sweep) |",
         "|---|---:|---:|---:|---:|---:|",
-        f"| TorchScript, float32, decoder loop in C++ (the service's default) | "
+        "| TorchScript, float32, encoders' LSTMs and decoder loop in C++ (the service's default) | "
         f"{std['one_core_interleaved_p50_ms']['torchscript']:.2f} | "
         f"{std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
         f"**{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f}** | "
         f"{std['speedup_vs_paper_service_default']:.0f}x faster | {std['torchscript_network_p50_ms']:.2f} |",
-        f"| TorchScript, float32, TorchScript decoder loop | "
+        "| TorchScript, float32, TorchScript code throughout | "
         f"{std['one_core_interleaved_p50_ms']['torchscript_loop']:.2f} | "
         f"{std['two_torch_threads_p50_ms']['torchscript_loop']:.2f} | "
         f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.2f} | "
         f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.0f}x faster | "
         f"{std['torchscript_loop_network_p50_ms']:.2f} |",
-        f"| TorchScript, bfloat16 decoder matmul | {std['one_core_interleaved_p50_ms']['torchscript_bf16']:.2f} | "
+        f"| TorchScript, bfloat16 decoder matmuls ({bf16_how}) | "
+        f"{std['one_core_interleaved_p50_ms']['torchscript_bf16']:.2f} | "
         f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
         f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} | "
         f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.0f}x faster | "
         f"{std['torchscript_bf16_network_p50_ms']:.2f} |",
         f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
         "",
-        "The C++ decoder loop (model/native/, `NHUMAN_DECODER`) runs the TorchScript network's "
-        "encoders and decoder weights, and fuses the ~30 small operations of each decoder step into "
-        "two passes; its answers are the TorchScript loop's to float rounding "
+        "The C++ code (model/native/, `NHUMAN_DECODER`) reads the TorchScript network's weights. It "
+        "runs the encoders' masked LSTMs (history, edges, edge influence) row by row in one call "
+        "each instead of ~15 small operations per step, and fuses the ~30 small operations of each "
+        "decoder step into two passes; its answers are the TorchScript code's to float rounding "
         "(tests/test_native_decoder.py). Where no C++ compiler is, the artifact alone serves with "
-        "the TorchScript loop.",
+        "its own code.",
         "",
-        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms. This CPU multiplies bfloat16 natively: "
+        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms: {goal}. This CPU multiplies bfloat16 natively: "
         f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
         "is the same within seed noise, but samples move by ~mm with their batch company: "
         "[precision.md](precision.md)). What bounds the float32 time, and what the decoder's "
