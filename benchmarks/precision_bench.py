@@ -6,8 +6,11 @@ Loads the shipped ``pedestrians.pt`` (trained on the four other ETH/UCY scenes) 
 once per precision, and runs the split's held-out test scene through
 `ScenePredictor.predict` with the same seeds: best-of-20 and most-likely ADE/FDE per
 seed, and the mean and spread over seeds. Then the time of the standard scene
-(10 agents + conditioning agent, 20 samples, horizon 12) at 1 and 2 threads. bfloat16
-is an inference option (``NHUMAN_PRECISION``, float32 by default); this is what it costs.
+(10 agents + conditioning agent, 20 samples, horizon 12) on one core, on torch's 2
+threads, and with the service's default of 1 torch thread and the decoder split between
+2 threads. bfloat16 is an inference option (``NHUMAN_PRECISION``, float32 by default);
+this is what it costs. Both load with ``decoder=auto``, as the service does: the C++ loop
+(bfloat16 in its own AVX-512 BF16 kernel) where it builds and the CPU runs it.
 Writes benchmarks/results/precision.{json,md}. ``DATA`` is the folder of the ETH/UCY
 files (see training/README.md); nothing here reads it except this script.
 """
@@ -42,18 +45,29 @@ def accuracy(predictor, snaps, seed: int) -> dict[str, float]:
     return displacement_metrics(predictor, snaps, samples=20, seed=seed * 100_003)
 
 
-def standard_time(predictor, threads: int, runs: int) -> dict[str, float]:
-    torch.set_num_threads(threads)
+def standard_times(predictors: dict, settings: dict, runs: int, rounds: int = 5) -> dict[str, dict[str, float]]:
+    """The standard scene for every precision and thread setting, in blocks that take turns
+    over ``rounds`` rounds, so that this VM's drifting speed weighs on all alike."""
     req = [Request(crowd(10, seed=0), num_samples=20, seed=0)]
-    for _ in range(20):
-        predictor.predict(req)
-    times = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        predictor.predict(req)
-        times.append(time.perf_counter() - t)
-    ms = np.array(times) * 1e3
-    return {"p50_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90))}
+    times: dict[str, list[float]] = {f"{n}|{s}": [] for s in settings for n in predictors}
+    for _ in range(rounds):
+        for setting, (threads, decoder_threads) in settings.items():
+            for name, predictor in predictors.items():
+                torch.set_num_threads(threads)
+                predictor.set_decoder_threads(decoder_threads)
+                for i in range(5 + runs // rounds):
+                    t = time.perf_counter()
+                    predictor.predict(req)
+                    if i >= 5:
+                        times[f"{name}|{setting}"].append(time.perf_counter() - t)
+                if threads > 1:
+                    time.sleep(0.5)  # OpenMP's threads spin for a while after a 2-thread block
+    torch.set_num_threads(1)
+    out = {}
+    for key, values in times.items():
+        ms = np.array(values) * 1e3
+        out[key] = {"p50_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90))}
+    return out
 
 
 def main() -> None:
@@ -78,9 +92,9 @@ def main() -> None:
             "std": {k: float(np.std([r[k] for r in runs])) for k in keys},
             "count": runs[0]["count"],
         }
-    for threads in (1, 2):
-        for name, predictor in predictors.items():
-            out["time"][f"{name}_{threads}"] = standard_time(predictor, threads, args.runs)
+    settings = {"one core": (1, 1), "2 torch threads": (2, 1), "1 torch thread, decoder in 2 threads": (1, 2)}
+    out["time"] = standard_times(predictors, settings, args.runs)
+    out["decoder"] = {name: p.decoder for name, p in predictors.items()}
     out["machine"] = {
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
@@ -96,27 +110,28 @@ def main() -> None:
         f"agents), {args.seeds} seeds (mean ± std over seeds). CPU has native bf16: {out['machine']['bf16_native']}. "
         f"1-minute load average before / after: {load_before:.2f} / {os.getloadavg()[0]:.2f}.",
         "",
-        "| precision | best-of-20 ADE | best-of-20 FDE | most-likely ADE | most-likely FDE |",
-        "|---|---:|---:|---:|---:|",
+        "| precision | decoder loop | best-of-20 ADE | best-of-20 FDE | most-likely ADE | most-likely FDE |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for name, acc in out["accuracy"].items():
         cells = [f"{acc['mean'][k]:.4f} ± {acc['std'][k]:.4f}" for k in keys]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {out['decoder'][name]} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "Most-likely futures are deterministic, so their spread over seeds is 0. The service's default stays "
-        "float32: bfloat16 rounding magnifies the last-bit float32 differences between batch sizes, so under "
-        "bfloat16 a scene's samples move by ~mm with the scenes it is batched with "
-        "(`tests/test_service_load.py`), where float32 keeps them within 1e-4 m.",
+        "Most-likely futures are deterministic, so their spread over seeds is 0. With the native code (C++ "
+        "encoders and decoder loop) a scene's answer does not depend on the scenes it is batched with, bit for "
+        "bit, in either precision (`tests/test_service_load.py`); with the TorchScript loop, bfloat16 rounding "
+        "magnifies the last-bit float32 differences between batch sizes to ~mm.",
         "",
-        "Standard scene (10 agents + conditioning agent, 20 samples, horizon 12), `ScenePredictor.predict`:",
+        "Standard scene (10 agents + conditioning agent, 20 samples, horizon 12), `ScenePredictor.predict`, "
+        "the settings and precisions timed in turns over 5 rounds:",
         "",
         "| precision | threads | p50 ms | p90 ms |",
-        "|---|---:|---:|---:|",
+        "|---|---|---:|---:|",
     ]
     for key, t in out["time"].items():
-        name, threads = key.rsplit("_", 1)
-        lines.append(f"| {name} | {threads} | {t['p50_ms']:.2f} | {t['p90_ms']:.2f} |")
+        name, setting = key.split("|")
+        lines.append(f"| {name} | {setting} | {t['p50_ms']:.2f} | {t['p90_ms']:.2f} |")
     (RESULTS / "precision.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

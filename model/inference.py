@@ -41,10 +41,13 @@ def native_bfloat16() -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def resolve_precision(precision: str) -> str:
-    """ "auto" -> "bfloat16" where the CPU has native bfloat16, else "float32"; others as given."""
+def resolve_precision(precision: str, decoder: str = "auto") -> str:
+    """The precision a predictor runs for a wanted one and a wanted decoder: "auto" ->
+    "bfloat16" where the C++ decoder's own bfloat16 kernel runs here (AVX-512 BF16; its
+    answers stay independent of the batch company, unlike the TorchScript loop's bfloat16)
+    and the decoder is not pinned to "torchscript", else "float32"; others as given."""
     if precision == "auto":
-        return "bfloat16" if native_bfloat16() else "float32"
+        return "bfloat16" if decoder != "torchscript" and native.bfloat16_available() else "float32"
     if precision not in PRECISIONS:
         raise ValueError(f"precision: {precision!r} is not one of {('auto', *PRECISIONS)}")
     return precision
@@ -101,24 +104,27 @@ class ScenePredictor:
         self.config = config
         self.metadata = metadata or {}
         self._native: NativeDecoder | None = None
-        self._decoder_wanted = decoder
-        self.set_precision(precision)  # and the decoder
+        self._precision_wanted = precision
+        self.precision = "float32"
+        self.set_decoder(decoder)  # and the precision
         self._pool: ThreadPoolExecutor | None = None
         self.set_decoder_threads(decoder_threads)
 
     def set_decoder(self, decoder: str) -> None:
         """Which code runs the decoder's loop, for samples and for `most_likely`: "native"
-        (C++, `model.native`: about 20% less time per sample in float32, and its own
-        bfloat16 kernel, about 40% less), "torchscript" (the network's own code) or "auto"
-        (native where it builds, and for bfloat16 where the CPU has AVX-512 BF16). In
-        float32 the two give the same answer to float rounding; a predictor always uses
-        one, so a request replays exactly. Raises RuntimeError for "native" where the C++
-        decoder cannot be built or cannot run this precision."""
+        (C++, `model.native`, with the encoders' LSTMs: about 25% less time per scene in
+        float32, and its own bfloat16 kernel, about 45% less), "torchscript" (the network's
+        own code) or "auto" (native where it builds, and for bfloat16 where the CPU has
+        AVX-512 BF16). In float32 the two give the same answer to float rounding; a
+        predictor always uses one, so a request replays exactly. Raises (and changes
+        nothing) for "native" where the C++ code cannot be built or cannot run the
+        precision. A wanted precision of "auto" is resolved anew for the decoder."""
         if decoder not in DECODERS:
             raise ValueError(f"decoder: {decoder!r} is not one of {DECODERS}")
         if decoder == "native" and not hasattr(self.network, "decode_samples"):
             raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
-        bfloat16 = self.precision == "bfloat16"
+        precision = resolve_precision(self._precision_wanted, decoder)
+        bfloat16 = precision == "bfloat16"
         wanted = decoder == "native" or (
             decoder == "auto"
             and hasattr(self.network, "decode_samples")
@@ -127,6 +133,9 @@ class ScenePredictor:
         # May raise: nothing is set yet.
         self._native = NativeDecoder(self.network, bfloat16=bfloat16) if wanted else None
         self._decoder_wanted = decoder
+        self.precision = precision
+        for node_model in self.network.node_models.children():
+            node_model.bfloat16_decoder = bfloat16
 
     @property
     def decoder(self) -> str:
@@ -150,24 +159,21 @@ class ScenePredictor:
         """ "float32" (default), "bfloat16" or "auto" for the decoder's matmuls.
 
         bfloat16 needs the CPU's AVX-512 BF16 or AMX units (without them it is emulated and
-        slower: "auto" picks it only where it is native). With the native decoder both of
-        the loop's matmuls run in bfloat16 (float32 sums) in its own kernel; with the
-        TorchScript one, the recurrent matmul through oneDNN. A sample moves by a few mm
-        to cm, and accuracy on held-out data does not change
-        (benchmarks/results/precision.md). It is an inference option: the model is
-        unchanged. Raises (and changes nothing) where the decoder in use cannot run it.
+        slower). With the native decoder both of the loop's matmuls run in bfloat16 (float32
+        sums) in its own kernel; with the TorchScript one, the recurrent matmul through
+        oneDNN. A sample moves by a few mm, and accuracy on held-out data does not change
+        (benchmarks/results/precision.md). "auto" is bfloat16 where the native kernel runs
+        (`resolve_precision`), float32 elsewhere. It is an inference option: the model is
+        unchanged. Raises (and changes nothing) where the decoder cannot run it.
         """
-        precision = resolve_precision(precision)
-        before = getattr(self, "precision", None)
-        self.precision = precision
+        resolve_precision(precision, "torchscript")  # a name it knows (and nothing built for it)
+        before = self._precision_wanted
+        self._precision_wanted = precision
         try:
             self.set_decoder(self._decoder_wanted)
         except Exception:
-            if before is not None:
-                self.precision = before
+            self._precision_wanted = before
             raise
-        for node_model in self.network.node_models.children():
-            node_model.bfloat16_decoder = precision == "bfloat16"
 
     def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.

@@ -52,13 +52,12 @@ class Settings(BaseSettings):
     # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
     # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
     decoder_threads: int = Field(2, ge=1, le=64)
-    # The decoder's matmuls: float32, bfloat16, or auto (bfloat16 where the CPU has it
-    # natively: AVX-512 BF16 or AMX). With the native decoder bfloat16 takes ~40% off the
-    # decoder with the same accuracy on held-out data (benchmarks/results/precision.md), but
-    # bfloat16 rounding magnifies the float32 last-bit differences of other batch sizes: a
-    # scene's samples then move by ~mm with the scenes it is batched with. float32 keeps
-    # "same seed, same answer" under load.
-    precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    # The decoder's matmuls: float32, bfloat16, or auto: bfloat16 where the C++ decoder's own
+    # bfloat16 kernel runs (AVX-512 BF16), else float32. That kernel takes ~25% off a standard
+    # scene, with the same accuracy on held-out data (benchmarks/results/precision.md); a
+    # sample moves by ~2 mm on average against float32. Either way a scene's answer does not
+    # depend on its batch company (bit for bit with the native code). GET /model says which.
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
     # Which code runs the decoder's loop (samples and most_likely): native (C++, model/native/: ~20% less
     # time per sample in float32; bfloat16 needs AVX-512 BF16), torchscript (the artifact's own code),
     # or auto (native where it can be built and run the precision, else torchscript, with a warning in

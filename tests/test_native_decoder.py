@@ -215,6 +215,28 @@ def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call(bf16) -> 
             assert torch.equal(decode(slice(a, b), mode), whole[:, :, a:b]), (a, b, mode)
 
 
+@needs_bf16
+@pytest.mark.parametrize("hidden, components, rows", [(128, 16, 200), (6, 3, 5), (10, 1, 17)])
+def test_the_bfloat16_kernel_computes_the_float32_products_to_bfloat16_rounding(hidden, components, rows) -> None:
+    """Shapes off the kernel's blocks too (6M outputs not a multiple of 8, rows not of 16).
+    One component far ahead of the others, so the mean is picked: the actions are smooth
+    functions of the two products, and bfloat16 inputs (8 bits) keep them within 1%."""
+    torch.manual_seed(3)
+    m = components
+    gates, h0, a0 = torch.randn(4 * hidden, rows), torch.randn(hidden, rows) * 0.5, torch.randn(2, rows) * 0.3
+    w_rec, w_head = torch.randn(4 * hidden, hidden + 2) / hidden**0.5, torch.randn(6 * m, hidden) / hidden**0.5
+    b_head = torch.zeros(6 * m, 1)
+    b_head[0] = 20.0
+    noise = (torch.rand(12, rows), torch.randn(12, 2, rows))
+    f32, bf16 = (
+        torch.ops.nhuman.decode(gates, h0, a0, w_rec, w_head, b_head, *noise, -5.0, 2.0, 100.0, True, b)
+        for b in (False, True)
+    )
+    scale = f32.abs().max()
+    assert scale > 0.1
+    assert 0 < (bf16 - f32).abs().max() <= 0.01 * scale
+
+
 @needs_native
 @BOTH_PRECISIONS
 def test_the_speed_cap_holds_and_mode_ignores_the_noise(bf16) -> None:

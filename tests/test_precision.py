@@ -6,15 +6,17 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from model import native
 from model.export import load
-from model.inference import Request, native_bfloat16, resolve_precision
+from model.inference import Request, resolve_precision
 from service.predictor import Predictor
 from service.settings import Settings
 from tests.scenes import crowd
 
 
-def test_auto_means_bfloat16_only_where_the_cpu_has_it() -> None:
-    assert resolve_precision("auto") == ("bfloat16" if native_bfloat16() else "float32")
+def test_auto_means_bfloat16_only_where_the_native_kernel_runs() -> None:
+    assert resolve_precision("auto") == ("bfloat16" if native.bfloat16_available() else "float32")
+    assert resolve_precision("auto", "torchscript") == "float32"  # never the TorchScript loop's bfloat16
     assert resolve_precision("float32") == "float32"
     assert resolve_precision("bfloat16") == "bfloat16"
     with pytest.raises(ValueError, match="precision: 'float16'"):
@@ -32,6 +34,18 @@ def test_bfloat16_is_deterministic_and_close_to_float32(artifact) -> None:
     [m32], [m16] = exact.predict([likely]), fast.predict([likely])
     gaps = [np.abs(x.samples - y.samples).max() for x, y in zip(m32.predictions, m16.predictions, strict=True)]
     assert 0.0 < max(gaps) < 0.05  # it did run in bfloat16, and moved the mode by under 5 cm
+
+
+def test_the_service_defaults_to_auto_and_auto_follows_the_decoder(artifact, monkeypatch) -> None:
+    assert Settings().precision == "auto"
+    predictor = Predictor(Settings(model=artifact, warmup=False))
+    predictor.load()
+    assert predictor.info()["precision"] == resolve_precision("auto")
+    predictor.model.set_decoder("torchscript")  # auto is float32 there
+    assert (predictor.model.precision, predictor.model.decoder) == ("float32", "torchscript")
+    monkeypatch.setattr(native, "bfloat16_available", lambda: False)  # a CPU without AVX-512 BF16
+    predictor.model.set_decoder("auto")
+    assert predictor.model.precision == "float32"
 
 
 def test_the_service_setting_reaches_the_model_and_is_reported(artifact) -> None:

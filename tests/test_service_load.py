@@ -11,7 +11,7 @@ import numpy as np
 import orjson
 import pytest
 
-from model.inference import native_bfloat16
+from model import native
 from service.http_app import to_query
 from service.predictor import Predictor
 from service.settings import Settings, default_model_path
@@ -20,9 +20,9 @@ from tests.load import TOLERANCE_M, check, deviation, load_scenes, references, r
 
 
 def settings(artifact: Path, **changes: object) -> Settings:
-    # Answers are compared with the unloaded reference to 1e-4 m, which holds for the float32
-    # decoder; a bfloat16 one depends on its batch company (the xfail test at the end).
-    return Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, precision="float32", **changes)
+    # Answers are compared with the unloaded reference to 1e-4 m; with the native code they are
+    # the same bit for bit in either precision (the tests at the end).
+    return Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, **changes)
 
 
 @pytest.fixture(scope="module")
@@ -80,12 +80,13 @@ def test_the_checker_refuses_a_wrong_answer(server: RunningServer) -> None:
     assert check(wrong, refs[0]).startswith("values:")
 
 
-def _alone_vs_batched(precision: str) -> float:
+def _alone_vs_batched(precision: str, decoder: str) -> float:
     """Largest difference (m) between each load scene answered alone and in one batch with the others."""
-    predictor = Predictor(Settings(model=default_model_path(), warmup=False))
+    predictor = Predictor(Settings(model=default_model_path(), warmup=False, decoder=decoder, precision=precision))
     predictor.load()
-    predictor.model.set_precision(precision)
+    assert (predictor.model.precision, predictor.model.decoder) == (precision, decoder)
     jobs = [predictor.prepare(to_query(orjson.dumps(s.to_json()))) for s in load_scenes()]
+    assert max(sum(j.key == job.key for j in jobs) for job in jobs) >= 3  # some really share a call
     worst = 0.0
     for job in jobs:
         company = [j for j in jobs if j.key == job.key]
@@ -97,16 +98,18 @@ def _alone_vs_batched(precision: str) -> float:
     return worst
 
 
-def test_with_the_float32_decoder_a_scene_gets_the_same_answer_alone_or_batched() -> None:
-    assert _alone_vs_batched("float32") <= TOLERANCE_M
-
-
-@pytest.mark.skipif(not native_bfloat16(), reason="bfloat16 is emulated on this CPU (another kernel)")
-@pytest.mark.xfail(
-    strict=True,
-    reason="found by the load test: with the bfloat16 decoder (precision=auto picks it on AMX CPUs) a scene's "
-    "samples move by ~2.5 mm with the scenes it is batched with, so the same request and seed get another "
-    "answer under load than alone (README: 'a scene gets the same answer alone or batched with others')",
+@pytest.mark.skipif(not native.available(), reason=f"no native decoder: {native.unavailable_reason()}")
+@pytest.mark.parametrize(
+    "precision",
+    ["float32", pytest.param("bfloat16", marks=pytest.mark.skipif(not native.bfloat16_available(), reason="no BF16"))],
 )
-def test_with_the_bfloat16_decoder_a_scene_gets_the_same_answer_alone_or_batched() -> None:
-    assert _alone_vs_batched("bfloat16") <= TOLERANCE_M
+def test_with_the_native_code_a_scene_gets_the_same_answer_alone_or_batched_bit_for_bit(precision) -> None:
+    """The C++ encoders and decoder work row by row and every MKL product is 16 columns or
+    wider, so the company a scene is batched with changes nothing, not even in bfloat16
+    (whose rounding magnified the last-bit differences of narrow products to ~2.5 mm)."""
+    assert _alone_vs_batched(precision, "native") == 0.0
+
+
+def test_with_the_torchscript_decoder_a_scene_gets_the_same_answer_alone_or_batched() -> None:
+    """The artifact's own code (where no C++ compiler is): the same to float rounding."""
+    assert _alone_vs_batched("float32", "torchscript") <= TOLERANCE_M

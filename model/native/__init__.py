@@ -246,6 +246,13 @@ class NativeDecoder:
         The network's own code for everything around the loop (its `_decode_all`'s spans
         and padding rule, each type's `_start`), so that only the loop is written twice. The
         weights are read on every call: an eager network being trained is read as it is now.
+
+        A scene's answer does not depend on its batch company, bit for bit: every product
+        here is at least 16 columns wide (narrower ones are padded), where MKL computes
+        each column the same way whatever the width (its path for 2 to 15 columns rounds
+        differently), the C++ loop computes each row alone, and the encoders before it
+        (`encode`) work row by row too. tests/test_service_load.py pins it for both
+        precisions.
         """
         net = self.network
         velocity_scale = net._velocity_scale()
@@ -261,7 +268,10 @@ class NativeDecoder:
             if 1 < m < min_rows:  # repeat the last row; its copies are dropped below
                 take = torch.arange(min_rows).clamp(max=m - 1)
                 rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
-            gates, h0 = node_model._start(x[start : start + n], net.latent_onehots, rows, lat)
+            nodes = x[start : start + n]
+            if n < min_rows:  # the same for the encodings' products: see below
+                nodes = nodes[torch.arange(min_rows).clamp(max=n - 1)]
+            gates, h0 = node_model._start(nodes, net.latent_onehots, rows, lat)
             head = node_model.mixture_head
             actions = torch.ops.nhuman.decode(
                 gates,
