@@ -31,7 +31,7 @@ from model import native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
-from model.inference import Request, ScenePredictor, native_bfloat16  # noqa: E402
+from model.inference import Request, ScenePredictor, native_bfloat16, resolve_precision  # noqa: E402
 from model.network import NHumanModel, parameter_count  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 
@@ -280,6 +280,8 @@ def main() -> None:
     one, two_threads, split = standard_settings(preds, 60 if args.quick else 400)
     torch.set_num_threads(threads)
     standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
+    # NHUMAN_PRECISION=auto: bfloat16 where the native kernel runs here.
+    service_default = "torchscript_bf16" if resolve_precision("auto") == "bfloat16" else "torchscript"
     ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
     fit_time = linear_fit(np.array([r["nodes"] + r["edges"] for r in ts]), np.array([r["p50_ms"] for r in ts]))
     mem20 = [m for m in memory if m["output"] == "20"]
@@ -303,7 +305,8 @@ def main() -> None:
             "one_core_interleaved_p50_ms": one,
             "two_torch_threads_p50_ms": two_threads,
             "one_thread_two_decoder_threads_p50_ms": split,
-            "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split["torchscript"],
+            "service_default_backend": service_default,
+            "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split[service_default],
             "bf16_native": native_bfloat16(),
             "bf16_decoder": preds["torchscript_bf16"].decoder,
             "paper_forward_s": PAPER_SECONDS,
@@ -333,9 +336,11 @@ def write_markdown(s: dict) -> None:
         "C++ loop, its own AVX-512 BF16 kernel" if std.get("bf16_decoder") == "native" else "TorchScript loop, oneDNN"
     )
     default, fast = (std["one_thread_two_decoder_threads_p50_ms"][b] for b in ("torchscript", "torchscript_bf16"))
+    here = "bfloat16" if std["service_default_backend"] == "torchscript_bf16" else "float32"
     goal = (
         f"float32 {'met' if default <= std['goal_ms'] else 'missed'} at {default:.2f} ms, "
-        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms (service default setting)"
+        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms (the service's threads; "
+        f"its default precision here: {here})"
     )
     lines = [
         "# Model benchmark",
@@ -354,26 +359,25 @@ def write_markdown(s: dict) -> None:
         "which takes away the split's gain for sporadic requests.",
         "",
         "| backend | p50 ms, one core | p50 ms, torch's 2 intra-op threads | "
-        "p50 ms, 1 torch thread, decoder in 2 threads (the service's default) | vs paper's 0.25 s "
-        "(service default) | network p50 ms, one core (sweep) |",
+        "p50 ms, 1 torch thread, decoder in 2 threads (the service's threads) | vs paper's 0.25 s "
+        "(service's threads) | network p50 ms, one core (sweep) |",
         "|---|---:|---:|---:|---:|---:|",
-        "| TorchScript, float32, encoders' LSTMs and decoder loop in C++ (the service's default) | "
-        f"{std['one_core_interleaved_p50_ms']['torchscript']:.2f} | "
-        f"{std['two_torch_threads_p50_ms']['torchscript']:.2f} | "
-        f"**{std['one_thread_two_decoder_threads_p50_ms']['torchscript']:.2f}** | "
-        f"{std['speedup_vs_paper_service_default']:.0f}x faster | {std['torchscript_network_p50_ms']:.2f} |",
-        "| TorchScript, float32, TorchScript code throughout | "
-        f"{std['one_core_interleaved_p50_ms']['torchscript_loop']:.2f} | "
-        f"{std['two_torch_threads_p50_ms']['torchscript_loop']:.2f} | "
-        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.2f} | "
-        f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_loop']:.0f}x faster | "
-        f"{std['torchscript_loop_network_p50_ms']:.2f} |",
-        f"| TorchScript, bfloat16 decoder matmuls ({bf16_how}) | "
-        f"{std['one_core_interleaved_p50_ms']['torchscript_bf16']:.2f} | "
-        f"{std['two_torch_threads_p50_ms']['torchscript_bf16']:.2f} | "
-        f"{std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.2f} | "
-        f"{PAPER_SECONDS * 1e3 / std['one_thread_two_decoder_threads_p50_ms']['torchscript_bf16']:.0f}x faster | "
-        f"{std['torchscript_bf16_network_p50_ms']:.2f} |",
+    ]
+    labels = {
+        "torchscript": "TorchScript network, float32, encoders' LSTMs and decoder loop in C++",
+        "torchscript_bf16": f"the same, bfloat16 decoder matmuls ({bf16_how})",
+        "torchscript_loop": "TorchScript, float32, TorchScript code throughout",
+    }
+    for backend, label in labels.items():
+        split = std["one_thread_two_decoder_threads_p50_ms"][backend]
+        mine = backend == std["service_default_backend"]
+        lines.append(
+            f"| {label}{' (the service default here)' if mine else ''} | "
+            f"{std['one_core_interleaved_p50_ms'][backend]:.2f} | {std['two_torch_threads_p50_ms'][backend]:.2f} | "
+            + (f"**{split:.2f}**" if mine else f"{split:.2f}")
+            + f" | {PAPER_SECONDS * 1e3 / split:.0f}x faster | {std[backend + '_network_p50_ms']:.2f} |"
+        )
+    lines += [
         f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
         "",
         "The C++ code (model/native/, `NHUMAN_DECODER`) reads the TorchScript network's weights. It "

@@ -215,8 +215,14 @@ def main() -> None:
     # alternating), so that this VM's drifting speed weighs on batching on and off alike.
     rows = []
     servers = {True: ServerProcess(model, True, extra_env), False: ServerProcess(model, False, extra_env)}
-    # The decoder A/B: the same server with the TorchScript decoder loop, one client.
-    loop_server = ServerProcess(model, True, {**extra_env, "NHUMAN_DECODER": "torchscript"})
+    # The code A/B/C, one client: the default server (NHUMAN_PRECISION=auto: bfloat16 where the
+    # native kernel runs), the native code in float32, and the TorchScript code (float32).
+    ab_servers = {
+        "default": servers[True],
+        "native_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_PRECISION": "float32"}),
+        "torchscript_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_DECODER": "torchscript"}),
+    }
+    default_info = httpx.get(f"{servers[True].http}/model").json()
     decoder_ab = {}
     try:
         turn = 0
@@ -235,12 +241,11 @@ def main() -> None:
                     )
                 turn += 1
         for transport in ("http", "grpc"):
-            p50 = {"native": [], "torchscript": []}
-            for order in (("native", "torchscript"), ("torchscript", "native")):
-                for decoder in order:
-                    server = servers[True] if decoder == "native" else loop_server
-                    row = asyncio.run(load(server, transport, 1, args.seconds / 2, "standard"))
-                    p50[decoder].append(row["p50_ms"])
+            p50: dict[str, list[float]] = {name: [] for name in ab_servers}
+            for order in (list(ab_servers), list(reversed(ab_servers))):
+                for name in order:
+                    row = asyncio.run(load(ab_servers[name], transport, 1, args.seconds / 2, "standard"))
+                    p50[name].append(row["p50_ms"])
             decoder_ab[transport] = {k: float(np.mean(v)) for k, v in p50.items()}
             print(
                 f"decoder A/B, {transport}, 1 client: "
@@ -248,7 +253,7 @@ def main() -> None:
             )
         memory = {"batching": servers[True].peak_rss_mb(), "no_batching": servers[False].peak_rss_mb()}
     finally:
-        codes = [s.stop() for s in (*servers.values(), loop_server)]
+        codes = [s.stop() for s in (*servers.values(), *list(ab_servers.values())[1:])]
     print(f"server peak RSS: {memory}, exit codes {codes}")
 
     def find(transport: str, batching: bool, clients: int, scene: str = "standard") -> dict:
@@ -271,7 +276,8 @@ def main() -> None:
         "rows": rows,
         "server_peak_rss_mb": memory,
         "batching_gain_at_32_clients": gains,
-        "one_client_p50_ms_by_decoder": decoder_ab,
+        "one_client_p50_ms_by_code": decoder_ab,
+        "default_server": {k: default_info.get(k) for k in ("decoder", "precision")},
         "batching_gain_at_32_clients_small_scene": small_gains,
         "goals": {
             "single_client_http_p50_ms<=10": find("http", True, 1)["p50_ms"] <= 10.0,
@@ -314,11 +320,13 @@ def main() -> None:
         "Batching on and off are two live servers; each configuration ran on one, then the other, "
         "the order alternating.",
         "",
-        "One client, standard scene, the decoder's loop in C++ (the default, `NHUMAN_DECODER=auto`) "
-        "against the TorchScript loop (`NHUMAN_DECODER=torchscript`), two live servers timed in turns "
-        "(A, B, B, A; the mean of the two p50s): "
+        f"The default server runs decoder `{default_info.get('decoder')}`, precision "
+        f"`{default_info.get('precision')}` (`NHUMAN_DECODER=auto`, `NHUMAN_PRECISION=auto`). One client, "
+        "standard scene, three live servers timed in turns (A, B, C, C, B, A; the mean of the two p50s): "
+        "the default / the native code in float32 / the TorchScript code (float32): "
         + "; ".join(
-            f"{t.upper() if t == 'http' else 'gRPC'} {v['native']:.2f} vs {v['torchscript']:.2f} ms"
+            f"{t.upper() if t == 'http' else 'gRPC'} {v['default']:.2f} / {v['native_float32']:.2f} / "
+            f"{v['torchscript_float32']:.2f} ms"
             for t, v in decoder_ab.items()
         )
         + ".",
