@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model import inference  # noqa: E402
+from model import inference, native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
@@ -104,7 +104,20 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
         half_ms, native_half_ms = interleaved(
             lambda: net.decode_samples(*half_args), lambda: fast.decode_samples(*half_args), runs
         )
-        encoder_ms = p50_ms(lambda: net.sample_latent(*inputs, sample_row, latent_noise), runs)
+        encoder_ms, native_encoder_ms = interleaved(
+            lambda: net.sample_latent(*inputs, sample_row, latent_noise),
+            lambda: fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise),
+            runs,
+        )
+        bf16 = {}
+        if native.bfloat16_available():
+            fast16 = NativeDecoder(net, bfloat16=True)
+            _, bf16["whole"] = interleaved(
+                lambda: fast.decode_samples(*whole_args), lambda: fast16.decode_samples(*whole_args), runs
+            )
+            _, bf16["half"] = interleaved(
+                lambda: fast.decode_samples(*half_args), lambda: fast16.decode_samples(*half_args), runs
+            )
     heads = 6 * config.mixture_components
     w_rec, w_head = torch.randn(4 * hid, hid + 2), torch.randn(heads, hid)
     a, h = torch.randn(hid + 2, rows), torch.randn(hid, rows)
@@ -125,6 +138,9 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
         "native_decoder_ms_one_core": native_ms,
         "native_decoder_half_ms_one_core": native_half_ms,
         "encoder_ms_one_core": encoder_ms,
+        "native_encoder_ms_one_core": native_encoder_ms,
+        "native_bf16_decoder_ms_one_core": bf16.get("whole"),
+        "native_bf16_decoder_half_ms_one_core": bf16.get("half"),
     }
 
 
@@ -205,6 +221,10 @@ def gaps(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
 
 def write_markdown(s: dict) -> None:
     f, m = s["floor"], s["machine"]
+
+    def bf16(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
     lines = [
         "# Decoder benchmark (`benchmarks/decoder_bench.py`)",
         "",
@@ -218,14 +238,16 @@ def write_markdown(s: dict) -> None:
         f"{f['flops_per_scene'] / 1e6:.0f} MFLOP per scene. At these shapes this CPU's float32 matmul "
         f"runs at {f['matmul_gflops_one_core']:.0f} GFLOP/s on one core (about its FMA peak).",
         "",
-        "| | TorchScript loop, ms | C++ loop (model/native/), ms |",
-        "|---|---:|---:|",
-        f"| the products alone, one core | {f['products_ms_one_core']:.2f} | |",
-        f"| the products alone, two cores | {f['products_ms_two_cores']:.2f} | |",
-        f"| the whole decoder, one core | {f['decoder_ms_one_core']:.2f} | {f['native_decoder_ms_one_core']:.2f} |",
+        "| | TorchScript code, ms | C++ (model/native/), float32, ms | C++, bfloat16 kernel, ms |",
+        "|---|---:|---:|---:|",
+        f"| the float32 products alone, one core | {f['products_ms_one_core']:.2f} | | |",
+        f"| the float32 products alone, two cores | {f['products_ms_two_cores']:.2f} | | |",
+        f"| the whole decoder, one core | {f['decoder_ms_one_core']:.2f} | {f['native_decoder_ms_one_core']:.2f} | "
+        f"{bf16(f['native_bf16_decoder_ms_one_core'])} |",
         f"| half the samples, one core (what each of 2 decoder threads does) | {f['decoder_half_ms_one_core']:.2f} | "
-        f"{f['native_decoder_half_ms_one_core']:.2f} |",
-        f"| encoders and latent draw (`sample_latent`), one core | {f['encoder_ms_one_core']:.2f} | |",
+        f"{f['native_decoder_half_ms_one_core']:.2f} | {bf16(f['native_bf16_decoder_half_ms_one_core'])} |",
+        f"| encoders and latent draw (`sample_latent`), one core | {f['encoder_ms_one_core']:.2f} | "
+        f"{f['native_encoder_ms_one_core']:.2f} | |",
         "",
         "In the TorchScript loop the rest of the decoder is the LSTM gates and the mixture sampling, "
         "about 30 small elementwise operations per step, each a separate pass over memory with its "
@@ -233,7 +255,11 @@ def write_markdown(s: dict) -> None:
         "passes per step: one over the gates (vectorized, AVX-512 here) that also adds the constant "
         "input and the previous action's part, so the recurrent product's depth is 128 rather than "
         "130, and one per row that picks the component, draws the Gaussian and caps the speed. The "
-        "two products per step stay MKL's. A/B timed interleaved.",
+        "two products per step stay MKL's in float32; with `NHUMAN_PRECISION=bfloat16` (the service's "
+        "`auto` on CPUs with AVX-512 BF16) they run in the library's own kernel on the BF16 dot-product "
+        "instruction, bfloat16 weights and state with float32 sums (about 2.5x MKL's float32 rate on one "
+        "core here). The encoders' masked LSTMs run row by row in C++ too. A/B timed interleaved "
+        "(the bfloat16 column against the float32 one).",
         "",
         "## Narrow calls padded to 16 rows (`most_likely`)",
         "",
