@@ -388,8 +388,9 @@ def write_markdown(s: dict) -> None:
         "its own code.",
         "",
         f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms: {goal}. This CPU multiplies bfloat16 natively: "
-        f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`; held-out accuracy "
-        "is the same within seed noise, but samples move by ~mm with their batch company: "
+        f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`, the default; held-out "
+        "accuracy is the same within seed noise, a sample moves by ~2 mm on average against float32, "
+        "and a scene's answer stays independent of its batch company, bit for bit: "
         "[precision.md](precision.md)). What bounds the float32 time, and what the decoder's "
         "shape rules buy: [decoder.md](decoder.md).",
         "",
