@@ -8,7 +8,8 @@ in-process model time of the same scene is measured first, for reference.
 
 The server runs as its own process (``python -m service serve``) so its memory is its
 own; the clients are one asyncio process on the same machine (on 2 cores they compete
-with the server: the numbers are what one box does, clients included).
+with the server: the numbers are what one box does, clients included). HTTP clients are a
+minimal keep-alive HTTP/1.1 connection each (`_Http1`), gRPC clients share one channel.
 
     .venv/bin/python benchmarks/service_bench.py [--seconds 5] [--model PATH]
 
@@ -120,16 +121,52 @@ class ServerProcess:
         return code
 
 
-async def _http_worker(client: httpx.AsyncClient, body: bytes, until: float, out: list, batches: list) -> None:
-    headers = {"content-type": "application/json"}
-    while time.perf_counter() < until:
-        t = time.perf_counter()
-        r = await client.post("/predict", content=body, headers=headers)
-        out.append(time.perf_counter() - t)
-        if r.status_code != 200:
-            raise RuntimeError(f"HTTP {r.status_code}: {r.text[:200]}")
-        timing = orjson.loads(r.content)["timing"]
-        batches.append((timing["batch_size"], timing["total_ms"]))
+class _Http1:
+    """A minimal HTTP/1.1 keep-alive connection for POST: the load generator shares the 2 cores
+    with the server, and httpx's own cost per request (profiled: the server's event loop sat
+    idle while 32 httpx clients could not send faster) capped what the server could show at
+    32 clients. This one writes the request and reads the status, the headers and a
+    Content-Length body (the service sends no chunked bodies)."""
+
+    def __init__(self, url: str) -> None:
+        host, port = url.removeprefix("http://").rsplit(":", 1)
+        self.host, self.port = host, int(port)
+
+    async def __aenter__(self) -> _Http1:
+        self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.writer.close()
+        await self.writer.wait_closed()
+
+    async def post(self, path: str, body: bytes) -> tuple[int, bytes]:
+        head = (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\n"
+            f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n"
+        )
+        self.writer.write(head.encode() + body)
+        status = int((await self.reader.readline()).split()[1])
+        length = 0
+        while (line := await self.reader.readline()) not in (b"\r\n", b""):
+            name, _, value = line.partition(b":")
+            if name.strip().lower() == b"content-length":
+                length = int(value)
+            elif name.strip().lower() == b"transfer-encoding":
+                raise RuntimeError("chunked body")
+        return status, await self.reader.readexactly(length)
+
+
+async def _http_worker(url: str, body: bytes, until: float, out: list, batches: list) -> None:
+    async with _Http1(url) as connection:
+        while time.perf_counter() < until:
+            t = time.perf_counter()
+            status, content = await connection.post("/predict", body)
+            out.append(time.perf_counter() - t)
+            if status != 200:
+                raise RuntimeError(f"HTTP {status}: {content[:200]!r}")
+            timing = orjson.loads(content)["timing"]
+            batches.append((timing["batch_size"], timing["total_ms"]))
 
 
 async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: list, batches: list) -> None:
@@ -153,17 +190,15 @@ async def load(server: ServerProcess, transport: str, clients: int, seconds: flo
     latencies: list[float] = []
     batches: list[int] = []
     if transport == "http":
-        limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-        async with httpx.AsyncClient(base_url=server.http, limits=limits, timeout=30) as client:
-            raw = orjson.dumps(body)
-            warm: list = []
-            await asyncio.gather(
-                *(_http_worker(client, raw, time.perf_counter() + 0.5, warm, []) for _ in range(clients))
-            )
-            start = time.perf_counter()
-            until = start + seconds
-            await asyncio.gather(*(_http_worker(client, raw, until, latencies, batches) for _ in range(clients)))
-            elapsed = time.perf_counter() - start
+        raw = orjson.dumps(body)
+        warm: list = []
+        await asyncio.gather(
+            *(_http_worker(server.http, raw, time.perf_counter() + 0.5, warm, []) for _ in range(clients))
+        )
+        start = time.perf_counter()
+        until = start + seconds
+        await asyncio.gather(*(_http_worker(server.http, raw, until, latencies, batches) for _ in range(clients)))
+        elapsed = time.perf_counter() - start
     else:
         async with grpc.aio.insecure_channel(server.grpc) as channel:
             stub = pb_grpc.PredictorStub(channel)

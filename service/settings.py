@@ -96,12 +96,13 @@ class Settings(BaseSettings):
     # Batching --------------------------------------------------------------------
     # Gather concurrent requests into one model call; false: one request per call.
     batching: bool = True
-    # Most rows x samples (predicted agents x plans x num_samples) in one model call.
-    # Per-row model cost stops falling long before this (a 2-agent scene costs 2.8 ms alone,
-    # 1.5 ms in a batch of 32; a 10-agent scene, 200 rows, already fills the vector units
-    # and costs ~25% less per scene in a batch of 5 than alone: benchmarks/results/decoder.md),
-    # while every request in a batch waits for all of it.
-    batch_max_rows: int = Field(1024, ge=1)
+    # Most rows x samples (predicted agents x plans x num_samples) in one model call: 20
+    # standard scenes (10 agents x 20 samples). A call over 8 standard scenes costs 2.9 ms a
+    # scene and one over 32 2.5 ms, against 3.7 ms alone; at 32 clients a cap of 4096 served
+    # 255-288 scenes/s where 1024 (5 scenes) served 168-214, with lower latency too: under
+    # load every request waits in the queue anyway (benchmarks/results/service.md). Every
+    # request of a batch waits for all of it, so a lower cap bounds the worst wait instead.
+    batch_max_rows: int = Field(4096, ge=1)
     # Longest a request waits for others to join its batch, in milliseconds.
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
     # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.

@@ -1,13 +1,16 @@
-"""The decoder's loop in C++ (sampled futures and `most_likely`): an optional accelerator
-for a loaded network.
+"""The encoders' LSTMs and the decoder's loop in C++ (sampled futures and `most_likely`):
+an optional accelerator for a loaded network.
 
 The TorchScript artifact stays self-contained and is always enough to serve. Where a C++
 compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
 install` and the Docker image do it ahead of time; otherwise the first load does, in about
-10 s) and `NativeDecoder` then runs the decoder's loop with its ~30 small operations per
-step fused into two passes. It reads the weights of the network it is given, eager or
-TorchScript, and gives the TorchScript decoder's answer to float rounding (its exp
-differs in the last bits; tests/test_native_decoder.py).
+10 s) and `NativeDecoder` then runs the masked history, edge and edge-influence LSTMs row by
+row in one call each, and the decoder's loop with its ~30 small operations per step fused
+into two passes (its two products in MKL's float32, or in the library's own bfloat16 kernel).
+It reads the weights of the network it is given, eager or TorchScript, and in float32 gives
+the TorchScript code's answer to float rounding (its exp differs in the last bits;
+tests/test_native_decoder.py). Every row is computed alone, so a scene's answer does not
+depend on what it is batched with, bit for bit.
 
 The library is named by a hash of its source, the compiler flags and the torch version,
 so a changed source or torch gets a fresh build, and a build is written to a temporary

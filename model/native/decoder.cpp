@@ -1,4 +1,5 @@
-// The sampling decoder's autoregressive loop for one node type, one call per part.
+// The sampling decoder's autoregressive loop for one node type, one call per part; and the
+// encoders' masked LSTMs (`masked_lstm`, at the end).
 //
 // Per step: the recurrent matmul (MKL, through ATen), ONE fused pass for the LSTM cell,
 // the mixture head's matmul, and ONE pass per row that picks a component, draws the
