@@ -271,9 +271,12 @@ class NativeDecoder:
             if 1 < m < min_rows:  # repeat the last row; its copies are dropped below
                 take = torch.arange(min_rows).clamp(max=m - 1)
                 rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
-            nodes = x[start : start + n]
-            if n < min_rows:  # the same for the encodings' products: see below
-                nodes = nodes[torch.arange(min_rows).clamp(max=n - 1)]
+            # Only the nodes this part's rows come from (rows are sorted by node): a batch's
+            # parts would otherwise each project every node of the batch.
+            first, last = int(rows[0]), int(rows[-1])
+            nodes, rows = x[start + first : start + last + 1], rows - first
+            if nodes.shape[0] < min_rows:  # the same for the encodings' products: see below
+                nodes = nodes[torch.arange(min_rows).clamp(max=nodes.shape[0] - 1)]
             gates, h0 = node_model._start(nodes, net.latent_onehots, rows, lat)
             head = node_model.mixture_head
             actions = torch.ops.nhuman.decode(
