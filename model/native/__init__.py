@@ -262,7 +262,7 @@ class NativeDecoder:
         min_rows = net.min_decoder_rows  # 2 to 15 rows: MKL's float32 matmul takes a slow path
         parts: list[torch.Tensor] = []
         spans = zip(net._spans(row_type), net._spans(row_type[rows_of]), strict=True)
-        for node_model, ((start, n), (dstart, m)) in zip(self.node_models, spans, strict=True):
+        for node_model, ((start, _), (dstart, m)) in zip(self.node_models, spans, strict=True):
             if m == 0:
                 continue
             part = slice(dstart, dstart + m)
