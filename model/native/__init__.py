@@ -143,8 +143,9 @@ def bfloat16_available() -> bool:
 
 
 class NativeDecoder:
-    """`decode_samples` and `most_likely` of a network (`model.network.NHumanModel` or its
-    TorchScript export), with each node type's decoder loop in C++.
+    """`sample_latent`, `decode_samples` and `most_likely` of a network
+    (`model.network.NHumanModel` or its TorchScript export), with the encoders' masked
+    LSTMs (`encode`) and each node type's decoder loop in C++. Inference only (no gradients).
 
     ``bfloat16``: the loop's two matmuls take bfloat16 weights and hidden state (float32
     sums) in the library's own kernel, about 2.5x MKL's float32 matmul; everything else
@@ -203,6 +204,7 @@ class NativeDecoder:
         digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
         return x, (digits * net.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
 
+    @torch.inference_mode()
     def encode(
         self,
         history: torch.Tensor,
