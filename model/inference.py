@@ -123,19 +123,19 @@ class ScenePredictor:
             raise ValueError(f"decoder: {decoder!r} is not one of {DECODERS}")
         if decoder == "native" and not hasattr(self.network, "decode_samples"):
             raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
-        precision = resolve_precision(self._precision_wanted, decoder)
+        can_native = decoder != "torchscript" and hasattr(self.network, "decode_samples")
+        precision = resolve_precision(self._precision_wanted, decoder if can_native else "torchscript")
         bfloat16 = precision == "bfloat16"
         wanted = decoder == "native" or (
-            decoder == "auto"
-            and hasattr(self.network, "decode_samples")
-            and (native.bfloat16_available() if bfloat16 else native.available())
+            decoder == "auto" and can_native and (native.bfloat16_available() if bfloat16 else native.available())
         )
         # May raise: nothing is set yet.
-        self._native = NativeDecoder(self.network, bfloat16=bfloat16) if wanted else None
+        fast = NativeDecoder(self.network, bfloat16=bfloat16) if wanted else None
         self._decoder_wanted = decoder
         self.precision = precision
         for node_model in self.network.node_models.children():
             node_model.bfloat16_decoder = bfloat16
+        self._native = fast  # last: a predict on another thread reads it once
 
     @property
     def decoder(self) -> str:

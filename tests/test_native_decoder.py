@@ -126,6 +126,46 @@ def test_native_encoders_give_the_networks_encoding(scripted, config) -> None:
 
 
 @needs_native
+@BOTH_PRECISIONS
+def test_a_lone_agent_gets_the_same_answer_alone_or_batched_bit_for_bit(bf16) -> None:
+    """One decoder row of a type (a lone agent's most likely future, or one sample), and a
+    type with few rows for the prior: the native path pads every product to 16 columns or
+    rows, so the batch company changes nothing, not even in the last bit."""
+    precision = "bfloat16" if bf16 else "float32"
+    predictor = load(ARTIFACT, precision=precision, decoder="native")
+    lone = Scene((walker("solo", (1.0, 2.0), (0.4, 0.2)),))
+    company = [crowd(6, seed=2), crowd(3, seed=5, plans=2)]
+    for request in (Request(lone, most_likely=True), Request(lone, num_samples=1, seed=4)):
+        others = [Request(s, most_likely=request.most_likely, num_samples=request.num_samples, seed=9) for s in company]
+        [alone] = predictor.predict([request])
+        batched = predictor.predict([*others, request])[-1]
+        np.testing.assert_array_equal(alone.predictions[0].samples, batched.predictions[0].samples)
+        np.testing.assert_array_equal(alone.predictions[0].latent, batched.predictions[0].latent)
+    batch = build_batch([lone, *company], CFG)
+    with torch.inference_mode():
+        x = predictor._native.encode(*batch.network_inputs())
+        together = predictor._native._prior_logits(x, batch.row_type)
+        apart = predictor._native._prior_logits(x[:1], batch.row_type[:1])
+    assert torch.equal(together[:1], apart)
+
+
+def test_auto_precision_is_float32_where_the_native_code_cannot_serve() -> None:
+    """An artifact without decode_samples (older exports) serves with its own code, and auto
+    then means float32: the TorchScript loop's bfloat16 depends on the batch company."""
+
+    class Older(NHumanModel):
+        def __getattribute__(self, name: str):
+            if name == "decode_samples":
+                raise AttributeError(name)
+            return super().__getattribute__(name)
+
+    predictor = ScenePredictor(Older(CFG).eval(), CFG, precision="auto")
+    assert (predictor.precision, predictor.decoder) == ("float32", "torchscript")
+    predictor = ScenePredictor(make_model(), CFG, precision="auto", decoder="torchscript")
+    assert predictor.precision == "float32"
+
+
+@needs_native
 def test_the_masked_lstm_op_is_typed_lstm() -> None:
     """Random masks (not only left-padded ones), several groups, a row never observed."""
     torch.manual_seed(2)
@@ -191,7 +231,8 @@ def test_native_gives_the_shipped_models_torchscript_answer() -> None:
 def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call(bf16) -> None:
     """decoder.cpp computes each row by the same operations wherever it sits (vector body or
     remainder), and MKL's products are column by column: bit for bit, any slice of 16 or more
-    rows (the wrapper pads narrower calls to 16; MKL's narrow path may round otherwise). The
+    rows (the wrapper pads narrower calls, one row included, to 16: MKL's narrow paths round
+    otherwise). The
     bfloat16 kernel pads every call to whole vectors of 16 rows itself: any slice at all."""
     torch.manual_seed(0)
     rows = 203

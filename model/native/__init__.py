@@ -183,7 +183,7 @@ class NativeDecoder:
         net = self.network
         x = self.encode(*inputs)
         row_type = inputs[5]
-        digits = net.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
+        digits = self._prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
         latent = (digits * net.latent_digits).sum(dim=-1)
         rows = torch.arange(x.shape[0])
         unused = x.new_zeros(x.shape[0], horizon)  # the mode takes no noise
@@ -200,9 +200,21 @@ class NativeDecoder:
         x (B, X), latent (R,), start action (R, 2)."""
         net = self.network
         x = self.encode(*inputs)
-        log_p = torch.log_softmax(net.prior_logits(x, inputs[5]), dim=-1)  # (B, N_K, K_z)
+        log_p = torch.log_softmax(self._prior_logits(x, inputs[5]), dim=-1)  # (B, N_K, K_z)
         digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
         return x, (digits * net.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
+
+    def _prior_logits(self, x: torch.Tensor, row_type: torch.Tensor) -> torch.Tensor:
+        """The network's `prior_logits`, each type's rows padded to 16 or more (the last one
+        repeated) so that MKL's narrow path, which rounds otherwise, is never taken."""
+        parts: list[torch.Tensor] = []
+        for node_model, (start, n) in zip(self.node_models, self.network._spans(row_type), strict=True):
+            if n > 0:
+                rows = x[start : start + n]
+                if n < self.network.min_decoder_rows:
+                    rows = rows[torch.arange(self.network.min_decoder_rows).clamp(max=n - 1)]
+                parts.append(node_model.prior_logits(rows)[:n])
+        return torch.cat(parts, dim=0)
 
     @torch.inference_mode()
     def encode(
@@ -253,11 +265,12 @@ class NativeDecoder:
         weights are read on every call: an eager network being trained is read as it is now.
 
         A scene's answer does not depend on its batch company, bit for bit: every product
-        here is at least 16 columns wide (narrower ones are padded), where MKL computes
-        each column the same way whatever the width (its path for 2 to 15 columns rounds
-        differently), the C++ loop computes each row alone, and the encoders before it
-        (`encode`) work row by row too. tests/test_service_load.py pins it for both
-        precisions.
+        here is at least 16 columns wide (narrower calls, a single row included, are padded
+        by repeating their last row), where MKL computes each column the same way whatever
+        the width (its paths for 1 and for 2 to 15 columns round differently), the C++ loop
+        computes each row alone, and the encoders and prior before it (`encode`,
+        `_prior_logits`) work row by row or on 16 rows or more too. tests/test_service_load.py
+        and tests/test_native_decoder.py pin it for both precisions.
         """
         net = self.network
         velocity_scale = net._velocity_scale()
@@ -270,12 +283,12 @@ class NativeDecoder:
             part = slice(dstart, dstart + m)
             rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
             uniform, normal = component_noise[part], gaussian_noise[part]
-            if 1 < m < min_rows:  # repeat the last row; its copies are dropped below
+            if m < min_rows:  # repeat the last row; its copies are dropped below
                 take = torch.arange(min_rows).clamp(max=m - 1)
                 rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
-            # Only the nodes this part's rows come from (rows are sorted by node): a batch's
-            # parts would otherwise each project every node of the batch.
-            first, last = int(rows[0]), int(rows[-1])
+            # Only the nodes this part's rows come from: a batch's parts would otherwise each
+            # project every node of the batch.
+            first, last = int(rows.min()), int(rows.max())
             nodes, rows = x[start + first : start + last + 1], rows - first
             if nodes.shape[0] < min_rows:  # the same for the encodings' products: see below
                 nodes = nodes[torch.arange(min_rows).clamp(max=nodes.shape[0] - 1)]
