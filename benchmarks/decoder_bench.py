@@ -264,7 +264,10 @@ def write_markdown(s: dict) -> None:
         "## Narrow calls padded to 16 rows (`most_likely`)",
         "",
         "MKL's float32 matmul takes a slow path for 2 to 15 columns (a 512x130 by 130x10 product "
-        "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16.",
+        "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16. "
+        "The C++ loop pads one-row calls too, at a cost (the 1-agent row): MKL's one-column path rounds "
+        "otherwise than the wide one, and the padding keeps a lone agent's answer bit-identical alone or "
+        "batched.",
         "",
         "| agents | TorchScript loop: padded ms | unpadded ms | speed-up | C++ loop: padded ms | unpadded ms "
         "| speed-up |",
