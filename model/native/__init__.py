@@ -210,9 +210,7 @@ class NativeDecoder:
         parts: list[torch.Tensor] = []
         for node_model, (start, n) in zip(self.node_models, self.network._spans(row_type), strict=True):
             if n > 0:
-                rows = x[start : start + n]
-                if n < self.network.min_decoder_rows:
-                    rows = rows[torch.arange(self.network.min_decoder_rows).clamp(max=n - 1)]
+                (rows,) = _widened(x[start : start + n], width=self.network.min_decoder_rows)
                 parts.append(node_model.prior_logits(rows)[:n])
         return torch.cat(parts, dim=0)
 
@@ -274,7 +272,7 @@ class NativeDecoder:
         """
         net = self.network
         velocity_scale = net._velocity_scale()
-        min_rows = net.min_decoder_rows  # 2 to 15 rows: MKL's float32 matmul takes a slow path
+        min_rows = net.min_decoder_rows  # narrower products take MKL's paths that round otherwise
         parts: list[torch.Tensor] = []
         spans = zip(net._spans(row_type), net._spans(row_type[rows_of]), strict=True)
         for node_model, ((start, _), (dstart, m)) in zip(self.node_models, spans, strict=True):
@@ -283,15 +281,11 @@ class NativeDecoder:
             part = slice(dstart, dstart + m)
             rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
             uniform, normal = component_noise[part], gaussian_noise[part]
-            if m < min_rows:  # repeat the last row; its copies are dropped below
-                take = torch.arange(min_rows).clamp(max=m - 1)
-                rows, lat, act, uniform, normal = rows[take], lat[take], act[take], uniform[take], normal[take]
+            rows, lat, act, uniform, normal = _widened(rows, lat, act, uniform, normal, width=min_rows)  # dropped below
             # Only the nodes this part's rows come from: a batch's parts would otherwise each
             # project every node of the batch.
             first, last = int(rows.min()), int(rows.max())
-            nodes, rows = x[start + first : start + last + 1], rows - first
-            if nodes.shape[0] < min_rows:  # the same for the encodings' products: see below
-                nodes = nodes[torch.arange(min_rows).clamp(max=nodes.shape[0] - 1)]
+            (nodes,), rows = _widened(x[start + first : start + last + 1], width=min_rows), rows - first
             gates, h0 = node_model._start(nodes, net.latent_onehots, rows, lat)
             head = node_model.mixture_head
             actions = torch.ops.nhuman.decode(
@@ -311,6 +305,17 @@ class NativeDecoder:
             )  # (S, 2, rows)
             parts.append(actions[:, :, :m].permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
+
+
+def _widened(*tensors: torch.Tensor, width: int) -> tuple[torch.Tensor, ...]:
+    """The tensors (of one length along dim 0) with their last entry repeated up to ``width``
+    entries, as they are if already that long: products of fewer than 16 columns take MKL's
+    narrow paths, which round otherwise than the wide one (the callers drop the copies)."""
+    n = tensors[0].shape[0]
+    if n >= width:
+        return tensors
+    take = torch.arange(width).clamp(max=n - 1)
+    return tuple(t[take] for t in tensors)
 
 
 def _lstm(module: torch.nn.Module, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
