@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model import inference, native  # noqa: E402
+from model import native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
@@ -179,17 +179,17 @@ def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
 
 def parts(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
     predictor = ScenePredictor(script(model), config, decoder_threads=2)
-    default = inference.MAX_PART_ROWS
+    default = native.MAX_PART_ROWS
     out = []
     for scenes in (1, 2, 5, 10):
         reqs = [Request(crowd(10, seed=s), num_samples=20, seed=s) for s in range(scenes)]
 
         def run(limit: int, reqs=reqs) -> None:
-            inference.MAX_PART_ROWS = limit
+            native.MAX_PART_ROWS = limit
             predictor.predict(reqs)
 
         a, b = interleaved(lambda: run(default), lambda: run(10**9), max(10, runs // scenes))
-        inference.MAX_PART_ROWS = default
+        native.MAX_PART_ROWS = default
         samples = 200 * scenes
         out.append({"scenes": scenes, "samples": samples, "parts_ms": a, "one_part_per_thread_ms": b})
         print(

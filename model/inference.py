@@ -23,17 +23,12 @@ import torch
 from model import native
 from model.config import ModelConfig
 from model.graph import GraphBatch, Scene, build_batch
-from model.native import NativeDecoder
+from model.native import MAX_PART_ROWS, MIN_PART_ROWS, NativeDecoder, decoder_parts
+
+__all__ = ["MAX_PART_ROWS", "MIN_PART_ROWS", "decoder_parts"]  # the decoder's split, shared by both loops
 
 PRECISIONS = ("float32", "bfloat16")
 DECODERS = ("auto", "native", "torchscript")
-MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
-# Most decoder samples per part: a call over more is cut into parts, taken one at a time
-# by the decoder threads. A 1,000-sample call works on 2 MB per step, more than a core's
-# 1 MB L2 cache; in parts of at most 256 the TorchScript loop is 10-25% faster (the C++
-# loop gains nothing measurable), and the decoder's working memory stays bounded
-# (benchmarks/results/decoder.md).
-MAX_PART_ROWS = 256
 
 
 def native_bfloat16() -> bool:
@@ -51,15 +46,6 @@ def resolve_precision(precision: str, decoder: str = "auto") -> str:
     if precision not in PRECISIONS:
         raise ValueError(f"precision: {precision!r} is not one of {('auto', *PRECISIONS)}")
     return precision
-
-
-def decoder_parts(samples: int, threads: int) -> tuple[int, int]:
-    """(threads, parts) to decode this many samples with: at least `MIN_PART_ROWS` samples
-    per thread and at most `MAX_PART_ROWS` per part, parts a multiple of the threads (the
-    threads take parts one at a time until none is left)."""
-    threads = max(1, min(threads, samples // MIN_PART_ROWS))
-    per_thread = -(-samples // (threads * MAX_PART_ROWS))  # ceil
-    return threads, threads * per_thread
 
 
 @dataclass(frozen=True)
@@ -207,18 +193,20 @@ class ScenePredictor:
 
     def _sample(self, inputs: tuple[torch.Tensor, ...], noise: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
         sample_row, latent_noise, component_noise, gaussian_noise = noise
+        fast = self._native  # read once: set_decoder may run on another thread
+        row_type = inputs[5]
+        if fast is not None:  # the C++ loop splits the samples between its own threads
+            x, latent, start = fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
+            positions = fast.decode_samples(
+                x, row_type, sample_row, latent, start, component_noise, gaussian_noise, threads=self.decoder_threads
+            )
+            return positions, latent
         total = sample_row.shape[0]
         threads, parts = decoder_parts(total, self.decoder_threads if self._pool is not None else 1)
-        fast = self._native  # read once: set_decoder may run on another thread
-        if not hasattr(self.network, "decode_samples") or (parts <= 1 and fast is None):
+        if not hasattr(self.network, "decode_samples") or parts <= 1:
             return self.network(*inputs, *noise)  # one call (older artifacts have no other)
-        if fast is None:
-            decode = self.network.decode_samples
-            x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
-        else:
-            decode = fast.decode_samples
-            x, latent, start = fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
-        row_type = inputs[5]
+        decode = self.network.decode_samples
+        x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
         if parts <= 1:
             return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent
         bounds = [total * i // parts for i in range(parts + 1)]

@@ -1,7 +1,8 @@
 """A model call's decoder samples split between threads: the same answer, the setting reaches the model.
 
-Each test of the split runs with both decoders (model.native's C++ loop and the artifact's
-TorchScript code): the parts machinery is theirs alike."""
+The TorchScript loop is split here, in Python threads; the C++ loop splits its rows in its
+own threads (one `decode_samples` call per model call; tests/test_native_decoder.py tests
+its parts). Tests that do not look inside the split run with both decoders."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from model import inference, native
+from model import native
 from model.export import load
 from model.inference import MAX_PART_ROWS, MIN_PART_ROWS, Request, decoder_parts
 from service.predictor import Predictor
@@ -24,9 +25,8 @@ DECODERS = [
 ]
 
 
-@pytest.mark.parametrize("decoder", DECODERS)
-def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact, decoder) -> None:
-    one, split = load(artifact, decoder=decoder), load(artifact, decoder=decoder)
+def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact) -> None:
+    one, split = load(artifact, decoder="torchscript"), load(artifact, decoder="torchscript")
     split.set_decoder_threads(3)
     requests = [Request(crowd(10, seed=1), num_samples=30, seed=4), Request(crowd(3, seed=2), num_samples=7, seed=5)]
     assert sum(len(r.scene.agents) - 1 for r in requests) * 30 >= 3 * MIN_PART_ROWS  # it does split
@@ -51,8 +51,26 @@ def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder) -> No
     spy_on_decoder(split, lambda decode, *a: calls.append(threading.current_thread().name) or decode(*a))
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
     split.predict([Request(crowd(10), most_likely=True)])
-    # TorchScript: one network call, no part; native: the one part, on the calling thread.
+    # TorchScript: one network call, no part; native: one call, on the calling thread.
     assert calls == ([] if decoder == "torchscript" else [threading.current_thread().name])
+
+
+@pytest.mark.skipif(not native.available(), reason="no C++ compiler here")
+def test_the_native_loop_gets_the_threads_in_one_call_and_the_one_thread_answer(artifact) -> None:
+    """The C++ loop takes the whole call and the thread count; its parts compute every row
+    alone, so the split answer is the one-thread answer bit for bit."""
+    one, split = load(artifact, decoder="native"), load(artifact, decoder="native")
+    split.set_decoder_threads(3)
+    requests = [Request(crowd(10, seed=1), num_samples=30, seed=4), Request(crowd(3, seed=2), num_samples=7, seed=5)]
+    threads: list[int] = []
+    decode = split._native.decode_samples
+    split._native.decode_samples = lambda *a, **k: threads.append(k["threads"]) or decode(*a, **k)
+    a, b = one.predict(requests), split.predict(requests)
+    assert threads == [3]
+    for x, y in zip(a, b, strict=True):
+        for p, q in zip(x.predictions, y.predictions, strict=True):
+            np.testing.assert_array_equal(p.samples, q.samples)
+            np.testing.assert_array_equal(p.latent, q.latent)
 
 
 @pytest.mark.parametrize(
@@ -76,12 +94,11 @@ def test_decoder_parts_bound_the_samples_per_thread_and_per_part(samples, thread
     assert -(-samples // parts) <= MAX_PART_ROWS
 
 
-@pytest.mark.parametrize("decoder", DECODERS)
 @pytest.mark.parametrize("threads", [1, 2])
-def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, threads, decoder, monkeypatch) -> None:
+def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, threads, monkeypatch) -> None:
     """Over MAX_PART_ROWS samples per thread, a call is decoded part by part (each part fits
     the CPU's cache): the same answer to float rounding, and the same bits again."""
-    whole, parted = load(artifact, decoder=decoder), load(artifact, decoder=decoder)
+    whole, parted = load(artifact, decoder="torchscript"), load(artifact, decoder="torchscript")
     parted.set_decoder_threads(threads)
     requests = [Request(crowd(10, seed=s), num_samples=40, seed=s) for s in range(2)]
     samples = 40 * sum(len(r.scene.agents) - 1 for r in requests)  # all but the conditioning agent
@@ -90,16 +107,15 @@ def test_a_large_call_is_decoded_in_parts_with_the_one_part_answer(artifact, thr
     calls: list[int] = []
     spy_on_decoder(parted, lambda decode, *a: calls.append(a[2].shape[0]) or decode(*a))
     b, c = parted.predict(requests), parted.predict(requests)
-    monkeypatch.setattr(inference, "MAX_PART_ROWS", 10**6)
+    monkeypatch.setattr(native, "MAX_PART_ROWS", 10**6)
     a = whole.predict(requests)  # one part
     assert len(calls) == 2 * parts and max(calls) <= MAX_PART_ROWS
     assert sum(calls) == 2 * samples
     assert_rounding_close_and_replayed(a, b, c)
 
 
-@pytest.mark.parametrize("decoder", DECODERS)
-def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact, decoder) -> None:
-    split = load(artifact, decoder=decoder)
+def test_an_error_in_a_decoder_thread_fails_its_call_and_the_next_call_works(artifact) -> None:
+    split = load(artifact, decoder="torchscript")
     split.set_decoder_threads(2)
     request = Request(crowd(10, seed=1), num_samples=60, seed=2)  # 600 samples: 4 parts
 
@@ -148,7 +164,7 @@ def spy_on_decoder(predictor, spy):
     if predictor.decoder == "native":
         decoder = predictor._native
         decode = decoder.decode_samples
-        decoder.decode_samples = lambda *args: spy(decode, *args)
+        decoder.decode_samples = lambda *args, **kwargs: spy(lambda *a: decode(*a, **kwargs), *args)
         return lambda: delattr(decoder, "decode_samples")
     network = predictor.network
     decode = network.decode_samples

@@ -47,7 +47,7 @@ def counted(predictor: ScenePredictor) -> list[int]:
     """Count the native decoder's calls (the samples of each) on this predictor."""
     calls: list[int] = []
     decode = predictor._native.decode_samples
-    predictor._native.decode_samples = lambda *a: calls.append(a[2].shape[0]) or decode(*a)
+    predictor._native.decode_samples = lambda *a, **k: calls.append(a[2].shape[0]) or decode(*a, **k)
     return calls
 
 
@@ -254,6 +254,53 @@ def test_a_rows_answer_does_not_depend_on_how_many_rows_share_the_call(bf16) -> 
         assert torch.isfinite(whole).all()
         for a, b in ((0, 16), (5, 21), (7, 40), (17, 33), (100, 203), (180, 200), (187, 203), *narrow):
             assert torch.equal(decode(slice(a, b), mode), whole[:, :, a:b]), (a, b, mode)
+
+
+def _rows_case(rows: int, nodes: int = 7, latents: int = 25):
+    """Random per-node and per-latent gate parts, and rows drawing on them."""
+    torch.manual_seed(5)
+    gates = (torch.randn(512, nodes), torch.randn(512, latents))
+    state = (torch.randn(128, nodes) * 0.3, torch.randn(128, latents))
+    index = (torch.randint(0, nodes, (rows,)), torch.randint(0, latents, (rows,)))
+    a0 = torch.randn(2, rows) * 0.3
+    weights = (torch.randn(512, 130) * 0.1, torch.randn(96, 128) * 0.3, torch.randn(96, 1))
+    noise = (torch.rand(12, rows), torch.randn(12, 2, rows))
+    return (*gates, *state), index, a0, weights, noise
+
+
+@needs_native
+@BOTH_PRECISIONS
+def test_decode_rows_is_decode_on_the_gathered_gates_in_any_parts_and_threads(bf16) -> None:
+    """`decode_rows` gathers each row's constant gates and initial state (x part + z part,
+    as `_start`), then decodes its parts on its threads: whatever the parts and the threads,
+    bit for bit the one-part answer, and that of `decode` given the gathered rows."""
+    rows = 203
+    (gx, gz, hx, hz), (node, latent), a0, weights, noise = _rows_case(rows)
+    gates = gx.index_select(1, node) + gz.index_select(1, latent)
+    h0 = hx.index_select(1, node) + hz.index_select(1, latent)
+    for mode in (False, True):
+        reference = torch.ops.nhuman.decode(gates, h0, a0, *weights, *noise, -5.0, 2.0, 3.0, mode, bf16)
+        for parts, threads in ((1, 1), (2, 2), (3, 2), (7, 3), (203, 2)):
+            got = torch.ops.nhuman.decode_rows(
+                gx, gz, hx, hz, node, latent, a0, *weights, *noise, -5.0, 2.0, 3.0, mode, bf16, parts, threads
+            )
+            assert torch.equal(got, reference), (mode, parts, threads)
+
+
+@needs_native
+def test_decode_rows_refuses_rows_outside_the_gates_and_no_parts() -> None:
+    (gx, gz, hx, hz), (node, latent), a0, weights, noise = _rows_case(16)
+    tail = (*weights, *noise, -5.0, 2.0, 3.0, False, False)
+    with pytest.raises(RuntimeError, match="row 3 indexes outside the gates"):
+        bad = node.clone()
+        bad[3] = 7
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, bad, latent, a0, *tail, 1, 1)
+    with pytest.raises(RuntimeError, match="rows and latent must be int64"):
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node.int(), latent, a0, *tail, 1, 1)
+    with pytest.raises(RuntimeError, match="parts and threads must be at least 1"):
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 0, 1)
+    ok = torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 2, 2)  # and it still works
+    assert ok.shape == (12, 2, 16) and torch.isfinite(ok).all()
 
 
 @needs_bf16

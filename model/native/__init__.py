@@ -171,9 +171,14 @@ class NativeDecoder:
         start_action: torch.Tensor,
         component_noise: torch.Tensor,
         gaussian_noise: torch.Tensor,
+        *,
+        threads: int = 1,
     ) -> torch.Tensor:
-        """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2)."""
-        actions = self._decode(x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False)
+        """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2),
+        on up to ``threads`` threads (`decoder_parts`; the answer does not depend on them)."""
+        actions = self._decode(
+            x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False, threads
+        )
         return torch.cumsum(actions * self.network.dt, dim=1)
 
     @torch.inference_mode()
@@ -255,56 +260,96 @@ class NativeDecoder:
         component_noise: torch.Tensor,
         gaussian_noise: torch.Tensor,
         mode: bool,
+        threads: int = 1,
     ) -> torch.Tensor:
         """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s.
 
-        The network's own code for everything around the loop (its `_decode_all`'s spans
-        and padding rule, each type's `_start`), so that only the loop is written twice. The
-        weights are read on every call: an eager network being trained is read as it is now.
+        One call per node type (`nhuman::decode_rows`), which decodes the type's rows in parts
+        of at most `MAX_PART_ROWS` on up to ``threads`` threads of its own, without the GIL.
+        The network's own spans; each type's `_start` split in two, its x and z parts
+        projected here once per call and added per row in C++. The weights are read on every
+        call: an eager network being trained is read as it is now.
 
         A scene's answer does not depend on its batch company, bit for bit: every product
-        here is at least 16 columns wide (narrower calls, a single row included, are padded
-        by repeating their last row), where MKL computes each column the same way whatever
-        the width (its paths for 1 and for 2 to 15 columns round differently), the C++ loop
-        computes each row alone, and the encoders and prior before it (`encode`,
-        `_prior_logits`) work row by row or on 16 rows or more too. tests/test_service_load.py
-        and tests/test_native_decoder.py pin it for both precisions.
+        is at least 16 columns wide (the C++ loop pads its state; the nodes and the prior
+        are padded here by repeating their last row), where MKL computes each column the
+        same way whatever the width (its paths for 1 and for 2 to 15 columns round
+        differently); the C++ loop computes each row alone; and the encoders and prior
+        before it (`encode`, `_prior_logits`) work row by row or on 16 rows or more too.
+        tests/test_service_load.py and tests/test_native_decoder.py pin it for both precisions.
         """
         net = self.network
         velocity_scale = net._velocity_scale()
-        min_rows = net.min_decoder_rows  # narrower products take MKL's paths that round otherwise
         parts: list[torch.Tensor] = []
         spans = zip(net._spans(row_type), net._spans(row_type[rows_of]), strict=True)
         for node_model, ((start, _), (dstart, m)) in zip(self.node_models, spans, strict=True):
             if m == 0:
                 continue
             part = slice(dstart, dstart + m)
-            rows, lat, act = rows_of[part] - start, latent[part], start_action[part]
-            uniform, normal = component_noise[part], gaussian_noise[part]
-            rows, lat, act, uniform, normal = _widened(rows, lat, act, uniform, normal, width=min_rows)  # dropped below
-            # Only the nodes this part's rows come from: a batch's parts would otherwise each
-            # project every node of the batch.
+            rows = rows_of[part] - start
+            # Only the nodes these rows come from (at least 16, see above).
             first, last = int(rows.min()), int(rows.max())
-            (nodes,), rows = _widened(x[start + first : start + last + 1], width=min_rows), rows - first
-            gates, h0 = node_model._start(nodes, net.latent_onehots, rows, lat)
+            (nodes,) = _widened(x[start + first : start + last + 1], width=net.min_decoder_rows)
+            gx, gz, hx, hz = _start_parts(node_model, nodes, net.latent_onehots)
             head = node_model.mixture_head
-            actions = torch.ops.nhuman.decode(
-                gates,
-                h0,
-                act.t() / velocity_scale,
+            used, pieces = decoder_parts(m, threads)
+            actions = torch.ops.nhuman.decode_rows(
+                gx,
+                gz,
+                hx,
+                hz,
+                rows - first,
+                latent[part],
+                start_action[part].t() / velocity_scale,
                 node_model.decoder_recurrent.weight * node_model.gate_scale,  # cell part doubled
                 head.weight,
                 head.bias.unsqueeze(1),
-                uniform.t(),
-                normal.permute(1, 2, 0),
+                component_noise[part].t(),
+                gaussian_noise[part].permute(1, 2, 0),
                 node_model.log_sigma_min,
                 node_model.log_sigma_max,
                 node_model.max_speed / velocity_scale,
                 mode,
                 self.bfloat16,
-            )  # (S, 2, rows)
-            parts.append(actions[:, :, :m].permute(2, 0, 1))
+                pieces,
+                used,
+            )  # (S, 2, m)
+            parts.append(actions.permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
+
+
+# A decoder call's rows are cut into parts, taken one at a time by the decoder's threads
+# (the C++ loop's own here; the TorchScript loop's in model.inference).
+MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
+# Most decoder samples per part: a call over more is cut into parts. A 1,000-sample call
+# works on 2 MB per step, more than a core's 1 MB L2 cache; in parts of at most 256 the
+# TorchScript loop is 10-25% faster (the C++ loop gains nothing measurable), and the
+# decoder's working memory stays bounded (benchmarks/results/decoder.md).
+MAX_PART_ROWS = 256
+
+
+def decoder_parts(samples: int, threads: int) -> tuple[int, int]:
+    """(threads, parts) to decode this many samples with: at least `MIN_PART_ROWS` samples
+    per thread and at most `MAX_PART_ROWS` per part, parts a multiple of the threads (the
+    threads take parts one at a time until none is left)."""
+    threads = max(1, min(threads, samples // MIN_PART_ROWS))
+    per_thread = -(-samples // (threads * MAX_PART_ROWS))  # ceil
+    return threads, threads * per_thread
+
+
+def _start_parts(
+    node_model: torch.nn.Module, x: torch.Tensor, onehots: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`NodeModel._start` before its per-row gather, the same products: nodes x (B, X) ->
+    constant gates' x part (4H, B) and z part (4H, Z), initial state's x part (H, B) and z
+    part (H, Z); row r's are column node[r] plus column latent[r]."""
+    scale, x_dim = node_model.gate_scale, node_model.x_dim
+    w_in, w_init = node_model.decoder_input.weight * scale, node_model.decoder_init.weight
+    gx = torch.addmm(node_model.decoder_input.bias.unsqueeze(1) * scale, w_in[:, :x_dim], x.t())
+    gz = torch.mm(w_in[:, x_dim:], onehots.t())
+    hx = torch.addmm(node_model.decoder_init.bias.unsqueeze(1), w_init[:, :x_dim], x.t())
+    hz = torch.mm(w_init[:, x_dim:], onehots.t())
+    return gx, gz, hx, hz
 
 
 def _widened(*tensors: torch.Tensor, width: int) -> tuple[torch.Tensor, ...]:

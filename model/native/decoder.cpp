@@ -19,12 +19,18 @@
 // too a row's answer does not depend on the call's width.
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <c10/core/InferenceMode.h>
 #include <torch/library.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <exception>
+#include <mutex>
+#include <thread>
 #include <tuple>
 #include <vector>
 
@@ -166,6 +172,185 @@ __attribute__((noinline)) void lstm_cell(const float* __restrict product, const 
   }
 }
 
+// One node type's decoder: its weights, and the inputs of all its rows (R), which `run`
+// decodes a part at a time. Each part's constant gates and initial state are gathered
+// from per-node and per-latent parts (x and z projected once per call, not per row):
+// gates_const[:, r] = gx[:, node[r]] + gz[:, latent[r]] as the network's `_start` does.
+struct Decoder {
+  int64_t hidden, m, steps, total, min_width;
+  bool mode, bfloat16;
+  float lo, hi, limit;
+  at::Tensor gx, gz, hx, hz, node, latent, action0, uniform, normal;  // contiguous
+  at::Tensor w_hidden, w_action, w_head, bias, w_hidden_pairs, w_head_pairs;
+  at::Tensor out;  // (S, 2, R)
+
+  // Rows [begin, end) into `out`. The state is at least `min_width` wide (MKL's products
+  // of fewer columns round otherwise) and, in bfloat16, a multiple of 16 wide (the
+  // kernel's vectors); the extra columns start at zero and are never read out.
+  void run(int64_t begin, int64_t end) const {
+    const int64_t rows = end - begin;
+    int64_t width = std::max(rows, min_width);
+    if (bfloat16) width = (width + 15) / 16 * 16;
+    const auto options = gx.options();
+    at::Tensor gc = at::zeros({4 * hidden, width}, options);
+    at::Tensor h = at::zeros({hidden, width}, options);
+    at::Tensor action = at::zeros({2, width}, options);
+    {
+      const int64_t* nodes = node.data_ptr<int64_t>() + begin;
+      const int64_t* lat = latent.data_ptr<int64_t>() + begin;
+      const int64_t nx = gx.size(1), nz = gz.size(1);
+      const float *gxp = gx.data_ptr<float>(), *gzp = gz.data_ptr<float>();
+      const float *hxp = hx.data_ptr<float>(), *hzp = hz.data_ptr<float>();
+      float *gcp = gc.data_ptr<float>(), *h0p = h.data_ptr<float>(), *a0p = action.data_ptr<float>();
+      const float* act = action0.data_ptr<float>();
+      for (int64_t r = 0; r < rows; ++r) {
+        const int64_t n = nodes[r], z = lat[r];
+        for (int64_t g = 0; g < 4 * hidden; ++g) gcp[g * width + r] = gxp[g * nx + n] + gzp[g * nz + z];
+        for (int64_t g = 0; g < hidden; ++g) h0p[g * width + r] = hxp[g * nx + n] + hzp[g * nz + z];
+        a0p[r] = act[begin + r];
+        a0p[width + r] = act[total + begin + r];
+      }
+    }
+    at::Tensor c = at::zeros({hidden, width}, options);
+    at::Tensor gates = at::empty({4 * hidden, width}, options);
+    at::Tensor raw = at::empty({6 * m, width}, options);
+    at::Tensor h_pairs;
+    if (bfloat16) h_pairs = at::empty({hidden / 2, width}, options.dtype(at::kInt));
+
+    float* hp = h.data_ptr<float>();
+    float* ap = action.data_ptr<float>();
+    float* cp = c.data_ptr<float>();
+    const float* gp = gates.data_ptr<float>();
+    const float* kp = gc.data_ptr<float>();
+    const float* wap = w_action.data_ptr<float>();
+    const float* bp = bias.data_ptr<float>();
+    const float* rp = raw.data_ptr<float>();
+    const float* up = uniform.data_ptr<float>() + begin;
+    const float* np_ = normal.data_ptr<float>() + begin;
+    float* op = out.data_ptr<float>() + begin;
+    std::vector<float> weight(static_cast<size_t>(m));
+
+#if NHUMAN_BF16
+    const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
+    const auto bf16_product = [&](const at::Tensor& w, at::Tensor& result) {
+      bf16_mm(w.data_ptr<int32_t>(), h_pairs.data_ptr<int32_t>(), result.data_ptr<float>(), w.size(0), hidden / 2,
+              width);
+    };
+#else
+    const auto pairs = [] {};
+    const auto bf16_product = [](const at::Tensor&, at::Tensor&) {};
+#endif
+    if (bfloat16) pairs();
+    for (int64_t s = 0; s < steps; ++s) {
+      bfloat16 ? bf16_product(w_hidden_pairs, gates) : (void)at::mm_out(gates, w_hidden, h);
+      lstm_cell(gp, kp, wap, ap, cp, hp, hidden, width);
+      if (bfloat16) pairs();
+      bfloat16 ? bf16_product(w_head_pairs, raw) : (void)at::mm_out(raw, w_head, h);
+      const float* u = up + s * total;
+      const float* e = np_ + s * 2 * total;
+      float* o = op + s * 2 * total;
+      for (int64_t r = 0; r < rows; ++r) {
+        // raw (6M, R) lacks the head's bias: added here to the 16 logits and the chosen 5.
+        const auto head = [&](int64_t k) { return rp[k * width + r] + bp[k]; };
+        int64_t pick = 0;
+        float top = head(0);
+        for (int64_t k = 0; k < m; ++k) {
+          const float v = weight[k] = head(k);
+          if (v > top) { top = v; pick = k; }  // the first of equal maxima, as argmax
+        }
+        if (!mode) {
+          float sum = 0.0f;
+          for (int64_t k = 0; k < m; ++k) sum += weight[k] = std::exp(weight[k] - top);
+          const float target = u[r] * sum;  // first component whose CDF reaches u
+          float cdf = 0.0f;
+          pick = m - 1;
+          for (int64_t k = 0; k < m; ++k) {
+            cdf += weight[k];
+            if (!(cdf < target)) { pick = k; break; }
+          }
+        }
+        float a0 = head(m + pick);
+        float a1 = head(2 * m + pick);
+        if (!mode) {
+          const float s0 = std::exp(std::min(std::max(head(3 * m + pick), lo), hi));
+          const float s1 = std::exp(std::min(std::max(head(4 * m + pick), lo), hi));
+          const float rho = std::tanh(head(5 * m + pick)) * 0.999f;
+          const float e0 = e[r], e1 = e[total + r];
+          const float ey = std::fma(std::sqrt(1.0f - rho * rho), e1, rho * e0);
+          a0 = std::fma(s0, e0, a0);
+          a1 = std::fma(s1, ey, a1);
+        }
+        const float scale = limit / std::max(std::hypot(a0, a1), limit);
+        a0 *= scale;
+        a1 *= scale;
+        ap[r] = a0;
+        ap[width + r] = a1;
+        o[r] = a0;
+        o[total + r] = a1;
+      }
+    }
+  }
+};
+
+Decoder make_decoder(const char* op, const at::Tensor& gx, const at::Tensor& gz, const at::Tensor& hx,
+                     const at::Tensor& hz, const at::Tensor& node, const at::Tensor& latent,
+                     const at::Tensor& action0, const at::Tensor& w_rec, const at::Tensor& w_head,
+                     const at::Tensor& b_head, const at::Tensor& uniform, const at::Tensor& normal,
+                     double log_sigma_min, double log_sigma_max, double speed_limit, bool mode, bool bfloat16,
+                     int64_t min_width) {
+  TORCH_CHECK(gx.dim() == 2 && gz.dim() == 2 && hx.dim() == 2 && hz.dim() == 2 && action0.dim() == 2 &&
+                  w_rec.dim() == 2 && w_head.dim() == 2 && uniform.dim() == 2 && normal.dim() == 3,
+              op, ": gates, initial states, action0, w_rec, w_head and uniform must be 2-D, normal 3-D");
+  const int64_t hidden = hx.size(0), total = node.numel();
+  const int64_t m = w_head.size(0) / 6, steps = uniform.size(0);
+  TORCH_CHECK(gx.size(0) == 4 * hidden && gz.size(0) == 4 * hidden && hz.size(0) == hidden, op,
+              ": constant gates must be (4H, .) and initial states (H, .)");
+  TORCH_CHECK(gx.size(1) == hx.size(1) && gz.size(1) == hz.size(1) && gx.size(1) > 0 && gz.size(1) > 0, op,
+              ": the gates' and initial states' columns must match");
+  TORCH_CHECK(w_rec.size(0) == 4 * hidden && w_rec.size(1) == hidden + 2, op, ": w_rec must be (4H, H + 2)");
+  TORCH_CHECK(w_head.size(0) == 6 * m && w_head.size(1) == hidden && m > 0, op, ": w_head must be (6M, H)");
+  TORCH_CHECK(b_head.numel() == 6 * m, op, ": b_head must hold 6M values");
+  TORCH_CHECK(node.dim() == 1 && latent.dim() == 1 && latent.numel() == total && node.scalar_type() == at::kLong &&
+                  latent.scalar_type() == at::kLong,
+              op, ": rows and latent must be int64 (R,)");
+  TORCH_CHECK(action0.size(0) == 2 && action0.size(1) == total, op, ": action0 must be (2, R)");
+  TORCH_CHECK(uniform.size(1) == total && normal.size(0) == steps && normal.size(1) == 2 && normal.size(2) == total,
+              op, ": uniform must be (S, R) and normal (S, 2, R)");
+  for (const at::Tensor* t : {&gx, &gz, &hx, &hz, &action0, &w_rec, &w_head, &b_head, &uniform, &normal}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), op, ": float32 CPU tensors only");
+  }
+  TORCH_CHECK(!bfloat16 || bfloat16_supported(), op, ": bfloat16 needs a CPU with AVX-512 BF16");
+  TORCH_CHECK(!bfloat16 || hidden % 2 == 0, op, ": bfloat16 needs an even hidden size");
+  Decoder d;
+  d.hidden = hidden, d.m = m, d.steps = steps, d.total = total, d.min_width = min_width;
+  d.mode = mode, d.bfloat16 = bfloat16;
+  d.lo = static_cast<float>(log_sigma_min), d.hi = static_cast<float>(log_sigma_max);
+  d.limit = static_cast<float>(speed_limit);
+  d.gx = gx.contiguous(), d.gz = gz.contiguous(), d.hx = hx.contiguous(), d.hz = hz.contiguous();
+  d.node = node.contiguous(), d.latent = latent.contiguous();
+  const int64_t nx = gx.size(1), nz = gz.size(1);
+  const int64_t* np = d.node.data_ptr<int64_t>();
+  const int64_t* lp = d.latent.data_ptr<int64_t>();
+  for (int64_t r = 0; r < total; ++r) {
+    TORCH_CHECK(np[r] >= 0 && np[r] < nx && lp[r] >= 0 && lp[r] < nz, op, ": row ", r, " indexes outside the gates");
+  }
+  d.action0 = action0.contiguous(), d.uniform = uniform.contiguous(), d.normal = normal.contiguous();
+  // The recurrent weights' hidden part for the matmul; their action part (4H, 2) goes
+  // into the cell's pass (two multiply-adds per gate) and keeps the matmul's depth at H.
+  const at::Tensor wr = w_rec.contiguous();
+  d.w_hidden = wr.narrow(1, 0, hidden).contiguous();
+  d.w_action = wr.narrow(1, hidden, 2).contiguous();
+  d.w_head = w_head.contiguous();
+  d.bias = b_head.reshape({-1}).contiguous();
+  if (bfloat16) {  // both weights as pairs along their hidden dimension (round to nearest even)
+    d.w_hidden_pairs = d.w_hidden.to(at::kBFloat16).contiguous().view(at::kInt);
+    d.w_head_pairs = d.w_head.to(at::kBFloat16).contiguous().view(at::kInt);
+  }
+  d.out = at::empty({steps, 2, total}, gx.options());
+  return d;
+}
+
+// One part, the rows as given: gates_const (4H, R) and h0 (H, R) already per row.
 at::Tensor decode(
     const at::Tensor& gates_const,  // (4H, R) constant input gates, cell part doubled
     const at::Tensor& h0,           // (H, R) initial hidden state
@@ -180,128 +365,56 @@ at::Tensor decode(
     double speed_limit,             // max speed / velocity scale
     bool mode,                      // most probable component's mean, noise ignored
     bool bfloat16) {                // the two matmuls in bfloat16 (see the top of the file)
-  TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2 && action0.dim() == 2 && w_rec.dim() == 2 &&
-                  w_head.dim() == 2 && uniform.dim() == 2 && normal.dim() == 3,
-              "decode: gates_const, h0, action0, w_rec, w_head and uniform must be 2-D, normal 3-D");
-  const int64_t hidden = h0.size(0), rows = h0.size(1);
-  const int64_t m = w_head.size(0) / 6, steps = uniform.size(0);
-  TORCH_CHECK(gates_const.size(0) == 4 * hidden && gates_const.size(1) == rows, "decode: gates_const must be (4H, R)");
-  TORCH_CHECK(w_rec.size(0) == 4 * hidden && w_rec.size(1) == hidden + 2, "decode: w_rec must be (4H, H + 2)");
-  TORCH_CHECK(w_head.size(0) == 6 * m && w_head.size(1) == hidden && m > 0, "decode: w_head must be (6M, H)");
-  TORCH_CHECK(b_head.numel() == 6 * m, "decode: b_head must hold 6M values");
-  TORCH_CHECK(action0.size(0) == 2 && action0.size(1) == rows, "decode: action0 must be (2, R)");
-  TORCH_CHECK(uniform.size(1) == rows && normal.size(0) == steps && normal.size(1) == 2 && normal.size(2) == rows,
-              "decode: uniform must be (S, R) and normal (S, 2, R)");
-  for (const at::Tensor* t : {&gates_const, &h0, &action0, &w_rec, &w_head, &b_head, &uniform, &normal}) {
-    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "decode: float32 CPU tensors only");
-  }
-  TORCH_CHECK(!bfloat16 || bfloat16_supported(), "decode: bfloat16 needs a CPU with AVX-512 BF16");
-  TORCH_CHECK(!bfloat16 || hidden % 2 == 0, "decode: bfloat16 needs an even hidden size");
-  const at::Tensor un = uniform.contiguous(), no = normal.contiguous();
-  const at::Tensor wr = w_rec.contiguous(), wh = w_head.contiguous(), bh = b_head.contiguous();
-  // The bfloat16 kernel works on whole vectors of 16 rows: the state is kept that wide,
-  // its extra columns start at zero and are never read out.
-  const int64_t width = bfloat16 ? (rows + 15) / 16 * 16 : rows;
-  const auto padded = [&](const at::Tensor& t) {
-    return width == rows ? t.contiguous().clone() : at::constant_pad_nd(t, {0, width - rows}).contiguous();
-  };
-  const at::Tensor gc = width == rows ? gates_const.contiguous() : padded(gates_const);
+  TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2, "decode: gates_const and h0 must be 2-D");
+  const int64_t rows = h0.size(1);
+  TORCH_CHECK(gates_const.size(1) == rows, "decode: gates_const must be (4H, R)");
+  const at::Tensor index = at::arange(rows, at::kLong);
+  const Decoder d = make_decoder("decode", gates_const, at::zeros({gates_const.size(0), 1}, gates_const.options()),
+                                 h0, at::zeros({h0.size(0), 1}, h0.options()), index, at::zeros({rows}, at::kLong),
+                                 action0, w_rec, w_head, b_head, uniform, normal, log_sigma_min, log_sigma_max,
+                                 speed_limit, mode, bfloat16, 1);
+  if (rows > 0) d.run(0, rows);
+  return d.out;
+}
 
-  // The recurrent weights' hidden part for the matmul; their action part (4H, 2) goes
-  // into the cell's pass (two multiply-adds per gate) and keeps the matmul's depth at H.
-  const at::Tensor w_hidden = wr.narrow(1, 0, hidden).contiguous();
-  const at::Tensor w_action = wr.narrow(1, hidden, 2).contiguous();
-  const at::Tensor bias = bh.reshape({-1}).contiguous();
-  at::Tensor h = padded(h0);
-  at::Tensor action = padded(action0);
-  at::Tensor c = at::zeros({hidden, width}, gc.options());
-  at::Tensor gates = at::empty({4 * hidden, width}, gc.options());
-  at::Tensor raw = at::empty({6 * m, width}, gc.options());
-  at::Tensor out = at::empty({steps, 2, rows}, gc.options());
-  // bfloat16: both weights as pairs along their hidden dimension (round to nearest even),
-  // and the hidden state's pairs, refreshed after each cell pass.
-  at::Tensor w_hidden_pairs, w_head_pairs, h_pairs;
-  if (bfloat16) {
-    w_hidden_pairs = w_hidden.to(at::kBFloat16).contiguous().view(at::kInt);
-    w_head_pairs = wh.to(at::kBFloat16).contiguous().view(at::kInt);
-    h_pairs = at::empty({hidden / 2, width}, gc.options().dtype(at::kInt));
-  }
-
-  float* hp = h.data_ptr<float>();
-  float* ap = action.data_ptr<float>();
-  float* cp = c.data_ptr<float>();
-  const float* gp = gates.data_ptr<float>();
-  const float* kp = gc.data_ptr<float>();
-  const float* wap = w_action.data_ptr<float>();
-  const float* bp = bias.data_ptr<float>();
-  const float* rp = raw.data_ptr<float>();
-  const float* up = un.data_ptr<float>();
-  const float* np_ = no.data_ptr<float>();
-  float* op = out.data_ptr<float>();
-  const float lo = static_cast<float>(log_sigma_min), hi = static_cast<float>(log_sigma_max);
-  const float limit = static_cast<float>(speed_limit);
-  std::vector<float> weight(static_cast<size_t>(m));
-
-#if NHUMAN_BF16
-  const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
-  const auto bf16_product = [&](const at::Tensor& w, at::Tensor& result) {
-    bf16_mm(w.data_ptr<int32_t>(), h_pairs.data_ptr<int32_t>(), result.data_ptr<float>(), w.size(0), hidden / 2,
-            width);
-  };
-#else
-  const auto pairs = [] {};
-  const auto bf16_product = [](const at::Tensor&, at::Tensor&) {};
-#endif
-  if (bfloat16) pairs();
-  for (int64_t s = 0; s < steps; ++s) {
-    bfloat16 ? bf16_product(w_hidden_pairs, gates) : (void)at::mm_out(gates, w_hidden, h);
-    lstm_cell(gp, kp, wap, ap, cp, hp, hidden, width);
-    if (bfloat16) pairs();
-    bfloat16 ? bf16_product(w_head_pairs, raw) : (void)at::mm_out(raw, wh, h);
-    const float* u = up + s * rows;
-    const float* e = np_ + s * 2 * rows;
-    float* o = op + s * 2 * rows;
-    for (int64_t r = 0; r < rows; ++r) {
-      // raw (6M, R) lacks the head's bias: added here to the 16 logits and the chosen 5.
-      const auto head = [&](int64_t k) { return rp[k * width + r] + bp[k]; };
-      int64_t pick = 0;
-      float top = head(0);
-      for (int64_t k = 0; k < m; ++k) {
-        const float v = weight[k] = head(k);
-        if (v > top) { top = v; pick = k; }  // the first of equal maxima, as argmax
+// All rows of one node type, in `parts` consecutive parts taken one at a time by `threads`
+// threads (this one and threads - 1 more), without the GIL: gates_const and h0 of row r
+// are gx[:, node[r]] + gz[:, latent[r]] and hx[:, node[r]] + hz[:, latent[r]]. Each part's
+// state is at least 16 wide. -> actions (S, 2, R), scaled like action0.
+at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Tensor& hx, const at::Tensor& hz,
+                       const at::Tensor& node, const at::Tensor& latent, const at::Tensor& action0,
+                       const at::Tensor& w_rec, const at::Tensor& w_head, const at::Tensor& b_head,
+                       const at::Tensor& uniform, const at::Tensor& normal, double log_sigma_min,
+                       double log_sigma_max, double speed_limit, bool mode, bool bfloat16, int64_t parts,
+                       int64_t threads) {
+  TORCH_CHECK(parts >= 1 && threads >= 1, "decode_rows: parts and threads must be at least 1");
+  const Decoder d = make_decoder("decode_rows", gx, gz, hx, hz, node, latent, action0, w_rec, w_head, b_head, uniform,
+                                 normal, log_sigma_min, log_sigma_max, speed_limit, mode, bfloat16, 16);
+  const int64_t total = d.total;
+  parts = std::min(parts, std::max<int64_t>(total, 1));
+  threads = std::min(threads, parts);
+  std::atomic<int64_t> next{0};
+  std::exception_ptr failure;
+  std::mutex failed;
+  const auto work = [&](bool helper) {
+    if (helper) at::init_num_threads();  // torch's intra-op thread count, set per thread (OpenMP)
+    c10::InferenceMode guard;            // thread-local too
+    for (int64_t i; (i = next.fetch_add(1)) < parts;) {
+      try {
+        d.run(total * i / parts, total * (i + 1) / parts);
+      } catch (...) {
+        std::lock_guard<std::mutex> lock(failed);
+        if (!failure) failure = std::current_exception();
+        next = parts;  // the call has failed: no thread takes another part
       }
-      if (!mode) {
-        float total = 0.0f;
-        for (int64_t k = 0; k < m; ++k) total += weight[k] = std::exp(weight[k] - top);
-        const float target = u[r] * total;  // first component whose CDF reaches u
-        float cdf = 0.0f;
-        pick = m - 1;
-        for (int64_t k = 0; k < m; ++k) {
-          cdf += weight[k];
-          if (!(cdf < target)) { pick = k; break; }
-        }
-      }
-      float a0 = head(m + pick);
-      float a1 = head(2 * m + pick);
-      if (!mode) {
-        const float s0 = std::exp(std::min(std::max(head(3 * m + pick), lo), hi));
-        const float s1 = std::exp(std::min(std::max(head(4 * m + pick), lo), hi));
-        const float rho = std::tanh(head(5 * m + pick)) * 0.999f;
-        const float e0 = e[r], e1 = e[rows + r];
-        const float ey = std::fma(std::sqrt(1.0f - rho * rho), e1, rho * e0);
-        a0 = std::fma(s0, e0, a0);
-        a1 = std::fma(s1, ey, a1);
-      }
-      const float scale = limit / std::max(std::hypot(a0, a1), limit);
-      a0 *= scale;
-      a1 *= scale;
-      ap[r] = a0;
-      ap[width + r] = a1;
-      o[r] = a0;
-      o[rows + r] = a1;
     }
-  }
-  return out;
+  };
+  std::vector<std::thread> helpers;
+  for (int64_t t = 1; t < threads; ++t) helpers.emplace_back(work, true);
+  work(false);
+  for (std::thread& t : helpers) t.join();
+  if (failure) std::rethrow_exception(failure);
+  return d.out;
 }
 
 // model.network.TypedLSTM.forward: G independent LSTMs over B rows and T steps, the state
@@ -389,6 +502,11 @@ TORCH_LIBRARY(nhuman, lib) {
       "Tensor uniform, Tensor normal, float log_sigma_min, float log_sigma_max, float speed_limit, bool mode, "
       "bool bfloat16=False) -> Tensor",
       &decode);
+  lib.def(
+      "decode_rows(Tensor gx, Tensor gz, Tensor hx, Tensor hz, Tensor node, Tensor latent, Tensor action0, "
+      "Tensor w_rec, Tensor w_head, Tensor b_head, Tensor uniform, Tensor normal, float log_sigma_min, "
+      "float log_sigma_max, float speed_limit, bool mode, bool bfloat16, int parts, int threads) -> Tensor",
+      &decode_rows);
   lib.def("bfloat16_supported() -> bool", &bfloat16_supported);
   lib.def(
       "masked_lstm(Tensor x, Tensor mask, Tensor weight_ih, Tensor weight_hh, Tensor bias, Tensor gate_scale) "
