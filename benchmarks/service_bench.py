@@ -126,7 +126,10 @@ class _Http1:
     with the server, and httpx's own cost per request (profiled: the server's event loop sat
     idle while 32 httpx clients could not send faster) capped what the server could show at
     32 clients. This one writes the request and reads the status, the headers and a
-    Content-Length body (the service sends no chunked bodies)."""
+    Content-Length body (the service sends no chunked bodies). Like wrk, it does not parse
+    the body: the batch size and the server's time come from the Server-Timing header (an
+    orjson parse of the standard scene's 56 kB answer takes 1.1 ms, a quarter of a core at 300
+    answers/s, taken from the server it measures)."""
 
     def __init__(self, url: str) -> None:
         host, port = url.removeprefix("http://").rsplit(":", 1)
@@ -148,25 +151,32 @@ class _Http1:
         self.writer.write(head.encode() + body)
         status = int((await self.reader.readline()).split()[1])
         length = 0
+        timing = b""
         while (line := await self.reader.readline()) not in (b"\r\n", b""):
             name, _, value = line.partition(b":")
-            if name.strip().lower() == b"content-length":
+            name = name.strip().lower()
+            if name == b"content-length":
                 length = int(value)
-            elif name.strip().lower() == b"transfer-encoding":
+            elif name == b"server-timing":
+                timing = value.strip()
+            elif name == b"transfer-encoding":
                 raise RuntimeError("chunked body")
-        return status, await self.reader.readexactly(length)
+        return status, timing, await self.reader.readexactly(length)
+
+
+_SERVER_TIMING = re.compile(rb'total;dur=([\d.]+), batch;desc="(\d+)"')
 
 
 async def _http_worker(url: str, body: bytes, until: float, out: list, batches: list) -> None:
     async with _Http1(url) as connection:
         while time.perf_counter() < until:
             t = time.perf_counter()
-            status, content = await connection.post("/predict", body)
+            status, timing, content = await connection.post("/predict", body)
             out.append(time.perf_counter() - t)
             if status != 200:
                 raise RuntimeError(f"HTTP {status}: {content[:200]!r}")
-            timing = orjson.loads(content)["timing"]
-            batches.append((timing["batch_size"], timing["total_ms"]))
+            total, size = _SERVER_TIMING.search(timing).groups()
+            batches.append((int(size), float(total)))
 
 
 async def _grpc_worker(stub: pb_grpc.PredictorStub, request, until: float, out: list, batches: list) -> None:

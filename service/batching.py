@@ -67,19 +67,25 @@ class Batcher(Generic[T, R]):
         max_queue: int,
         enabled: bool = True,
         metrics: Metrics | None = None,
+        concurrency: int = 1,
     ) -> None:
+        if concurrency < 1:
+            raise ValueError(f"concurrency: must be at least 1, got {concurrency}")
         self._run = run
-        self._executor = executor
+        self._executor = executor  # with at least `concurrency` workers
         self.max_rows = max_rows
         self.max_wait_s = max_wait_s
         self.max_queue = max_queue
         self.enabled = enabled
+        self.concurrency = concurrency
         self._metrics = metrics
         self._queue: deque[_Pending[T]] = deque()
         self._arrived = asyncio.Event()
         self._idle = asyncio.Event()
         self._idle.set()
-        self._running: list[_Pending[T]] = []  # items in the model call now
+        self._running: set[_Pending[T]] = set()  # items in a model call now
+        self._slots = asyncio.Semaphore(concurrency)  # model calls that may start
+        self._calls: set[asyncio.Task] = set()
         self._accepting = True
         self._task: asyncio.Task | None = None
         self._last_arrival = -float("inf")
@@ -115,11 +121,11 @@ class Batcher(Generic[T, R]):
             if not pending.future.done():
                 pending.future.set_exception(ShuttingDown("server is shutting down"))
         self._update_depth()
-        if self._task is not None:
-            self._task.cancel()
+        for task in [*([self._task] if self._task is not None else []), *self._calls]:
+            task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
+                await task
+        self._task = None
 
     @property
     def depth(self) -> int:
@@ -224,25 +230,49 @@ class Batcher(Generic[T, R]):
         return batch
 
     async def _loop(self) -> None:
+        """Wait for work, then for a free slot (meanwhile the queue fills: larger batches),
+        then gather a batch and start its call; up to `concurrency` calls run at once."""
         loop = asyncio.get_running_loop()
         while True:
             if not self._queue:
-                if not self._running:
-                    self._idle.set()
                 self._arrived.clear()
                 await self._arrived.wait()
+            await self._slots.acquire()
+            started = False
             try:
                 batch = await self._gather()
                 batch = [p for p in batch if not p.future.done()]
                 if batch:
-                    await self._execute(loop, batch)
+                    call = loop.create_task(self._call(loop, batch))
+                    self._calls.add(call)
+                    started = True
             except Exception:  # a bug here must not stop the batcher for good
                 log.exception("batcher loop error")
                 await asyncio.sleep(0.01)
+            finally:
+                if not started:
+                    self._slots.release()
+                    self._check_idle()
+
+    def _check_idle(self) -> None:
+        if not self._queue and not self._running:
+            self._idle.set()
+
+    async def _call(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
+        """One model call in a slot: it frees the slot however it ends."""
+        try:
+            await self._execute(loop, batch)
+        except Exception:  # _execute answers every error itself; a bug must not leak the slot
+            log.exception("batcher call error")
+        finally:
+            self._running.difference_update(batch)
+            self._calls.discard(asyncio.current_task())
+            self._slots.release()
+            self._check_idle()
 
     async def _execute(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
         rows = sum(p.cost for p in batch)
-        self._running = batch
+        self._running.update(batch)
         started = time.monotonic()
         try:
             results: Any = await loop.run_in_executor(self._executor, self._run, [p.item for p in batch])
@@ -256,7 +286,7 @@ class Batcher(Generic[T, R]):
                     p.future.set_exception(error)
             return
         finally:
-            self._running = []
+            self._running.difference_update(batch)
         model_s = time.monotonic() - started
         if self._metrics is not None:
             self._metrics.batch_size.observe(len(batch))

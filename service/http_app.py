@@ -39,7 +39,7 @@ from service.errors import (
     Unavailable,
 )
 from service.metrics import CONTENT_TYPE
-from service.predictor import LARGE_ANSWER, MAX_SEED, Prediction, Predictor, Query, dt_range
+from service.predictor import LARGE_ANSWER, MAX_SEED, Prediction, Predictor, Query, Timing, dt_range
 from service.settings import Settings
 
 # The one mapping of the error tree to HTTP (most specific class first).
@@ -145,6 +145,13 @@ def from_prediction(prediction: Prediction, model: dict[str, Any]) -> dict[str, 
         "seed": prediction.seed,
         "timing": {"queue_ms": t.queue_ms, "model_ms": t.model_ms, "batch_size": t.batch_size, "total_ms": t.total_ms},
     }
+
+
+def server_timing(t: Timing) -> str:
+    """The body's ``timing`` as a Server-Timing header (W3C; browsers' developer tools and
+    load generators read it without parsing the body): milliseconds, and the batch size."""
+    durations = f"queue;dur={t.queue_ms:.3f}, model;dur={t.model_ms:.3f}, total;dur={t.total_ms:.3f}"
+    return f'{durations}, batch;desc="{t.batch_size}"'
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
@@ -274,6 +281,7 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
                 response = await asyncio.to_thread(_json, content)
             else:
                 response = _json(content)
+            response.headers["server-timing"] = server_timing(prediction.timing)
         except ClientDisconnect:
             response = Response(status_code=CLIENT_CLOSED)  # nobody reads it; counted as such
         except ServiceError as exc:

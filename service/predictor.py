@@ -264,7 +264,7 @@ class Predictor:
         if self.started:
             return False
         s = self.settings
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="nhuman-model")
+        self._executor = ThreadPoolExecutor(max_workers=s.model_concurrency, thread_name_prefix="nhuman-model")
         self._batcher = Batcher(
             self._run,
             self._executor,
@@ -273,6 +273,7 @@ class Predictor:
             max_queue=s.queue_max,
             enabled=s.batching,
             metrics=self.metrics,
+            concurrency=s.model_concurrency,
         )
         self._batcher.start()
         if self._model is None and self.state in ("idle", "failed"):

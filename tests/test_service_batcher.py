@@ -190,3 +190,80 @@ def test_a_cancelled_item_anywhere_in_the_queue_is_dropped_even_if_items_compare
 
     run(main())
     assert seen == [[0], [1]]  # 2 and 3 never reached the model
+
+
+class SlotModel:
+    """Counts the calls inside it at once; each waits for ``gate``."""
+
+    def __init__(self) -> None:
+        self.gate = threading.Event()
+        self.lock = threading.Lock()
+        self.inside = 0
+        self.most_inside = 0
+        self.calls: list[list[int]] = []
+
+    def __call__(self, items: list[int]) -> list[int]:
+        with self.lock:
+            self.inside += 1
+            self.most_inside = max(self.most_inside, self.inside)
+            self.calls.append(list(items))
+        try:
+            self.gate.wait(10)
+            return [i * 10 for i in items]
+        finally:
+            with self.lock:
+                self.inside -= 1
+
+
+def test_concurrency_runs_that_many_calls_at_once_and_the_queue_batches_behind_them() -> None:
+    """Two slots: items 0 and 1 each take one (their calls both run), 2-4 queue behind them
+    and, when a slot frees, go as one batch; idle only once every call has ended."""
+    model = SlotModel()
+
+    async def main() -> list:
+        executor = ThreadPoolExecutor(2)
+        batcher = Batcher(model, executor, max_rows=100, max_wait_s=0.0, max_queue=100, concurrency=2)
+        batcher.start()
+        first = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=10)) for i in (0,)]
+        while model.inside < 1:
+            await asyncio.sleep(0.001)
+        first.append(asyncio.ensure_future(batcher.submit(1, key="k", cost=1, timeout=10)))
+        while model.inside < 2:
+            await asyncio.sleep(0.001)
+        rest = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=10)) for i in (2, 3, 4)]
+        await asyncio.sleep(0.02)
+        assert batcher.depth == 3 and model.inside == 2  # both slots taken: the rest wait
+        assert not await batcher.wait_idle(0.01)
+        model.gate.set()
+        out = await asyncio.gather(*first, *rest)
+        assert await batcher.wait_idle(5)
+        await batcher.stop()
+        executor.shutdown()
+        return out
+
+    out = run(main())
+    assert [r for r, _ in out] == [0, 10, 20, 30, 40]
+    assert model.most_inside == 2
+    assert model.calls == [[0], [1], [2, 3, 4]]
+
+
+def test_stop_fails_every_running_call_and_concurrency_must_be_positive() -> None:
+    model = SlotModel()
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(2)
+        batcher = Batcher(model, executor, max_rows=1, max_wait_s=0.0, max_queue=100, concurrency=2)
+        batcher.start()
+        items = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=10)) for i in range(3)]
+        while model.inside < 2:
+            await asyncio.sleep(0.001)
+        await batcher.stop()
+        for item in items:  # two in the model, one queued: all told the server is going
+            with pytest.raises(ShuttingDown):
+                await item
+        model.gate.set()
+        executor.shutdown()
+
+    run(main())
+    with pytest.raises(ValueError, match="concurrency: must be at least 1, got 0"):
+        Batcher(model, ThreadPoolExecutor(1), max_rows=1, max_wait_s=0.0, max_queue=1, concurrency=0)

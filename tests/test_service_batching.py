@@ -175,7 +175,8 @@ def gated(artifact: Path) -> Iterator[tuple[RunningServer, GatedModel]]:
         holder.append(GatedModel(load(path), gate))
         return holder[0]
 
-    s = settings(artifact, warmup=False, queue_max=2, batching=False, request_timeout_s=20)
+    # One model call at a time: the held call keeps the next requests in the queue.
+    s = settings(artifact, warmup=False, queue_max=2, batching=False, request_timeout_s=20, model_concurrency=1)
     with running_server(s, Predictor(s, loader=loader)) as srv:
         try:
             yield srv, holder[0]
@@ -248,3 +249,36 @@ def test_the_request_timeout_answers_504(artifact: Path) -> None:
             assert r.status_code == 504 and r.json()["code"] == "deadline_exceeded"
         finally:
             gate.set()
+
+
+def test_the_default_server_runs_two_model_calls_at_once(artifact: Path) -> None:
+    """NHUMAN_MODEL_CONCURRENCY defaults to 2: a second request does not wait for the first's
+    model call (each is held inside the model until both are there), and both answer."""
+    both = threading.Barrier(2, timeout=20)
+    holder: list[GatedModel] = []
+
+    class Paired(GatedModel):
+        def predict(self, requests):
+            both.wait()  # breaks (and fails the test) unless two calls are inside at once
+            return self.inner.predict(requests)
+
+    def loader(path: Path) -> GatedModel:
+        holder.append(Paired(load(path), threading.Event()))
+        return holder[0]
+
+    s = settings(artifact, warmup=False, batching=False)
+    assert s.model_concurrency == 2
+    with running_server(s, Predictor(s, loader=loader)) as srv:
+        body = scene_body(agents=2, plans=1, horizon=3, num_samples=2)
+        results: list[int] = []
+        threads = [
+            threading.Thread(
+                target=lambda: results.append(httpx.post(f"{srv.http_url}/predict", json=body, timeout=30).status_code)
+            )
+            for _ in range(2)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+    assert results == [200, 200]

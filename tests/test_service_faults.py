@@ -175,7 +175,8 @@ def test_a_malformed_configured_sha256_is_a_bad_setting(artifact: Path) -> None:
 @pytest.fixture(scope="module")
 def held(artifact: Path) -> Iterator[tuple[RunningServer, InstrumentedModel]]:
     model = InstrumentedModel(fail=_poison)
-    s = settings(artifact, batch_max_wait_ms=20.0, request_timeout_s=60.0)
+    # One model call at a time: a held call keeps the next requests in the queue.
+    s = settings(artifact, batch_max_wait_ms=20.0, request_timeout_s=60.0, model_concurrency=1)
     with running_server(s, Predictor(s, loader=model.load)) as srv:
         yield srv, model
 
@@ -307,7 +308,8 @@ def test_a_deadline_already_past_is_refused_before_the_queue(held) -> None:
 
 def test_the_http_request_timeout_answers_504_and_drops_the_queued_request(artifact: Path) -> None:
     model = InstrumentedModel()
-    s = settings(artifact, request_timeout_s=1.0, warmup=True)  # warm: a first TorchScript run can take 1 s
+    # Warm: a first TorchScript run can take 1 s. One call at a time: the held one queues the next.
+    s = settings(artifact, request_timeout_s=1.0, warmup=True, model_concurrency=1)
     with running_server(s, Predictor(s, loader=model.load)) as srv:
         model.gate.clear()
         results: queue.Queue = queue.Queue()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -49,6 +50,14 @@ def test_predict_returns_samples_for_every_agent_and_plan(client: httpx.Client) 
     assert all(len(e) == 2 for e in body["edges"])
     assert body["seed"] == 7
     assert set(body["timing"]) == {"queue_ms", "model_ms", "batch_size", "total_ms"}
+    # The same timing in the Server-Timing header, to the microsecond.
+    parts = [re.fullmatch(r'(\w+);(dur=[\d.]+|desc="\d+")', p.strip()) for p in r.headers["server-timing"].split(",")]
+    assert all(parts), r.headers["server-timing"]
+    header = {m.group(1): m.group(2) for m in parts}
+    assert list(header) == ["queue", "model", "total", "batch"]
+    for name in ("queue", "model", "total"):
+        assert float(header[name].removeprefix("dur=")) == pytest.approx(body["timing"][f"{name}_ms"], abs=1e-3)
+    assert header["batch"] == f'desc="{body["timing"]["batch_size"]}"'
 
 
 def test_predict_most_likely_returns_one_deterministic_future(client: httpx.Client) -> None:
