@@ -267,6 +267,13 @@ def main() -> None:
         "native_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_PRECISION": "float32"}),
         "torchscript_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_DECODER": "torchscript"}),
     }
+    # NHUMAN_MODEL_CONCURRENCY, 32 clients, batching on and off: the default (2 model calls at
+    # once) against 1, timed in turns (A, B, B, A).
+    one_call = {
+        True: ServerProcess(model, True, {**extra_env, "NHUMAN_MODEL_CONCURRENCY": "1"}),
+        False: ServerProcess(model, False, {**extra_env, "NHUMAN_MODEL_CONCURRENCY": "1"}),
+    }
+    concurrency_ab = {}
     default_info = httpx.get(f"{servers[True].http}/model").json()
     decoder_ab = {}
     try:
@@ -296,9 +303,21 @@ def main() -> None:
                 f"decoder A/B, {transport}, 1 client: "
                 + ", ".join(f"{k} {v:.2f} ms" for k, v in decoder_ab[transport].items())
             )
+        for transport in ("http", "grpc"):
+            for batching in (True, False):
+                rates: dict[int, list[float]] = {2: [], 1: []}
+                for order in ((2, 1), (1, 2)):
+                    for calls in order:
+                        server = servers[batching] if calls == 2 else one_call[batching]
+                        row = asyncio.run(load(server, transport, 32, args.seconds, "standard"))
+                        rates[calls].append(row["scenes_per_s"])
+                key = f"{transport}_batching_{'on' if batching else 'off'}"
+                concurrency_ab[key] = {f"concurrency_{k}": float(np.mean(v)) for k, v in rates.items()}
+                print(f"model concurrency A/B, {key}, 32 clients: {concurrency_ab[key]}", flush=True)
         memory = {"batching": servers[True].peak_rss_mb(), "no_batching": servers[False].peak_rss_mb()}
     finally:
-        codes = [s.stop() for s in (*servers.values(), *list(ab_servers.values())[1:])]
+        others = (*list(ab_servers.values())[1:], *one_call.values())
+        codes = [s.stop() for s in (*servers.values(), *others)]
     print(f"server peak RSS: {memory}, exit codes {codes}")
 
     def find(transport: str, batching: bool, clients: int, scene: str = "standard") -> dict:
@@ -322,6 +341,7 @@ def main() -> None:
         "server_peak_rss_mb": memory,
         "batching_gain_at_32_clients": gains,
         "one_client_p50_ms_by_code": decoder_ab,
+        "scenes_per_s_at_32_clients_by_model_concurrency": concurrency_ab,
         "default_server": {k: default_info.get(k) for k in ("decoder", "precision")},
         "batching_gain_at_32_clients_small_scene": small_gains,
         "goals": {
@@ -373,6 +393,15 @@ def main() -> None:
             f"{t.upper() if t == 'http' else 'gRPC'} {v['default']:.2f} / {v['native_float32']:.2f} / "
             f"{v['torchscript_float32']:.2f} ms"
             for t, v in decoder_ab.items()
+        )
+        + ".",
+        "",
+        "`NHUMAN_MODEL_CONCURRENCY` (model calls at once), standard scene, 32 clients, scenes/s, the default 2 "
+        "against 1 (two live servers each, timed in turns A, B, B, A; the mean): "
+        + "; ".join(
+            f"{k.replace('_batching_', ' batching ').replace('http', 'HTTP').replace('grpc', 'gRPC')}: "
+            f"{v['concurrency_2']:.0f} against {v['concurrency_1']:.0f}"
+            for k, v in concurrency_ab.items()
         )
         + ".",
         "",

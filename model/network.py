@@ -42,6 +42,22 @@ def _gate_scale(hidden: int) -> Tensor:
     return torch.cat([torch.ones(3 * hidden), torch.full((hidden,), 2.0)])
 
 
+def decoder_start_parts(
+    w_in: Tensor, b_in: Tensor, w_init: Tensor, b_init: Tensor, x_dim: int, x: Tensor, onehots: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """`NodeModel._start` before its per-row gather: the decoder's input weights (4H, X + Z)
+    with the cell part doubled and their bias (4H, 1) likewise, its initial-state weights
+    (H, X + Z) and bias (H, 1), nodes x (B, X) -> the constant gates' x part (4H, B) and z
+    part (4H, Z), the initial state's x part (H, B) and z part (H, Z). Row r takes column
+    node[r] of the x parts plus column latent[r] of the z parts (model.native does that in
+    C++, with these same products, for artifacts exported before this function existed too)."""
+    gx = torch.addmm(b_in, w_in[:, :x_dim], x.t())  # (4H, B)
+    gz = torch.mm(w_in[:, x_dim:], onehots.t())  # (4H, Z)
+    hx = torch.addmm(b_init, w_init[:, :x_dim], x.t())  # (H, B)
+    hz = torch.mm(w_init[:, x_dim:], onehots.t())  # (H, Z)
+    return gx, gz, hx, hz
+
+
 def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor, Tensor]:
     """LSTM update from pre-activations laid out (input, forget, output, 2 x cell) on ``dim``.
 
@@ -190,12 +206,15 @@ class NodeModel(nn.Module):
         and z parts are projected once, not per step; feature-major layout keeps every
         gate slice contiguous (much faster on CPU).
         """
-        w_in, w_init = self.decoder_input.weight * self.gate_scale, self.decoder_init.weight
-        x_dim = self.x_dim
-        gx = torch.addmm(self.decoder_input.bias.unsqueeze(1) * self.gate_scale, w_in[:, :x_dim], x.t())  # (4H, B)
-        gz = torch.mm(w_in[:, x_dim:], onehots.t())  # (4H, Z)
-        hx = torch.addmm(self.decoder_init.bias.unsqueeze(1), w_init[:, :x_dim], x.t())  # (H, B)
-        hz = torch.mm(w_init[:, x_dim:], onehots.t())  # (H, Z)
+        gx, gz, hx, hz = decoder_start_parts(
+            self.decoder_input.weight * self.gate_scale,
+            self.decoder_input.bias.unsqueeze(1) * self.gate_scale,
+            self.decoder_init.weight,
+            self.decoder_init.bias.unsqueeze(1),
+            self.x_dim,
+            x,
+            onehots,
+        )
         gates = gx.index_select(1, rows) + gz.index_select(1, latent)
         return gates, hx.index_select(1, rows) + hz.index_select(1, latent)
 

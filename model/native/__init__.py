@@ -35,6 +35,8 @@ from pathlib import Path
 
 import torch
 
+from model.network import decoder_start_parts
+
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("decoder.cpp")
@@ -266,9 +268,9 @@ class NativeDecoder:
 
         One call per node type (`nhuman::decode_rows`), which decodes the type's rows in parts
         of at most `MAX_PART_ROWS` on up to ``threads`` threads of its own, without the GIL.
-        The network's own spans; each type's `_start` split in two, its x and z parts
-        projected here once per call and added per row in C++. The weights are read on every
-        call: an eager network being trained is read as it is now.
+        The network's own spans, and its `decoder_start_parts` (the products of each type's
+        `_start`), once per call; the per-row gather of `_start` in C++. The weights are read
+        on every call: an eager network being trained is read as it is now.
 
         A scene's answer does not depend on its batch company, bit for bit: every product
         is at least 16 columns wide (the C++ loop pads its state; the nodes and the prior
@@ -290,7 +292,16 @@ class NativeDecoder:
             # Only the nodes these rows come from (at least 16, see above).
             first, last = int(rows.min()), int(rows.max())
             (nodes,) = _widened(x[start + first : start + last + 1], width=net.min_decoder_rows)
-            gx, gz, hx, hz = _start_parts(node_model, nodes, net.latent_onehots)
+            scale = node_model.gate_scale
+            gx, gz, hx, hz = decoder_start_parts(
+                node_model.decoder_input.weight * scale,
+                node_model.decoder_input.bias.unsqueeze(1) * scale,
+                node_model.decoder_init.weight,
+                node_model.decoder_init.bias.unsqueeze(1),
+                node_model.x_dim,
+                nodes,
+                net.latent_onehots,
+            )
             head = node_model.mixture_head
             used, pieces = decoder_parts(m, threads)
             actions = torch.ops.nhuman.decode_rows(
@@ -335,21 +346,6 @@ def decoder_parts(samples: int, threads: int) -> tuple[int, int]:
     threads = max(1, min(threads, samples // MIN_PART_ROWS))
     per_thread = -(-samples // (threads * MAX_PART_ROWS))  # ceil
     return threads, threads * per_thread
-
-
-def _start_parts(
-    node_model: torch.nn.Module, x: torch.Tensor, onehots: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """`NodeModel._start` before its per-row gather, the same products: nodes x (B, X) ->
-    constant gates' x part (4H, B) and z part (4H, Z), initial state's x part (H, B) and z
-    part (H, Z); row r's are column node[r] plus column latent[r]."""
-    scale, x_dim = node_model.gate_scale, node_model.x_dim
-    w_in, w_init = node_model.decoder_input.weight * scale, node_model.decoder_init.weight
-    gx = torch.addmm(node_model.decoder_input.bias.unsqueeze(1) * scale, w_in[:, :x_dim], x.t())
-    gz = torch.mm(w_in[:, x_dim:], onehots.t())
-    hx = torch.addmm(node_model.decoder_init.bias.unsqueeze(1), w_init[:, :x_dim], x.t())
-    hz = torch.mm(w_init[:, x_dim:], onehots.t())
-    return gx, gz, hx, hz
 
 
 def _widened(*tensors: torch.Tensor, width: int) -> tuple[torch.Tensor, ...]:
