@@ -25,12 +25,13 @@
 
 #include <algorithm>
 #include <atomic>
+#include <condition_variable>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <exception>
 #include <mutex>
-#include <thread>
+#include <memory>
 #include <tuple>
 #include <vector>
 
@@ -203,10 +204,19 @@ struct Decoder {
       const float *hxp = hx.data_ptr<float>(), *hzp = hz.data_ptr<float>();
       float *gcp = gc.data_ptr<float>(), *h0p = h.data_ptr<float>(), *a0p = action.data_ptr<float>();
       const float* act = action0.data_ptr<float>();
+      // Along the rows, feature by feature: contiguous writes, reads from one feature's
+      // few node and latent columns.
+      for (int64_t g = 0; g < 4 * hidden; ++g) {
+        const float *x = gxp + g * nx, *z = gzp + g * nz;
+        float* out = gcp + g * width;
+        for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
+      }
+      for (int64_t g = 0; g < hidden; ++g) {
+        const float *x = hxp + g * nx, *z = hzp + g * nz;
+        float* out = h0p + g * width;
+        for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
+      }
       for (int64_t r = 0; r < rows; ++r) {
-        const int64_t n = nodes[r], z = lat[r];
-        for (int64_t g = 0; g < 4 * hidden; ++g) gcp[g * width + r] = gxp[g * nx + n] + gzp[g * nz + z];
-        for (int64_t g = 0; g < hidden; ++g) h0p[g * width + r] = hxp[g * nx + n] + hzp[g * nz + z];
         a0p[r] = act[begin + r];
         a0p[width + r] = act[total + begin + r];
       }
@@ -388,33 +398,54 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
                        double log_sigma_max, double speed_limit, bool mode, bool bfloat16, int64_t parts,
                        int64_t threads) {
   TORCH_CHECK(parts >= 1 && threads >= 1, "decode_rows: parts and threads must be at least 1");
-  const Decoder d = make_decoder("decode_rows", gx, gz, hx, hz, node, latent, action0, w_rec, w_head, b_head, uniform,
+  Decoder d = make_decoder("decode_rows", gx, gz, hx, hz, node, latent, action0, w_rec, w_head, b_head, uniform,
                                  normal, log_sigma_min, log_sigma_max, speed_limit, mode, bfloat16, 16);
   const int64_t total = d.total;
   parts = std::min(parts, std::max<int64_t>(total, 1));
   threads = std::min(threads, parts);
-  std::atomic<int64_t> next{0};
-  std::exception_ptr failure;
-  std::mutex failed;
-  const auto work = [&](bool helper) {
-    if (helper) at::init_num_threads();  // torch's intra-op thread count, set per thread (OpenMP)
-    c10::InferenceMode guard;            // thread-local too
-    for (int64_t i; (i = next.fetch_add(1)) < parts;) {
-      try {
-        d.run(total * i / parts, total * (i + 1) / parts);
-      } catch (...) {
-        std::lock_guard<std::mutex> lock(failed);
-        if (!failure) failure = std::current_exception();
-        next = parts;  // the call has failed: no thread takes another part
+  // Shared with the helpers, which may start after this call has returned (they then find
+  // no part left): the state lives as long as the last of them.
+  struct Shared {
+    Decoder d;
+    int64_t parts;
+    std::atomic<int64_t> next{0}, done{0};
+    std::atomic<bool> failed{false};
+    std::exception_ptr failure;
+    std::mutex lock;
+    std::condition_variable finished;
+  };
+  const auto shared = std::make_shared<Shared>();
+  shared->d = std::move(d);
+  shared->parts = parts;
+  const auto work = [](Shared& sh) {
+    c10::InferenceMode guard;  // thread-local
+    const int64_t rows = sh.d.total;
+    for (int64_t i; (i = sh.next.fetch_add(1)) < sh.parts;) {
+      if (!sh.failed) {  // after a failure the parts left are only counted
+        try {
+          sh.d.run(rows * i / sh.parts, rows * (i + 1) / sh.parts);
+        } catch (...) {
+          std::lock_guard<std::mutex> hold(sh.lock);
+          if (!sh.failure) sh.failure = std::current_exception();
+          sh.failed = true;
+        }
+      }
+      if (sh.done.fetch_add(1) + 1 == sh.parts) {
+        std::lock_guard<std::mutex> hold(sh.lock);
+        sh.finished.notify_all();
       }
     }
   };
-  std::vector<std::thread> helpers;
-  for (int64_t t = 1; t < threads; ++t) helpers.emplace_back(work, true);
-  work(false);
-  for (std::thread& t : helpers) t.join();
-  if (failure) std::rethrow_exception(failure);
-  return d.out;
+  // Helpers from torch's inter-op thread pool: long-lived threads (a thread made per call
+  // would start cold under load, and MKL keeps buffers per thread).
+  for (int64_t t = 1; t < threads; ++t) at::launch([shared, work] { work(*shared); });
+  work(*shared);
+  {
+    std::unique_lock<std::mutex> hold(shared->lock);
+    shared->finished.wait(hold, [&] { return shared->done.load() == shared->parts; });
+  }
+  if (shared->failure) std::rethrow_exception(shared->failure);
+  return shared->d.out;
 }
 
 // model.network.TypedLSTM.forward: G independent LSTMs over B rows and T steps, the state
