@@ -283,11 +283,12 @@ def write_markdown(s: dict) -> None:
         "## Decoder parts (several standard scenes in one call, decoder in 2 threads)",
         "",
         "A call's samples are decoded in parts of at most 256, taken by the 2 threads from a shared "
-        "queue; one part per thread works on over 1 MB per step for large calls, more than the L2 cache. "
-        "The parts made the TorchScript loop 10-45% faster on batches of 5-10 scenes (its ~30 "
-        "operations per step each make a temporary the size of the part); the C++ loop, measured "
-        "here, makes none, and the parts buy it nothing measurable. They still bound the decoder's "
-        "working memory, whatever the call's size.",
+        "counter (the C++ loop, measured here, does it in one call per node type, on its own threads "
+        "without the GIL; the TorchScript loop's parts are split in Python threads). One part per "
+        "thread works on over 1 MB per step for large calls, more than the L2 cache. The parts made "
+        "the TorchScript loop 10-45% faster on batches of 5-10 scenes (its ~30 operations per step "
+        "each make a temporary the size of the part); the speed-up column says what they buy the C++ "
+        "loop. They also bound the decoder's working memory, whatever the call's size.",
         "",
         "| scenes | samples | ms per scene, parts of <= 256 | ms per scene, one part per thread | speed-up |",
         "|---:|---:|---:|---:|---:|",

@@ -108,9 +108,10 @@ class Settings(BaseSettings):
     # Model calls running at once, batching on or off. With 2, the next batch is gathered,
     # and its Python part (graph building, noise, encoders: about 15% of a call, holding the
     # GIL) runs while the last one is in the C++ decoder (which does not hold it), so the two
-    # cores stay busy: at 32 clients on the standard scene, with batching, HTTP served 338
-    # scenes/s against 289 with 1, gRPC 311 against 299; without batching 187 against 176
-    # and 169 against 165 (benchmarks/results/service.md). 1: one call at a time.
+    # cores stay busy: at 32 clients on the standard scene, with batching, HTTP served
+    # 288-338 scenes/s against 277-306 with 1, gRPC 285-311 against 265-299; without batching
+    # 169-187 against 163-176 and 156-169 against 146-165 (three runs of
+    # benchmarks/service_bench.py). 1: one call at a time.
     model_concurrency: int = Field(2, ge=1, le=16)
     # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
     queue_max: int = Field(256, ge=1)
