@@ -23,9 +23,9 @@ import torch
 from model import native
 from model.config import ModelConfig
 from model.graph import GraphBatch, Scene, build_batch
-from model.native import MAX_PART_ROWS, MIN_PART_ROWS, NativeDecoder, decoder_parts
-
-__all__ = ["MAX_PART_ROWS", "MIN_PART_ROWS", "decoder_parts"]  # the decoder's split, shared by both loops
+from model.native import MAX_PART_ROWS as MAX_PART_ROWS  # the decoder's split, shared by both loops
+from model.native import MIN_PART_ROWS as MIN_PART_ROWS
+from model.native import NativeDecoder, decoder_parts
 
 PRECISIONS = ("float32", "bfloat16")
 DECODERS = ("auto", "native", "torchscript")
@@ -130,10 +130,12 @@ class ScenePredictor:
 
     def set_decoder_threads(self, threads: int) -> None:
         """Split the decoder's samples between this many threads (each at torch's intra-op
-        thread count; TorchScript releases the GIL), for calls with at least
-        ``MIN_PART_ROWS`` samples per thread. Samples never interact in the decoder, so the
-        answer is the same, to float rounding (narrower matrices); a given call's split is
-        fixed, so the same request alone still replays bit for bit. 1: one thread."""
+        thread count; TorchScript and the C++ loop release the GIL), for calls with at least
+        ``MIN_PART_ROWS`` samples per thread: the C++ loop's own (torch's inter-op pool), the
+        TorchScript loop's in a Python pool. Samples never interact in the decoder: with the
+        C++ loop the answer is the same bit for bit, with the TorchScript loop to float
+        rounding (narrower matrices; a given call's split is fixed, so the same request alone
+        still replays bit for bit). 1: one thread."""
         if threads < 1:
             raise ValueError(f"decoder_threads: must be at least 1, got {threads}")
         if self._pool is not None:
@@ -239,9 +241,12 @@ class ScenePredictor:
         try:
             work()
         finally:
+            for f in helpers:  # one still queued (behind another call's: the pool is shared) is not needed
+                f.cancel()
             wait(helpers)  # none outlives the call, whatever happens
         for f in helpers:
-            f.result()  # a helper's error is this call's
+            if not f.cancelled():
+                f.result()  # a helper's error is this call's
         return torch.cat([d for d in done if d is not None], dim=0), latent
 
     def _horizon(self, request: Request) -> int:

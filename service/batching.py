@@ -1,12 +1,14 @@
-"""Dynamic batching across requests: one queue of (item, future), one task, one worker thread.
+"""Dynamic batching across requests: one queue of (item, future), one task that forms
+batches, and up to ``concurrency`` model calls at once in worker threads.
 
 Requests that arrive while the model is busy, or within ``max_wait`` of the first one
 waiting (that wait is only spent while arrivals come closer together than it), go
 through the model in ONE call, up to ``max_rows`` rows x samples; each
 request's result (or the call's exception) is fanned back to its own future. Only
 requests with the same key (horizon, output mode) share a call; others wait in order
-for the next one. The model runs in a single worker thread, so the event loop never
-blocks and at most one model call runs at a time.
+for the next one. Batches start in arrival order; with a concurrency above 1, two calls
+may end in either order (the gRPC stream orders its answers itself). The model runs in
+worker threads, so the event loop never blocks.
 
 The queue is bounded: `submit` raises `Overloaded` at once when it is full, and
 `ShuttingDown` once `close_intake` has been called. A request whose caller gave up
@@ -85,7 +87,7 @@ class Batcher(Generic[T, R]):
         self._idle.set()
         self._running: set[_Pending[T]] = set()  # items in a model call now
         self._slots = asyncio.Semaphore(concurrency)  # model calls that may start
-        self._calls: set[asyncio.Task] = set()
+        self._calls: dict[asyncio.Task, list[_Pending[T]]] = {}  # each call's task and its batch
         self._accepting = True
         self._task: asyncio.Task | None = None
         self._last_arrival = -float("inf")
@@ -243,8 +245,11 @@ class Batcher(Generic[T, R]):
                 batch = await self._gather()
                 batch = [p for p in batch if not p.future.done()]
                 if batch:
-                    call = loop.create_task(self._call(loop, batch))
-                    self._calls.add(call)
+                    # Running from now on, before its task first runs: a drain waits for it.
+                    self._running.update(batch)
+                    call = loop.create_task(self._execute(loop, batch))
+                    self._calls[call] = batch
+                    call.add_done_callback(self._call_done)
                     started = True
             except Exception:  # a bug here must not stop the batcher for good
                 log.exception("batcher loop error")
@@ -258,21 +263,26 @@ class Batcher(Generic[T, R]):
         if not self._queue and not self._running:
             self._idle.set()
 
-    async def _call(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
-        """One model call in a slot: it frees the slot however it ends."""
-        try:
-            await self._execute(loop, batch)
-        except Exception:  # _execute answers every error itself; a bug must not leak the slot
-            log.exception("batcher call error")
-        finally:
-            self._running.difference_update(batch)
-            self._calls.discard(asyncio.current_task())
-            self._slots.release()
-            self._check_idle()
+    def _call_done(self, call: asyncio.Task) -> None:
+        """A call's task has ended, however (cancelled by `stop`, even before it first ran):
+        its items leave the running set, any still unanswered get an error, its slot is free."""
+        batch = self._calls.pop(call, [])
+        self._running.difference_update(batch)
+        if call.cancelled():
+            error: Exception = ShuttingDown("server is shutting down")
+        else:
+            failure = call.exception()
+            if failure is not None:  # _execute answers every error itself: this is a bug
+                log.error("batcher call error", exc_info=failure)
+            error = ModelFailure(f"model call failed: {type(failure).__name__}")
+        for p in batch:
+            if not p.future.done():
+                p.future.set_exception(error)
+        self._slots.release()
+        self._check_idle()
 
     async def _execute(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
         rows = sum(p.cost for p in batch)
-        self._running.update(batch)
         started = time.monotonic()
         try:
             results: Any = await loop.run_in_executor(self._executor, self._run, [p.item for p in batch])
@@ -285,8 +295,6 @@ class Batcher(Generic[T, R]):
                 if not p.future.done():
                     p.future.set_exception(error)
             return
-        finally:
-            self._running.difference_update(batch)
         model_s = time.monotonic() - started
         if self._metrics is not None:
             self._metrics.batch_size.observe(len(batch))

@@ -44,15 +44,20 @@ def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact
 
 
 @pytest.mark.parametrize("decoder", DECODERS)
-def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder) -> None:
+def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder, monkeypatch) -> None:
     split = load(artifact, decoder=decoder)
     split.set_decoder_threads(2)
     calls: list[str] = []
     spy_on_decoder(split, lambda decode, *a: calls.append(threading.current_thread().name) or decode(*a))
+    splits: list[tuple[int, int]] = []
+    choose = native.decoder_parts
+    monkeypatch.setattr(native, "decoder_parts", lambda n, t: splits.append(choose(n, t)) or splits[-1])
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
     split.predict([Request(crowd(10), most_likely=True)])
-    # TorchScript: one network call, no part; native: one call, on the calling thread.
+    # TorchScript: one network call, no part; native: one call, on the calling thread, and its
+    # C++ loop given one thread and one part for each (the samples, then most_likely's rows).
     assert calls == ([] if decoder == "torchscript" else [threading.current_thread().name])
+    assert splits == ([] if decoder == "torchscript" else [(1, 1), (1, 1)])
 
 
 @pytest.mark.skipif(not native.available(), reason="no C++ compiler here")

@@ -301,6 +301,10 @@ def test_decode_rows_refuses_rows_outside_the_gates_and_no_parts() -> None:
         torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 0, 1)
     ok = torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 2, 2)  # and it still works
     assert ok.shape == (12, 2, 16) and torch.isfinite(ok).all()
+    none = torch.ops.nhuman.decode(
+        gx[:, :0], hx[:, :0], a0[:, :0], *weights, noise[0][:, :0], noise[1][:, :, :0], -5.0, 2.0, 3.0, False
+    )
+    assert none.shape == (12, 2, 0)  # no rows: nothing to decode, no error
 
 
 @needs_bf16

@@ -267,3 +267,39 @@ def test_stop_fails_every_running_call_and_concurrency_must_be_positive() -> Non
     run(main())
     with pytest.raises(ValueError, match="concurrency: must be at least 1, got 0"):
         Batcher(model, ThreadPoolExecutor(1), max_rows=1, max_wait_s=0.0, max_queue=1, concurrency=0)
+
+
+def test_a_call_counts_as_running_from_its_start_and_stop_answers_it_whenever_it_comes() -> None:
+    """A batch is running (a drain waits for it) from the moment its call is made, before the
+    call's task first runs; `stop` then answers its items and frees the slot, whether the
+    call is inside the model or has not reached it yet."""
+    model = SlotModel()
+    held = asyncio.Event()
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(2)
+        batcher = Batcher(model, executor, max_rows=1, max_wait_s=0.0, max_queue=100, concurrency=2)
+        execute = batcher._execute
+
+        async def slow_start(loop, batch):  # the second call has not reached the model yet
+            if batch[0].item == 1:
+                await held.wait()
+            await execute(loop, batch)
+
+        batcher._execute = slow_start
+        batcher.start()
+        items = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=10)) for i in range(2)]
+        while model.inside < 1 or len(batcher._calls) < 2:
+            await asyncio.sleep(0.001)
+        assert len(batcher._running) == 2 and batcher.depth == 0
+        assert not await batcher.wait_idle(0.02)  # the call not yet in the model counts
+        await batcher.stop()
+        for item in items:
+            with pytest.raises(ShuttingDown):
+                await item
+        assert batcher._slots._value == 2 and not batcher._calls and not batcher._running
+        model.gate.set()
+        executor.shutdown()
+
+    run(main())
+    assert model.calls == [[0]]  # item 1 never reached the model

@@ -1,5 +1,7 @@
-// The sampling decoder's autoregressive loop for one node type, one call per part; and the
-// encoders' masked LSTMs (`masked_lstm`, at the end).
+// The sampling decoder's autoregressive loop for one node type: `decode_rows`, one call per
+// node type and model call, splits the rows into parts decoded on several threads without
+// the GIL (`decode` runs one part as given); and the encoders' masked LSTMs (`masked_lstm`,
+// at the end).
 //
 // Per step: the recurrent matmul (MKL, through ATen), ONE fused pass for the LSTM cell,
 // the mixture head's matmul, and ONE pass per row that picks a component, draws the
@@ -378,6 +380,7 @@ at::Tensor decode(
   TORCH_CHECK(gates_const.dim() == 2 && h0.dim() == 2, "decode: gates_const and h0 must be 2-D");
   const int64_t rows = h0.size(1);
   TORCH_CHECK(gates_const.size(1) == rows, "decode: gates_const must be (4H, R)");
+  if (rows == 0) return at::empty({uniform.size(0), 2, 0}, h0.options());  // nothing to decode
   const at::Tensor index = at::arange(rows, at::kLong);
   const Decoder d = make_decoder("decode", gates_const, at::zeros({gates_const.size(0), 1}, gates_const.options()),
                                  h0, at::zeros({h0.size(0), 1}, h0.options()), index, at::zeros({rows}, at::kLong),
