@@ -241,12 +241,12 @@ class ScenePredictor:
         try:
             work()
         finally:
-            for f in helpers:  # one still queued (behind another call's: the pool is shared) is not needed
-                f.cancel()
-            wait(helpers)  # none outlives the call, whatever happens
+            # A helper still queued (behind another call's: the pool is shared) is not needed:
+            # cancelled, it never runs. The others are waited for: none outlives the call.
+            helpers = [f for f in helpers if not f.cancel()]
+            wait(helpers)
         for f in helpers:
-            if not f.cancelled():
-                f.result()  # a helper's error is this call's
+            f.result()  # a helper's error is this call's
         return torch.cat([d for d in done if d is not None], dim=0), latent
 
     def _horizon(self, request: Request) -> int:

@@ -189,3 +189,34 @@ class _Spy:
 
     def __call__(self, *args):
         return self.inner(*args)
+
+
+def test_a_torchscript_call_does_not_wait_for_a_helper_queued_behind_another_call(artifact) -> None:
+    """Two model calls at once share the TorchScript loop's pool (one helper thread here). Call
+    A holds the helper; call B decodes all its parts on its own thread and returns without
+    waiting for its queued helper, while A is still held."""
+    predictor = load(artifact, decoder="torchscript")
+    predictor.set_decoder_threads(2)
+    release = threading.Event()
+    entered = threading.Semaphore(0)
+
+    def held(decode, *args):
+        if args[2].shape[0] > 130:  # a part of call A (10 people x 30 samples in 2 parts; B: x 20)
+            entered.release()
+            assert release.wait(20)
+        return decode(*args)
+
+    spy_on_decoder(predictor, held)
+    results: dict[str, object] = {}
+    a = threading.Thread(target=lambda: results.update(a=predictor.predict([Request(crowd(10), num_samples=30)])))
+    a.start()
+    try:
+        assert entered.acquire(timeout=10) and entered.acquire(timeout=10)  # A holds its thread and the pool's
+        b = threading.Thread(target=lambda: results.update(b=predictor.predict([Request(crowd(10), num_samples=20)])))
+        b.start()
+        b.join(10)
+        assert not b.is_alive() and "b" in results and "a" not in results  # B answered while A is held
+    finally:
+        release.set()
+        a.join(20)
+    assert "a" in results
