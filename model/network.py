@@ -58,6 +58,30 @@ def decoder_start_parts(
     return gx, gz, hx, hz
 
 
+def edge_inputs(
+    history: Tensor, history_mask: Tensor, neighbors: Tensor, neighbor_count: Tensor, combine_mean: bool
+) -> tuple[Tensor, Tensor]:
+    """The edge encoders' input: each node's history beside each edge type's combined
+    neighbours (summed, or averaged with ``combine_mean``) -> (K, B, T, 2D) and its mask
+    (K, B, T). Shared with model.native, which runs the LSTMs in C++."""
+    if combine_mean:
+        neighbors = neighbors / neighbor_count.clamp(min=1.0).unsqueeze(-1)
+    k = neighbors.shape[1]
+    own = history.unsqueeze(0).expand(k, -1, -1, -1)  # (K, B, T, D)
+    edge_in = torch.cat([own, neighbors.transpose(0, 1)], dim=-1)  # (K, B, T, 2D)
+    return edge_in, history_mask.unsqueeze(0).expand(k, -1, -1)
+
+
+def pool_edges(encoded: Tensor, edge_mask: Tensor, use_max: bool) -> Tensor:
+    """The sum or max edge influence: encoded edges (B, K, He), edge_mask (B, K) -> (B, He);
+    zero without edges."""
+    present = edge_mask.unsqueeze(-1)  # (B, K, 1)
+    if not use_max:
+        return (encoded * present).sum(dim=1)
+    best = encoded.masked_fill(~present, -1e9).max(dim=1).values
+    return torch.where(edge_mask.any(dim=1, keepdim=True), best, torch.zeros_like(best))
+
+
 def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor, Tensor]:
     """LSTM update from pre-activations laid out (input, forget, output, 2 x cell) on ``dim``.
 
@@ -162,20 +186,11 @@ class NodeModel(nn.Module):
         self, history: Tensor, history_mask: Tensor, neighbors: Tensor, neighbor_count: Tensor, edge_mask: Tensor
     ) -> Tensor:
         """Per edge type EE, then the EIE: -> (B, edge influence dim); zero without edges."""
-        if self.edge_combine_mean:
-            neighbors = neighbors / neighbor_count.clamp(min=1.0).unsqueeze(-1)
-        k = neighbors.shape[1]
-        own = history.unsqueeze(0).expand(k, -1, -1, -1)  # (K, B, T, D)
-        edge_in = torch.cat([own, neighbors.transpose(0, 1)], dim=-1)  # (K, B, T, 2D)
-        mask = history_mask.unsqueeze(0).expand(k, -1, -1)  # (K, B, T)
+        edge_in, mask = edge_inputs(history, history_mask, neighbors, neighbor_count, self.edge_combine_mean)
         encoded, _ = self.edge_encoders(edge_in, mask)  # (K, B, He)
         encoded = encoded.transpose(0, 1)  # (B, K, He)
-        present = edge_mask.unsqueeze(-1)  # (B, K, 1)
-        if self.edge_influence == "sum":
-            return (encoded * present).sum(dim=1)
-        if self.edge_influence == "max":
-            best = encoded.masked_fill(~present, -1e9).max(dim=1).values
-            return torch.where(edge_mask.any(dim=1, keepdim=True), best, torch.zeros_like(best))
+        if self.edge_influence != "bilstm":
+            return pool_edges(encoded, edge_mask, self.edge_influence == "max")
         fh, fc = self.edge_influence_forward(encoded.unsqueeze(0), edge_mask.unsqueeze(0))
         bh, bc = self.edge_influence_backward(encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
         return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)

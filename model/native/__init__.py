@@ -35,7 +35,7 @@ from pathlib import Path
 
 import torch
 
-from model.network import decoder_start_parts
+from model.network import decoder_start_parts, edge_inputs, pool_edges
 
 log = logging.getLogger(__name__)
 
@@ -373,19 +373,11 @@ def _edges(
     edge_mask: torch.Tensor,
 ) -> torch.Tensor:
     """`model.network.NodeModel.encode_edges` with its LSTMs in C++: -> (B, edge influence dim)."""
-    if node_model.edge_combine_mean:
-        neighbors = neighbors / neighbor_count.clamp(min=1.0).unsqueeze(-1)
-    k = neighbors.shape[1]
-    own = history.unsqueeze(0).expand(k, -1, -1, -1)  # (K, B, T, D)
-    edge_in = torch.cat([own, neighbors.transpose(0, 1)], dim=-1)  # (K, B, T, 2D)
-    encoded, _ = _lstm(node_model.edge_encoders, edge_in, history_mask.unsqueeze(0).expand(k, -1, -1))
+    edge_in, mask = edge_inputs(history, history_mask, neighbors, neighbor_count, node_model.edge_combine_mean)
+    encoded, _ = _lstm(node_model.edge_encoders, edge_in, mask)
     encoded = encoded.transpose(0, 1)  # (B, K, He)
-    present = edge_mask.unsqueeze(-1)  # (B, K, 1)
-    if node_model.edge_influence == "sum":
-        return (encoded * present).sum(dim=1)
-    if node_model.edge_influence == "max":
-        best = encoded.masked_fill(~present, -1e9).max(dim=1).values
-        return torch.where(edge_mask.any(dim=1, keepdim=True), best, torch.zeros_like(best))
+    if node_model.edge_influence != "bilstm":
+        return pool_edges(encoded, edge_mask, node_model.edge_influence == "max")
     fh, fc = _lstm(node_model.edge_influence_forward, encoded.unsqueeze(0), edge_mask.unsqueeze(0))
     bh, bc = _lstm(node_model.edge_influence_backward, encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
     return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)
