@@ -4,11 +4,12 @@
 // at the end).
 //
 // Per step: the recurrent matmul (MKL, through ATen), ONE fused pass for the LSTM cell,
-// the mixture head's matmul, and ONE pass per row that picks a component, draws the
-// correlated Gaussian and caps the speed. The TorchScript decoder spends ~45% of its time
-// in ~30 separate small operations per step (benchmarks/results/decoder.md); here they
-// are two loops. Everything is feature-major (features, rows), like the TorchScript code,
-// so the cell pass runs along contiguous rows and vectorizes.
+// the mixture head's matmul, and the sampling (`sample_step`: a few passes along the rows
+// that pick a component, draw the correlated Gaussian and cap the speed). The TorchScript
+// decoder spends ~45% of its time in ~30 separate small operations per step
+// (benchmarks/results/decoder.md); here they are a handful of loops. Everything is
+// feature-major (features, rows), like the TorchScript code, so every pass runs along
+// contiguous rows and vectorizes (exp is `exp_gate`, inlined, for that reason).
 //
 // Rows never interact: each is computed by the same operations wherever it sits (the
 // loops' vector bodies and their remainders do the same arithmetic per element), so a
@@ -113,7 +114,7 @@ NHUMAN_BF16_TARGET void bf16_pairs(const float* __restrict h, int32_t* __restric
 // its degree-6 Taylor polynomial: relative error about 2e-7 over the whole range. Plain
 // arithmetic (rounding by adding 1.5 x 2^23, whose low mantissa bits are then n), so the
 // compiler vectorizes the loops that call it. A NaN stays NaN (no float-to-int conversion).
-inline float exp_gate(float x) {
+__attribute__((always_inline)) inline float exp_gate(float x) {
   constexpr float kRound = 12582912.0f;  // 1.5 x 2^23
   constexpr uint32_t kRoundBits = 0x4B400000u;
   x = std::min(std::max(x, -87.0f), 88.0f);
@@ -135,7 +136,7 @@ inline float exp_gate(float x) {
   return p * scale;
 }
 
-inline float sigmoid(float x) { return 1.0f / (1.0f + exp_gate(-x)); }
+__attribute__((always_inline)) inline float sigmoid(float x) { return 1.0f / (1.0f + exp_gate(-x)); }
 
 // The LSTM cell on this step's pre-activations: the recurrent product (4H, R) plus the
 // constant input gates (4H, R) plus the previous action's part (two weights per gate
@@ -172,6 +173,106 @@ __attribute__((noinline)) void lstm_cell(const float* __restrict product, const 
       cj[r] = cn;
       hj[r] = std::fma(2.0f * o, sigmoid(2.0f * cn), -o);
     }
+  }
+}
+
+// One step's sampling, rows [0, rows) of a part `width` wide, along the rows (vectorized,
+// like the cell): raw (6M, width) is the head's product without its bias, laid out
+// (logits, mean x, mean y, log sigma x, log sigma y, correlation) x M. Per row: the
+// component (mode: the first of the largest logits; else the first whose CDF reaches
+// u x the sum of exp(logit - max)), its mean plus its correlated Gaussian of the noise e,
+// the speed capped at `limit`; written to the action (2, width) and out (2 rows `total`
+// apart). The chosen component's parameters are picked by selection over the M
+// components, not gathered, and every operation is one IEEE operation or exp_gate, so a
+// row's answer does not depend on where in the part it sits.
+__attribute__((noinline)) void sample_step(const float* __restrict raw, const float* __restrict bias, int64_t m,
+                                           int64_t width, int64_t rows, bool mode, const float* __restrict u,
+                                           const float* __restrict e, int64_t total, float lo, float hi,
+                                           float limit, float* __restrict scratch, float* __restrict action,
+                                           float* __restrict out) {
+  float* __restrict top = scratch;
+  float* __restrict pick = scratch + width;  // the component's index, as a float (exact)
+  float* __restrict sum = scratch + 2 * width;
+  float* __restrict param = scratch + 3 * width;  // 5 x width: the chosen component's
+  float* __restrict weight = scratch + 8 * width;  // M x width: exp(logit - max)
+  for (int64_t r = 0; r < rows; ++r) {
+    top[r] = raw[r] + bias[0];
+    pick[r] = 0.0f;
+  }
+  for (int64_t k = 1; k < m; ++k) {
+    const float* __restrict logit = raw + k * width;
+    const float b = bias[k], index = static_cast<float>(k);
+    for (int64_t r = 0; r < rows; ++r) {
+      const float v = logit[r] + b;
+      const bool larger = v > top[r];  // the first of equal maxima stays, as argmax
+      top[r] = larger ? v : top[r];
+      pick[r] = larger ? index : pick[r];
+    }
+  }
+  if (!mode) {
+    for (int64_t r = 0; r < rows; ++r) sum[r] = 0.0f;
+    for (int64_t k = 0; k < m; ++k) {
+      const float* __restrict logit = raw + k * width;
+      float* __restrict w = weight + k * width;
+      const float b = bias[k];
+      for (int64_t r = 0; r < rows; ++r) {
+        w[r] = exp_gate(logit[r] + b - top[r]);
+        sum[r] += w[r];
+      }
+    }
+    // The first component whose CDF reaches u x sum (the last if rounding leaves none).
+    float* __restrict cdf = top;  // the maxima are no longer needed
+    for (int64_t r = 0; r < rows; ++r) {
+      sum[r] *= u[r];  // now the target
+      cdf[r] = 0.0f;
+      pick[r] = -1.0f;
+    }
+    for (int64_t k = 0; k < m; ++k) {
+      const float* __restrict w = weight + k * width;
+      const float index = static_cast<float>(k);
+      for (int64_t r = 0; r < rows; ++r) {
+        cdf[r] += w[r];
+        pick[r] = (pick[r] < 0.0f && !(cdf[r] < sum[r])) ? index : pick[r];
+      }
+    }
+    const float last = static_cast<float>(m - 1);
+    for (int64_t r = 0; r < rows; ++r) pick[r] = pick[r] < 0.0f ? last : pick[r];
+  }
+  const int64_t used = mode ? 2 : 5;  // the means; and the scales and the correlation
+  for (int64_t p = 0; p < used; ++p) {
+    float* __restrict chosen = param + p * width;
+    for (int64_t r = 0; r < rows; ++r) chosen[r] = 0.0f;
+    for (int64_t k = 0; k < m; ++k) {
+      const float* __restrict v = raw + ((p + 1) * m + k) * width;
+      const float b = bias[(p + 1) * m + k], index = static_cast<float>(k);
+      for (int64_t r = 0; r < rows; ++r) chosen[r] = pick[r] == index ? v[r] + b : chosen[r];
+    }
+  }
+  const float* __restrict mx = param;
+  const float* __restrict my = param + width;
+  const float* __restrict sx = param + 2 * width;
+  const float* __restrict sy = param + 3 * width;
+  const float* __restrict corr = param + 4 * width;
+  const float* __restrict e0 = e;
+  const float* __restrict e1 = e + total;
+  for (int64_t r = 0; r < rows; ++r) {
+    float a0 = mx[r], a1 = my[r];
+    if (!mode) {
+      const float s0 = exp_gate(std::min(std::max(sx[r], lo), hi));
+      const float s1 = exp_gate(std::min(std::max(sy[r], lo), hi));
+      const float rho = std::fma(2.0f, sigmoid(2.0f * corr[r]), -1.0f) * 0.999f;  // tanh
+      const float ey = std::fma(std::sqrt(1.0f - rho * rho), e1[r], rho * e0[r]);
+      a0 = std::fma(s0, e0[r], a0);
+      a1 = std::fma(s1, ey, a1);
+    }
+    const float norm = std::sqrt(std::fma(a0, a0, a1 * a1));
+    const float scale = limit / std::max(norm, limit);
+    a0 *= scale;
+    a1 *= scale;
+    action[r] = a0;
+    action[width + r] = a1;
+    out[r] = a0;
+    out[total + r] = a1;
   }
 }
 
@@ -240,7 +341,7 @@ struct Decoder {
     const float* up = uniform.data_ptr<float>() + begin;
     const float* np_ = normal.data_ptr<float>() + begin;
     float* op = out.data_ptr<float>() + begin;
-    std::vector<float> weight(static_cast<size_t>(m));
+    std::vector<float> scratch(static_cast<size_t>((m + 10) * width));
 
 #if NHUMAN_BF16
     const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
@@ -258,48 +359,8 @@ struct Decoder {
       lstm_cell(gp, kp, wap, ap, cp, hp, hidden, width);
       if (bfloat16) pairs();
       bfloat16 ? bf16_product(w_head_pairs, raw) : (void)at::mm_out(raw, w_head, h);
-      const float* u = up + s * total;
-      const float* e = np_ + s * 2 * total;
-      float* o = op + s * 2 * total;
-      for (int64_t r = 0; r < rows; ++r) {
-        // raw (6M, R) lacks the head's bias: added here to the 16 logits and the chosen 5.
-        const auto head = [&](int64_t k) { return rp[k * width + r] + bp[k]; };
-        int64_t pick = 0;
-        float top = head(0);
-        for (int64_t k = 0; k < m; ++k) {
-          const float v = weight[k] = head(k);
-          if (v > top) { top = v; pick = k; }  // the first of equal maxima, as argmax
-        }
-        if (!mode) {
-          float sum = 0.0f;
-          for (int64_t k = 0; k < m; ++k) sum += weight[k] = std::exp(weight[k] - top);
-          const float target = u[r] * sum;  // first component whose CDF reaches u
-          float cdf = 0.0f;
-          pick = m - 1;
-          for (int64_t k = 0; k < m; ++k) {
-            cdf += weight[k];
-            if (!(cdf < target)) { pick = k; break; }
-          }
-        }
-        float a0 = head(m + pick);
-        float a1 = head(2 * m + pick);
-        if (!mode) {
-          const float s0 = std::exp(std::min(std::max(head(3 * m + pick), lo), hi));
-          const float s1 = std::exp(std::min(std::max(head(4 * m + pick), lo), hi));
-          const float rho = std::tanh(head(5 * m + pick)) * 0.999f;
-          const float e0 = e[r], e1 = e[total + r];
-          const float ey = std::fma(std::sqrt(1.0f - rho * rho), e1, rho * e0);
-          a0 = std::fma(s0, e0, a0);
-          a1 = std::fma(s1, ey, a1);
-        }
-        const float scale = limit / std::max(std::hypot(a0, a1), limit);
-        a0 *= scale;
-        a1 *= scale;
-        ap[r] = a0;
-        ap[width + r] = a1;
-        o[r] = a0;
-        o[total + r] = a1;
-      }
+      sample_step(rp, bp, m, width, rows, mode, up + s * total, np_ + s * 2 * total, total, lo, hi, limit, scratch.data(),
+                  ap, op + s * 2 * total);
     }
   }
 };
