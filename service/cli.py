@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import ctypes
+import gc
 import logging
 import signal
 import sys
@@ -18,8 +19,11 @@ from collections.abc import Sequence
 from pydantic import ValidationError
 
 from service.auth import ConfigError
+from service.predictor import Predictor
 from service.server import Server
 from service.settings import Settings
+
+log = logging.getLogger(__name__)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -51,9 +55,28 @@ def tune_malloc(settings: Settings) -> None:
         libc.mallopt(m_trim_threshold, settings.malloc_trim_threshold)
 
 
+def freeze_heap() -> int:
+    """What the process holds once the model is loaded and warmed up (torch, the web
+    frameworks, the model: ~200,000 objects the cyclic garbage collector tracks) goes into
+    the collector's permanent generation, so that a full collection walks only what
+    requests have left rather than the whole heap. Under load a full collection took 35-130
+    ms before, every other thread held up meanwhile (benchmarks/results/reliability.md,
+    run 8). -> how many objects were frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+async def freeze_when_loaded(predictor: Predictor) -> None:
+    await asyncio.gather(predictor.wait_loaded(), return_exceptions=True)
+    if predictor.ready:
+        log.info("nhuman: %d objects moved out of the garbage collector's way", freeze_heap())
+
+
 async def serve(settings: Settings) -> None:
     server = Server(settings)
     await server.start()
+    freezing = asyncio.create_task(freeze_when_loaded(server.predictor), name="nhuman-gc-freeze")
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, server.request_shutdown)
@@ -64,6 +87,7 @@ async def serve(settings: Settings) -> None:
         flush=True,
     )
     await server.wait()
+    freezing.cancel()
 
 
 def settings_from_args(argv: Sequence[str] | None = None) -> Settings:

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
+import gc
+
 import pytest
 
+from service import cli
 from service.cli import main
 from service.settings import Settings
 
@@ -50,3 +54,42 @@ def test_tune_malloc_sets_arenas_and_both_thresholds(monkeypatch) -> None:
     calls.clear()
     cli.tune_malloc(Settings(malloc_arena_max=0, malloc_mmap_threshold=0, malloc_trim_threshold=0))
     assert calls == []  # 0: glibc's own defaults
+
+
+class _Loading:
+    """A predictor stand-in: `wait_loaded` returns once `loaded` is set; `ready` as given."""
+
+    def __init__(self, ready: bool) -> None:
+        self.ready = ready
+        self.loaded = asyncio.Event()
+
+    async def wait_loaded(self, timeout: float | None = None) -> bool:
+        await self.loaded.wait()
+        return self.ready
+
+
+@pytest.mark.parametrize("ready", [True, False])
+def test_the_heap_is_frozen_once_the_model_is_loaded_and_only_then(monkeypatch, ready) -> None:
+    frozen: list[int] = []
+    monkeypatch.setattr(cli, "freeze_heap", lambda: frozen.append(1) or 1)
+
+    async def scenario() -> None:
+        predictor = _Loading(ready)
+        task = asyncio.create_task(cli.freeze_when_loaded(predictor))
+        await asyncio.sleep(0.05)
+        assert frozen == []  # not while loading
+        predictor.loaded.set()
+        await asyncio.wait_for(task, 5)
+
+    asyncio.run(scenario())
+    assert frozen == ([1] if ready else [])  # a failed load freezes nothing
+
+
+def test_freeze_heap_moves_the_tracked_objects_out_of_the_collectors_way() -> None:
+    assert gc.get_freeze_count() == 0
+    try:
+        count = cli.freeze_heap()
+        assert count == gc.get_freeze_count() > 1000  # pytest, torch and the service, at least
+        assert len(gc.get_objects()) < count  # a full collection now walks far fewer
+    finally:
+        gc.unfreeze()
