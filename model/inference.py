@@ -163,10 +163,13 @@ class ScenePredictor:
             self._precision_wanted = before
             raise
 
-    def predict(self, requests: Sequence[Request]) -> list[ScenePrediction]:
+    def predict(self, requests: Sequence[Request], *, validated: bool = False) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.
 
-        Raises model.graph.SceneError naming the field of an unusable scene.
+        Raises model.graph.SceneError naming the field of an unusable scene. ``validated``:
+        the caller has already passed every scene through `model.graph.validate_scene` with
+        this model's config and the requests' horizon (the service does, field by field, before
+        queueing), so it is not done again here.
         """
         if not requests:
             return []
@@ -175,7 +178,7 @@ class ScenePredictor:
         for r in requests:
             if self._horizon(r) != horizon or r.most_likely != mode:
                 raise ValueError("predict: requests of one call must share horizon and output mode")
-        batch = build_batch([r.scene for r in requests], self.config, horizon=horizon)
+        batch = build_batch([r.scene for r in requests], self.config, horizon=horizon, validate=not validated)
         with torch.inference_mode():
             if mode:
                 inputs = batch.network_inputs()

@@ -381,8 +381,9 @@ class Predictor:
     # Prediction ----------------------------------------------------------------------
 
     def _run(self, jobs: list[Job]) -> list[ScenePrediction]:
-        """One model call for jobs sharing a key (runs in the worker thread)."""
-        return self.model.predict([job.request for job in jobs])
+        """One model call for jobs sharing a key (runs in the worker thread); `_prepare` has
+        validated each scene with this model, which is never replaced once loaded."""
+        return self.model.predict([job.request for job in jobs], validated=True)
 
     def predict_now(self, query: Query) -> Prediction:
         """Validate and predict in the calling thread, without batching (tests, tools)."""

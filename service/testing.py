@@ -128,7 +128,7 @@ class InstrumentedModel:
         with self._lock:
             return sum(len(call) for call in self.seeds)
 
-    def predict(self, requests: Sequence[Any]) -> Any:
+    def predict(self, requests: Sequence[Any], **options: Any) -> Any:
         if not self.gate.is_set():
             self.waiting.set()
             self.gate.wait(30)
@@ -138,7 +138,7 @@ class InstrumentedModel:
         error = self.fail(requests) if self.fail is not None else None
         if error is not None:
             raise error
-        return self._model.predict(requests)
+        return self._model.predict(requests, **options)
 
 
 def wait_until(condition: Callable[[], bool], timeout: float = 20.0, interval: float = 0.005) -> None:

@@ -156,14 +156,14 @@ class GatedModel:
     def __getattr__(self, name: str):  # anything else the predictor asks of a model (precision, ...)
         return getattr(self.inner, name)
 
-    def predict(self, requests):
+    def predict(self, requests, **options):
         self.entered.set()
         if not self.gate.wait(30):
             raise TimeoutError("gate never opened")
         if self.fail_next:
             self.fail_next = False
             raise RuntimeError("injected fault")
-        return self.inner.predict(requests)
+        return self.inner.predict(requests, **options)
 
 
 @pytest.fixture
@@ -258,9 +258,9 @@ def test_the_default_server_runs_two_model_calls_at_once(artifact: Path) -> None
     holder: list[GatedModel] = []
 
     class Paired(GatedModel):
-        def predict(self, requests):
+        def predict(self, requests, **options):
             both.wait()  # breaks (and fails the test) unless two calls are inside at once
-            return self.inner.predict(requests)
+            return self.inner.predict(requests, **options)
 
     def loader(path: Path) -> GatedModel:
         holder.append(Paired(load(path), threading.Event()))
@@ -282,3 +282,38 @@ def test_the_default_server_runs_two_model_calls_at_once(artifact: Path) -> None
         for t in threads:
             t.join(30)
     assert results == [200, 200]
+
+
+def test_a_scene_is_validated_once_on_its_way_through_the_service(artifact: Path, monkeypatch) -> None:
+    """`Predictor._prepare` validates field by field before queueing; the model call does not
+    validate again (`validated=True`), while a direct `ScenePredictor.predict` still does."""
+    import model.graph
+
+    calls: list[int] = []
+    real = model.graph.validate_scene
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(model.graph, "validate_scene", counting)
+    monkeypatch.setattr("service.predictor.validate_scene", counting)
+    predictor = Predictor(settings(artifact, warmup=False))
+    predictor.load()
+    query = to_query(orjson.dumps(scene_body(agents=3, seed=1)))
+    served = predictor.predict_now(query)
+    assert len(calls) == 1
+    job = predictor.prepare(query)
+    calls.clear()
+    (direct,) = predictor.model.predict([job.request])
+    assert len(calls) == 1  # unvalidated callers are still checked
+    np.testing.assert_array_equal(direct.predictions[0].samples, served.scene.predictions[0].samples)
+    bad = job.request.scene.agents[0]
+    broken = type(job.request)(
+        type(job.request.scene)((type(bad)(bad.id, "ROBOT_DOG", bad.history), *job.request.scene.agents[1:]), None),
+        num_samples=2,
+        horizon=job.horizon,
+        seed=1,
+    )
+    with pytest.raises(model.graph.SceneError, match="unknown node type"):
+        predictor.model.predict([broken])
