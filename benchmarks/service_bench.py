@@ -242,6 +242,12 @@ def main() -> None:
         "--model", type=Path, default=None, help="artifact (default: the shipped one, else random weights)"
     )
     parser.add_argument("--torch-threads", type=int, default=None, help="NHUMAN_TORCH_THREADS for the server")
+    parser.add_argument(
+        "--gain-rounds",
+        type=int,
+        default=3,
+        help="repeated rounds (on, off, off, on) of the 32-client standard scene for the batching gain",
+    )
     args = parser.parse_args()
     extra_env = {} if args.torch_threads is None else {"NHUMAN_TORCH_THREADS": str(args.torch_threads)}
     model = args.model or default_model_path()
@@ -274,6 +280,7 @@ def main() -> None:
         False: ServerProcess(model, False, {**extra_env, "NHUMAN_MODEL_CONCURRENCY": "1"}),
     }
     concurrency_ab = {}
+    gain_rounds: dict[str, list[float]] = {}
     default_info = httpx.get(f"{servers[True].http}/model").json()
     decoder_ab = {}
     try:
@@ -303,6 +310,20 @@ def main() -> None:
                 f"decoder A/B, {transport}, 1 client: "
                 + ", ".join(f"{k} {v:.2f} ms" for k, v in decoder_ab[transport].items())
             )
+        # The batching gain once more, in rounds of on, off, off, on at 32 clients: this VM's
+        # speed drifts by up to 40% within minutes, so one pair of 5 s runs can land anywhere
+        # from x1.6 to x2.1; the goal is judged on the median round.
+        for transport in ("http", "grpc"):
+            ratios = []
+            for _ in range(args.gain_rounds):
+                rate: dict[bool, list[float]] = {True: [], False: []}
+                for batching in (True, False, False, True):
+                    row = asyncio.run(load(servers[batching], transport, 32, args.seconds, "standard"))
+                    rate[batching].append(row["scenes_per_s"])
+                ratios.append(float(np.mean(rate[True]) / np.mean(rate[False])))
+            gain_rounds[transport] = ratios
+            listed = ", ".join(f"x{r:.2f}" for r in ratios)
+            print(f"batching gain rounds, {transport}, 32 clients: {listed}", flush=True)
         for transport in ("http", "grpc"):
             for batching in (True, False):
                 rates: dict[int, list[float]] = {2: [], 1: []}
@@ -328,6 +349,7 @@ def main() -> None:
         return find(transport, True, 32, scene)["scenes_per_s"] / find(transport, False, 32, scene)["scenes_per_s"]
 
     gains = {t: gain(t, "standard") for t in ("http", "grpc")}
+    median_gains = {t: float(np.median(v)) if v else gains[t] for t, v in gain_rounds.items()}
     small_gains = {t: gain(t, "small") for t in ("http", "grpc")}
     load_after = os.getloadavg()
     summary = {
@@ -340,13 +362,15 @@ def main() -> None:
         "rows": rows,
         "server_peak_rss_mb": memory,
         "batching_gain_at_32_clients": gains,
+        "batching_gain_at_32_clients_rounds": gain_rounds,
+        "batching_gain_at_32_clients_median": median_gains,
         "one_client_p50_ms_by_code": decoder_ab,
         "scenes_per_s_at_32_clients_by_model_concurrency": concurrency_ab,
         "default_server": {k: default_info.get(k) for k in ("decoder", "precision")},
         "batching_gain_at_32_clients_small_scene": small_gains,
         "goals": {
             "single_client_http_p50_ms<=10": find("http", True, 1)["p50_ms"] <= 10.0,
-            "batching_gain_at_32>=2": min(gains.values()) >= 2.0,
+            "batching_gain_at_32>=2": min(median_gains.values()) >= 2.0,
             "peak_rss_mb<400": max(memory.values()) < 400.0,
         },
     }
@@ -380,6 +404,17 @@ def main() -> None:
         "",
         f"Batching gain at 32 clients, standard scene: HTTP x{gains['http']:.2f}, gRPC x{gains['grpc']:.2f}; "
         f"small scene (2 people + robot): HTTP x{small_gains['http']:.2f}, gRPC x{small_gains['grpc']:.2f}.",
+        "",
+        f"The standard scene's gain again, in {args.gain_rounds} rounds of batching on, off, off, on "
+        f"({args.seconds:g} s each, 32 clients; a round's gain is its mean on over its mean off; the goal "
+        "is judged on the median round): "
+        + "; ".join(
+            f"{'HTTP' if t == 'http' else 'gRPC'} "
+            + ", ".join(f"x{r:.2f}" for r in v)
+            + f" (median x{median_gains[t]:.2f})"
+            for t, v in gain_rounds.items()
+        )
+        + ".",
         f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
         "",
         "Batching on and off are two live servers; each configuration ran on one, then the other, "
