@@ -415,6 +415,7 @@ def main() -> None:
             for t, v in gain_rounds.items()
         )
         + ".",
+        "",
         f"Server peak RSS: {', '.join(f'{k} {v:.0f} MB' for k, v in memory.items())}.",
         "",
         "Batching on and off are two live servers; each configuration ran on one, then the other, "
