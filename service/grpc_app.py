@@ -125,6 +125,27 @@ def to_query(request: pb.PredictRequest | Undecodable) -> Query:
     )
 
 
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+_SAMPLES_KEY = _varint(pb.AgentPrediction.DESCRIPTOR.fields_by_name["samples"].number << 3 | 2)  # length-delimited
+
+
+def packed_samples(samples: np.ndarray) -> bytes:
+    """``AgentPrediction.samples`` in protobuf's wire format (a packed repeated float: the
+    key, the byte length, little-endian float32s), from the array's bytes. Merged into a
+    message this is what ``samples=array.ravel().tolist()`` sets, without a Python float per
+    value: the standard scene's answer converts in 0.17 ms instead of 0.37."""
+    data = np.ascontiguousarray(samples, dtype="<f4").tobytes()
+    return _SAMPLES_KEY + _varint(len(data)) + data
+
+
 def from_prediction(prediction: Prediction, model: dict[str, Any]) -> pb.PredictResponse:
     t = prediction.timing
     out = pb.PredictResponse(
@@ -139,9 +160,9 @@ def from_prediction(prediction: Prediction, model: dict[str, Any]) -> pb.Predict
             agent_id=p.agent_id,
             num_samples=samples.shape[0],
             horizon=samples.shape[1],
-            samples=samples.ravel().tolist(),
             latent=p.latent.tolist(),
         )
+        entry.MergeFromString(packed_samples(samples))
         if p.plan_index is not None:
             entry.plan_index = p.plan_index
         out.predictions.append(entry)

@@ -13,6 +13,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from service.grpc_app import packed_samples
 from service.settings import Settings
 from service.testing import RunningServer, export_test_model, grpc_request, running_server, scene_body
 
@@ -165,3 +166,23 @@ def test_a_large_answer_comes_back_whole(stub: pb_grpc.PredictorStub) -> None:
     response = stub.Predict(grpc_request(body), timeout=60)
     assert len(response.predictions) == 20
     assert samples(response.predictions[-1]).shape == (500, 12, 2)
+
+
+@pytest.mark.parametrize("shape", [(20, 12, 2), (1, 1, 2), (0, 12, 2), (3, 100, 2)])
+def test_packed_samples_set_what_the_float_list_sets(shape) -> None:
+    """`packed_samples` writes the samples field's wire bytes from the array (little-endian
+    float32): merged into a message, exactly the floats `samples=list` would set."""
+    rng = np.random.default_rng(0)
+    samples = (rng.standard_normal(shape) * 50).astype(np.float32)
+    if samples.size:
+        samples.flat[0] = -0.0  # the sign of zero survives too
+    via_list = pb.AgentPrediction(agent_id="a", samples=samples.ravel().tolist(), latent=[1, 2])
+    via_bytes = pb.AgentPrediction(agent_id="a", latent=[1, 2])
+    via_bytes.MergeFromString(packed_samples(samples))
+    assert via_bytes == via_list
+    assert via_bytes.SerializeToString() == via_list.SerializeToString()
+    np.testing.assert_array_equal(np.asarray(via_bytes.samples, dtype=np.float32).reshape(shape), samples)
+    wide = samples.astype(np.float64)  # a float64 array is rounded to float32 as the list path does
+    from_wide = pb.AgentPrediction(agent_id="a", latent=[1, 2])
+    from_wide.MergeFromString(packed_samples(wide))
+    assert from_wide == via_list
