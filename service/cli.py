@@ -59,24 +59,20 @@ def freeze_heap() -> int:
     """What the process holds once the model is loaded and warmed up (torch, the web
     frameworks, the model: ~200,000 objects the cyclic garbage collector tracks) goes into
     the collector's permanent generation, so that a full collection walks only what
-    requests have left rather than the whole heap. Under load a full collection took 35-130
+    requests have left rather than the whole heap. Under load a full collection took 100-130
     ms before, every other thread held up meanwhile (benchmarks/results/reliability.md,
-    run 8). -> how many objects were frozen."""
+    run 8). Called before the server reports ready, so no request waits for this one
+    collection. -> how many objects were frozen."""
     gc.collect()
     gc.freeze()
-    return gc.get_freeze_count()
-
-
-async def freeze_when_loaded(predictor: Predictor) -> None:
-    await asyncio.gather(predictor.wait_loaded(), return_exceptions=True)
-    if predictor.ready:
-        log.info("nhuman: %d objects moved out of the garbage collector's way", freeze_heap())
+    frozen = gc.get_freeze_count()
+    log.info("nhuman: %d objects moved out of the garbage collector's way", frozen)
+    return frozen
 
 
 async def serve(settings: Settings) -> None:
-    server = Server(settings)
+    server = Server(settings, Predictor(settings, before_ready=freeze_heap))
     await server.start()
-    freezing = asyncio.create_task(freeze_when_loaded(server.predictor), name="nhuman-gc-freeze")
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, server.request_shutdown)
@@ -87,7 +83,6 @@ async def serve(settings: Settings) -> None:
         flush=True,
     )
     await server.wait()
-    freezing.cancel()
 
 
 def settings_from_args(argv: Sequence[str] | None = None) -> Settings:

@@ -126,10 +126,15 @@ class Predictor:
         *,
         loader: Callable[[Path], ScenePredictor] | None = None,
         metrics: Metrics | None = None,
+        before_ready: Callable[[], object] | None = None,
     ) -> None:
+        """``before_ready``: called in the loading thread once the model is loaded and warmed
+        up, before the predictor reports ready (`nhuman serve` freezes its heap there); if it
+        raises, that is logged and the predictor is ready all the same."""
         self.settings = settings
         self.metrics = metrics or Metrics()
         self._loader = loader or self._load_artifact  # a seam: tests gate or fail loading
+        self._before_ready = before_ready
         self._model: ScenePredictor | None = None
         self.state = "idle"  # idle -> loading -> ready | failed; ready -> draining
         self.error: str | None = None  # why loading failed
@@ -219,6 +224,11 @@ class Predictor:
             self.metrics.ready.set(0)
             log.error("model %s failed to load: %s", self.settings.model, exc)
             return
+        if self._before_ready is not None:
+            try:
+                self._before_ready()
+            except Exception:
+                log.exception("the predictor's before-ready hook failed; serving all the same")
         if self.state == "loading":
             self.state = "ready"
             self.metrics.ready.set(1)

@@ -56,33 +56,49 @@ def test_tune_malloc_sets_arenas_and_both_thresholds(monkeypatch) -> None:
     assert calls == []  # 0: glibc's own defaults
 
 
-class _Loading:
-    """A predictor stand-in: `wait_loaded` returns once `loaded` is set; `ready` as given."""
+def test_serve_freezes_the_heap_before_the_predictor_reports_ready(monkeypatch) -> None:
+    made: list = []
 
-    def __init__(self, ready: bool) -> None:
-        self.ready = ready
-        self.loaded = asyncio.Event()
+    class Stop(Exception):
+        pass
 
-    async def wait_loaded(self, timeout: float | None = None) -> bool:
-        await self.loaded.wait()
-        return self.ready
+    class Recording:
+        def __init__(self, settings, predictor) -> None:
+            made.append(predictor)
+
+        async def start(self) -> None:
+            raise Stop
+
+    monkeypatch.setattr(cli, "Server", Recording)
+    with pytest.raises(Stop):
+        asyncio.run(cli.serve(Settings(http_port=0, grpc_port=0)))
+    assert made[0]._before_ready is cli.freeze_heap
 
 
-@pytest.mark.parametrize("ready", [True, False])
-def test_the_heap_is_frozen_once_the_model_is_loaded_and_only_then(monkeypatch, ready) -> None:
-    frozen: list[int] = []
-    monkeypatch.setattr(cli, "freeze_heap", lambda: frozen.append(1) or 1)
+@pytest.mark.parametrize("outcome", ["loads", "fails to load", "hook fails"])
+def test_the_before_ready_hook_runs_once_loaded_and_before_ready(artifact, outcome) -> None:
+    from model.export import load
+    from service.predictor import Predictor
 
-    async def scenario() -> None:
-        predictor = _Loading(ready)
-        task = asyncio.create_task(cli.freeze_when_loaded(predictor))
-        await asyncio.sleep(0.05)
-        assert frozen == []  # not while loading
-        predictor.loaded.set()
-        await asyncio.wait_for(task, 5)
+    seen: list[str] = []
 
-    asyncio.run(scenario())
-    assert frozen == ([1] if ready else [])  # a failed load freezes nothing
+    def hook() -> None:
+        seen.append(predictor.state)  # still loading: nobody is told "ready" before it ran
+        if outcome == "hook fails":
+            raise RuntimeError("injected")
+
+    def loader(path):
+        if outcome == "fails to load":
+            raise OSError("injected")
+        return load(path)
+
+    settings = Settings(model=artifact, warmup=False)
+    predictor = Predictor(settings, loader=loader, before_ready=hook)
+    predictor.load()
+    if outcome == "fails to load":
+        assert seen == [] and predictor.state == "failed"
+    else:
+        assert seen == ["loading"] and predictor.ready  # a failing hook is logged, not fatal
 
 
 def test_freeze_heap_moves_the_tracked_objects_out_of_the_collectors_way() -> None:
