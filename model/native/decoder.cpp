@@ -185,6 +185,10 @@ __attribute__((noinline)) void lstm_cell(const float* __restrict product, const 
 // apart). The chosen component's parameters are picked by selection over the M
 // components, not gathered, and every operation is one IEEE operation or exp_gate, so a
 // row's answer does not depend on where in the part it sits.
+// sample_step's scratch: these rows of the part's width (max or CDF, pick, sum, the chosen
+// component's 5 parameters), then the M components' weights.
+constexpr int64_t kSampleScratchRows = 8;
+
 __attribute__((noinline)) void sample_step(const float* __restrict raw, const float* __restrict bias, int64_t m,
                                            int64_t width, int64_t rows, bool mode, const float* __restrict u,
                                            const float* __restrict e, int64_t total, float lo, float hi,
@@ -194,7 +198,7 @@ __attribute__((noinline)) void sample_step(const float* __restrict raw, const fl
   float* __restrict pick = scratch + width;  // the component's index, as a float (exact)
   float* __restrict sum = scratch + 2 * width;
   float* __restrict param = scratch + 3 * width;  // 5 x width: the chosen component's
-  float* __restrict weight = scratch + 8 * width;  // M x width: exp(logit - max)
+  float* __restrict weight = scratch + kSampleScratchRows * width;  // M x width: exp(logit - max)
   for (int64_t r = 0; r < rows; ++r) {
     top[r] = raw[r] + bias[0];
     pick[r] = 0.0f;
@@ -341,7 +345,7 @@ struct Decoder {
     const float* up = uniform.data_ptr<float>() + begin;
     const float* np_ = normal.data_ptr<float>() + begin;
     float* op = out.data_ptr<float>() + begin;
-    std::vector<float> scratch(static_cast<size_t>((m + 10) * width));
+    std::vector<float> scratch(static_cast<size_t>((kSampleScratchRows + m) * width));
 
 #if NHUMAN_BF16
     const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
