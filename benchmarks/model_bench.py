@@ -93,7 +93,7 @@ def network_only(predictor: ScenePredictor, req: Request):
 
     def run():
         with torch.inference_mode():
-            predictor._sample(inputs, noise)  # the encoders, then the predictor's decoder
+            predictor._sample(inputs, noise, predictor.decoder_threads)  # the encoders, then the decoder
 
     return run
 

@@ -163,13 +163,17 @@ class ScenePredictor:
             self._precision_wanted = before
             raise
 
-    def predict(self, requests: Sequence[Request], *, validated: bool = False) -> list[ScenePrediction]:
+    def predict(
+        self, requests: Sequence[Request], *, validated: bool = False, decoder_threads: int | None = None
+    ) -> list[ScenePrediction]:
         """Predict every request; all must share the horizon and the output mode.
 
         Raises model.graph.SceneError naming the field of an unusable scene. ``validated``:
         the caller has already passed every scene through `model.graph.validate_scene` with
         this model's config and the requests' horizon (the service does, field by field, before
-        queueing), so it is not done again here.
+        queueing), so it is not done again here. ``decoder_threads``: split this call's decoder
+        samples between at most this many threads (None: `set_decoder_threads`'s count; never
+        more than that); the answer does not depend on it.
         """
         if not requests:
             return []
@@ -191,23 +195,26 @@ class ScenePredictor:
             else:
                 per_row = np.array([requests[s].num_samples for s in batch.row_scene], dtype=np.int64)
                 noise = self._noise(requests, batch, per_row, horizon)
-                positions, latent = self._sample(batch.network_inputs(), noise)
+                threads = self.decoder_threads if decoder_threads is None else max(1, decoder_threads)
+                positions, latent = self._sample(batch.network_inputs(), noise, min(threads, self.decoder_threads))
         positions = positions.numpy()
         latent = latent.numpy()
         return self._split(requests, batch, positions, latent, per_row)
 
-    def _sample(self, inputs: tuple[torch.Tensor, ...], noise: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    def _sample(
+        self, inputs: tuple[torch.Tensor, ...], noise: tuple[torch.Tensor, ...], threads: int
+    ) -> tuple[torch.Tensor, ...]:
         sample_row, latent_noise, component_noise, gaussian_noise = noise
         fast = self._native  # read once: set_decoder may run on another thread
         row_type = inputs[5]
         if fast is not None:  # the C++ loop splits the samples between its own threads
             x, latent, start = fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
             positions = fast.decode_samples(
-                x, row_type, sample_row, latent, start, component_noise, gaussian_noise, threads=self.decoder_threads
+                x, row_type, sample_row, latent, start, component_noise, gaussian_noise, threads=threads
             )
             return positions, latent
         total = sample_row.shape[0]
-        threads, parts = decoder_parts(total, self.decoder_threads if self._pool is not None else 1)
+        threads, parts = decoder_parts(total, threads if self._pool is not None else 1)
         if not hasattr(self.network, "decode_samples") or parts <= 1:
             return self.network(*inputs, *noise)  # one call (older artifacts have no other)
         decode = self.network.decode_samples
@@ -262,21 +269,33 @@ class ScenePredictor:
         cfg = self.config
         nk, kz = cfg.latent_variables, cfg.latent_values
         width = nk * kz + horizon + horizon * 2
-        per_agent: dict[tuple[int, int], torch.Tensor] = {}
+        # Each scene's modeled agents, in order, and where each one's N rows of noise start.
+        base = int(batch.row_agent.max(initial=0)) + 1
+        keys = np.unique(batch.row_scene * base + batch.row_agent)  # sorted by scene, then agent
+        scene_of, agent_of = keys // base, keys % base
+        first: dict[tuple[int, int], int] = {}
+        blocks: list[torch.Tensor] = []
+        offset = 0
         for s, request in enumerate(requests):
             seed = secrets.randbits(63) if request.seed is None else request.seed
             gen = torch.Generator().manual_seed(int(seed))
-            agents = sorted({int(a) for a in batch.row_agent[batch.row_scene == s]})
+            agents = agent_of[scene_of == s].tolist()
             n = request.num_samples
-            # Gumbel for the latent, uniform for mixture components, normal for the rest.
+            # Gumbel for the latent, uniform for mixture components, normal for the rest: drawn
+            # and transformed scene by scene (an element's rounding must not depend on the batch).
             uniform = torch.rand(len(agents), n, nk * kz + horizon, generator=gen)
             gumbel = -torch.log(-torch.log(uniform[..., : nk * kz].clamp(1e-12, 1.0 - 1e-7)))
             gauss = torch.randn(len(agents), n, horizon * 2, generator=gen)
             block = torch.cat([gumbel, uniform[..., nk * kz :], gauss], dim=-1)  # (A, N, width)
+            blocks.append(block.reshape(-1, width))
             for i, a in enumerate(agents):
-                per_agent[(s, a)] = block[i]
-        rows = [per_agent[(int(s), int(a))] for s, a in zip(batch.row_scene, batch.row_agent, strict=True)]
-        flat = torch.cat(rows, dim=0) if rows else torch.zeros(0, width)  # (R, width)
+                first[(s, a)] = offset + i * n
+            offset += len(agents) * n
+        # Every row's N noise rows (its agent's: shared by its plans), in row order, in one gather.
+        starts = [first[key] for key in zip(batch.row_scene.tolist(), batch.row_agent.tolist(), strict=True)]
+        take = np.repeat(np.asarray(starts, dtype=np.int64) - np.cumsum(per_row) + per_row, per_row)
+        take += np.arange(take.shape[0], dtype=np.int64)
+        flat = torch.cat(blocks, dim=0)[torch.from_numpy(take)] if blocks else torch.zeros(0, width)  # (R, width)
         r = flat.shape[0]
         latent_noise = flat[:, : nk * kz].reshape(r, nk, kz)
         component_noise = flat[:, nk * kz : nk * kz + horizon]
@@ -292,16 +311,19 @@ class ScenePredictor:
         latent: np.ndarray,
         per_row: np.ndarray,
     ) -> list[ScenePrediction]:
-        """Per-row outputs back to per-scene, per-agent, per-plan predictions."""
-        starts = np.concatenate([[0], np.cumsum(per_row)])
+        """Per-row outputs back to per-scene, per-agent, per-plan predictions. Each prediction's
+        samples and latent are views of one array for the whole call (in world coordinates:
+        one addition and one conversion for all rows, not one per row)."""
+        starts = np.concatenate([[0], np.cumsum(per_row)]).tolist()
         origin = batch.origin.numpy()
+        world = (positions + np.repeat(origin, per_row, axis=0)[:, None, :]).astype(np.float32, copy=False)
+        latent = latent.astype(np.int64, copy=False)
         found: dict[int, list[tuple[int, int, AgentPrediction]]] = {s: [] for s in range(len(requests))}
-        for row in range(batch.num_rows):
-            s, a, p = int(batch.row_scene[row]), int(batch.row_agent[row]), int(batch.row_plan[row])
+        rows = zip(batch.row_scene.tolist(), batch.row_agent.tolist(), batch.row_plan.tolist(), strict=True)
+        for row, (s, a, p) in enumerate(rows):
             agent = requests[s].scene.agents[a]
-            sl = slice(starts[row], starts[row + 1])
-            samples = (positions[sl] + origin[row]).astype(np.float32)
-            pred = AgentPrediction(agent.id, None if p < 0 else p, samples, latent[sl].astype(np.int64))
+            lo, hi = starts[row], starts[row + 1]
+            pred = AgentPrediction(agent.id, None if p < 0 else p, world[lo:hi], latent[lo:hi])
             found[s].append((a, p, pred))
         out = []
         for s, request in enumerate(requests):

@@ -49,7 +49,9 @@ class Settings(BaseSettings):
     # Threads a model call's decoder samples are split between (each at torch_threads): 2 puts
     # both cores on one scene (a standard scene ~25% faster back to back), without the
     # spin-wait of 2 torch threads; calls with fewer than 64 samples per thread stay on one.
-    # Under load, with model_concurrency 2, two calls' threads share the cores.
+    # The model calls running at once share them: a call that starts while another runs
+    # takes decoder_threads // calls (1 with the defaults), so under load each call keeps to
+    # one thread and the split's ~17% of extra CPU is not spent (service.predictor.decoder_share).
     # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
     # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
     decoder_threads: int = Field(2, ge=1, le=64)

@@ -12,10 +12,11 @@ import time
 import numpy as np
 import pytest
 
+import model.inference as inference
 from model import native
 from model.export import load
 from model.inference import MAX_PART_ROWS, MIN_PART_ROWS, Request, decoder_parts
-from service.predictor import Predictor
+from service.predictor import Predictor, Query, decoder_share
 from service.settings import Settings
 from tests.scenes import crowd
 
@@ -220,3 +221,65 @@ def test_a_torchscript_call_does_not_wait_for_a_helper_queued_behind_another_cal
         release.set()
         a.join(20)
     assert "a" in results
+
+
+@pytest.mark.parametrize("decoder", DECODERS)
+def test_a_call_can_take_fewer_decoder_threads_never_more(artifact, decoder, monkeypatch) -> None:
+    """`predict(decoder_threads=n)` caps that call's split at n (and at the predictor's own
+    count), with the same answer bit for bit with the C++ loop."""
+    predictor = load(artifact, decoder=decoder)
+    predictor.set_decoder_threads(2)
+    splits: list[int] = []
+    choose = native.decoder_parts
+    monkeypatch.setattr(native, "decoder_parts", lambda n, t: splits.append(t) or choose(n, t))
+    monkeypatch.setattr(inference, "decoder_parts", lambda n, t: splits.append(t) or choose(n, t))  # TorchScript's
+    request = [Request(crowd(10, seed=3), num_samples=30, seed=2)]  # 270 samples: it would split
+    split = predictor.predict(request)
+    one = predictor.predict(request, decoder_threads=1)
+    capped = predictor.predict(request, decoder_threads=5)
+    assert splits == [2, 1, 2]
+    for a, b in ((split, one), (split, capped)):
+        for p, q in zip(a[0].predictions, b[0].predictions, strict=True):
+            np.testing.assert_array_equal(p.latent, q.latent)
+            if decoder == "native":
+                np.testing.assert_array_equal(p.samples, q.samples)
+            else:
+                np.testing.assert_allclose(p.samples, q.samples, rtol=0, atol=1e-5)
+
+
+def test_decoder_share() -> None:
+    assert [decoder_share(2, calls) for calls in (1, 2, 3)] == [2, 1, 1]
+    assert [decoder_share(4, calls) for calls in (1, 2, 3, 4, 5)] == [4, 2, 1, 1, 1]
+    assert decoder_share(1, 1) == 1
+
+
+def test_model_calls_running_at_once_share_the_decoder_threads(artifact, monkeypatch) -> None:
+    """The service's first call takes all of decoder_threads; one that starts while it runs
+    takes its share (1 of 2); once the first has ended, the next takes all again."""
+    predictor = Predictor(Settings(model=artifact, decoder_threads=2, warmup=False))
+    predictor.load()
+    assert predictor.ready, predictor.error
+    model = predictor.model
+    inside, release = threading.Event(), threading.Event()
+    seen: list[int | None] = []
+    predict = model.predict
+
+    def holding(requests, **options):
+        seen.append(options.get("decoder_threads"))
+        if len(seen) == 1:
+            inside.set()
+            assert release.wait(20)
+        return predict(requests, **options)
+
+    monkeypatch.setattr(model, "predict", holding)
+    job = predictor.prepare(Query(agents=crowd(4).agents, dt=model.config.dt, seed=1))
+    first = threading.Thread(target=predictor._run, args=([job],))
+    first.start()
+    try:
+        assert inside.wait(20)
+        predictor._run([job])  # while the first is held
+    finally:
+        release.set()
+        first.join(20)
+    predictor._run([job])
+    assert seen == [2, 1, 2]
