@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/model_bench.py
 	$(PY) benchmarks/decoder_bench.py
 	$(PY) benchmarks/service_bench.py
+	$(PY) benchmarks/concurrency_bench.py
 	$(PY) benchmarks/load_bench.py
 
 # Thousands of fuzz cases (schemathesis on the HTTP API, hypothesis on gRPC decoding); the

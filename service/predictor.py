@@ -104,10 +104,10 @@ class Prediction:
 
 def decoder_share(decoder_threads: int, calls: int) -> int:
     """Decoder threads for a model call that starts with ``calls`` calls running (itself
-    included): an even share of ``decoder_threads``, at least 1. With model_concurrency 2
-    and decoder_threads 2, at 32 clients in one process, two calls of 13 standard scenes
-    on one decoder thread each served 414 scenes/s (4.65 ms of CPU a scene) against 373
-    (5.03 ms) on two each; a lone call still takes both (lower latency)."""
+    included): an even share of ``decoder_threads``, at least 1. Two calls at once on one
+    decoder thread each served 8% more scenes a second than on two each for calls of 13
+    standard scenes, 13% more for single scenes (benchmarks/results/concurrency.md); a lone
+    call still takes both (lower latency)."""
     return max(1, decoder_threads // max(1, calls))
 
 
