@@ -151,6 +151,31 @@ def test_a_scene_predicts_the_same_alone_or_batched_with_others():
             np.testing.assert_array_equal(x.latent, y.latent)
 
 
+def test_an_agents_plans_share_its_noise_and_answers_do_not_alias():
+    """Noise is drawn per agent and shared by its plans (common random numbers): two equal
+    plans give the same futures, bit for bit, in a batch with other scenes too; each answer
+    is its own contiguous block, which a caller may change without touching another's."""
+    predictor = ScenePredictor(make_model(), CFG)
+    scene = crowd(5, seed=4, plans=1)
+    plan = scene.conditioning.plans[0]
+    twice = Scene(scene.agents, Conditioning(scene.conditioning.agent_id, np.stack([plan, plan])))
+    requests = [Request(crowd(3, seed=6), num_samples=4, seed=1), Request(twice, num_samples=6, seed=2)]
+    _, answer = predictor.predict(requests)
+    by_plan = {(p.agent_id, p.plan_index): p for p in answer.predictions}
+    agents = {agent for agent, _ in by_plan}
+    assert len(by_plan) == 2 * len(agents) == 2 * (len(scene.agents) - 1)
+    for agent in agents:
+        a, b = by_plan[(agent, 0)], by_plan[(agent, 1)]
+        np.testing.assert_array_equal(a.samples, b.samples)
+        np.testing.assert_array_equal(a.latent, b.latent)
+    first, second = answer.predictions[0], answer.predictions[1]
+    assert first.samples.flags.c_contiguous and first.samples.dtype == np.float32
+    assert first.latent.dtype == np.int64
+    before = second.samples.copy()
+    first.samples[...] += 1.0  # in place
+    np.testing.assert_array_equal(second.samples, before)
+
+
 def test_scripted_a_scene_predicts_the_same_alone_or_batched_to_float_rounding():
     """A scene batched with others gets its answer to float rounding, not bit for bit: BLAS
     picks other kernels for other matrix widths (MKL: below 12 columns), whose sums round
