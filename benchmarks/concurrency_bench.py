@@ -38,11 +38,12 @@ import orjson
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from service_bench import standard_scene  # noqa: E402  (benchmarks/, the script's folder)
+
 from service.cli import tune_malloc  # noqa: E402
 from service.http_app import to_query  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
 from service.settings import Settings, default_model_path  # noqa: E402
-from service.testing import scene_body  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 CONFIGS = ((1, 1), (1, 2), (2, 1), (2, 2))  # (model calls at once, decoder threads per call)
@@ -89,10 +90,7 @@ def main() -> None:
     if not predictor.ready:
         raise SystemExit(f"model did not load: {predictor.error}")
     load_before = os.getloadavg()
-    scenes = [
-        predictor.prepare(to_query(orjson.dumps(scene_body(agents=10, plans=1, horizon=12, num_samples=20, seed=s))))
-        for s in range(max(SIZES))
-    ]
+    scenes = [predictor.prepare(to_query(orjson.dumps(standard_scene(seed=s)))) for s in range(max(SIZES))]
     results: dict[str, list[dict]] = {}
     for size in SIZES:
         requests = [job.request for job in scenes[:size]]

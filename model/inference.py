@@ -269,31 +269,30 @@ class ScenePredictor:
         cfg = self.config
         nk, kz = cfg.latent_variables, cfg.latent_values
         width = nk * kz + horizon + horizon * 2
-        # Each scene's modeled agents, in order, and where each one's N rows of noise start.
+        # Each modeled agent once, sorted by scene, then agent: the order its noise is drawn in.
         base = int(batch.row_agent.max(initial=0)) + 1
-        keys = np.unique(batch.row_scene * base + batch.row_agent)  # sorted by scene, then agent
-        scene_of, agent_of = keys // base, keys % base
-        first: dict[tuple[int, int], int] = {}
+        row_keys = batch.row_scene * base + batch.row_agent
+        keys = np.unique(row_keys)
+        key_scene = keys // base
+        agents_of_scene = np.bincount(key_scene, minlength=len(requests)).tolist()
         blocks: list[torch.Tensor] = []
-        offset = 0
         for s, request in enumerate(requests):
             seed = secrets.randbits(63) if request.seed is None else request.seed
             gen = torch.Generator().manual_seed(int(seed))
-            agents = agent_of[scene_of == s].tolist()
+            agents = agents_of_scene[s]
             n = request.num_samples
             # Gumbel for the latent, uniform for mixture components, normal for the rest: drawn
             # and transformed scene by scene (an element's rounding must not depend on the batch).
-            uniform = torch.rand(len(agents), n, nk * kz + horizon, generator=gen)
+            uniform = torch.rand(agents, n, nk * kz + horizon, generator=gen)
             gumbel = -torch.log(-torch.log(uniform[..., : nk * kz].clamp(1e-12, 1.0 - 1e-7)))
-            gauss = torch.randn(len(agents), n, horizon * 2, generator=gen)
+            gauss = torch.randn(agents, n, horizon * 2, generator=gen)
             block = torch.cat([gumbel, uniform[..., nk * kz :], gauss], dim=-1)  # (A, N, width)
             blocks.append(block.reshape(-1, width))
-            for i, a in enumerate(agents):
-                first[(s, a)] = offset + i * n
-            offset += len(agents) * n
         # Every row's N noise rows (its agent's: shared by its plans), in row order, in one gather.
-        starts = [first[key] for key in zip(batch.row_scene.tolist(), batch.row_agent.tolist(), strict=True)]
-        take = np.repeat(np.asarray(starts, dtype=np.int64) - np.cumsum(per_row) + per_row, per_row)
+        samples_of_key = np.array([requests[s].num_samples for s in key_scene.tolist()], dtype=np.int64)
+        key_start = np.cumsum(samples_of_key) - samples_of_key  # where each agent's rows start
+        starts = key_start[np.searchsorted(keys, row_keys)]
+        take = np.repeat(starts - np.cumsum(per_row) + per_row, per_row)
         take += np.arange(take.shape[0], dtype=np.int64)
         flat = torch.cat(blocks, dim=0)[torch.from_numpy(take)] if blocks else torch.zeros(0, width)  # (R, width)
         r = flat.shape[0]

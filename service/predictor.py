@@ -105,8 +105,9 @@ class Prediction:
 def decoder_share(decoder_threads: int, calls: int) -> int:
     """Decoder threads for a model call that starts with ``calls`` calls running (itself
     included): an even share of ``decoder_threads``, at least 1. Two calls at once on one
-    decoder thread each served 8% more scenes a second than on two each for calls of 13
-    standard scenes, 13% more for single scenes (benchmarks/results/concurrency.md); a lone
+    decoder thread each served 2-8% more scenes a second than on two each for calls of 13
+    standard scenes, 5-13% more for single scenes (two runs of benchmarks/concurrency_bench.py,
+    the second in results/concurrency.md); a lone
     call still takes both (lower latency)."""
     return max(1, decoder_threads // max(1, calls))
 
@@ -409,7 +410,7 @@ class Predictor:
         The model calls running at once share ``decoder_threads``: a call that starts while
         another runs splits its decoder samples between ``decoder_threads // calls`` threads
         (1 with the defaults), so that under load the decoders do not outnumber the threads
-        (a split costs 3-8% more CPU per scene, `decoder_share`); a call alone takes them all."""
+        (a split costs 1-10% more CPU per scene, `decoder_share`); a call alone takes them all."""
         with self._calls_lock:
             self._calls += 1
             calls = self._calls

@@ -51,7 +51,7 @@ class Settings(BaseSettings):
     # spin-wait of 2 torch threads; calls with fewer than 64 samples per thread stay on one.
     # The model calls running at once share them: a call that starts while another runs
     # takes decoder_threads // calls (1 with the defaults), so under load each call keeps to
-    # one thread and the split's 3-8% of extra CPU is not spent (benchmarks/results/concurrency.md).
+    # one thread and the split's extra CPU (1-10%) is not spent (benchmarks/results/concurrency.md).
     # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
     # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
     decoder_threads: int = Field(2, ge=1, le=64)
