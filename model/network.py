@@ -324,9 +324,42 @@ class NodeModel(nn.Module):
         rows = torch.arange(b, device=x.device).repeat_interleave(z)  # (B*Z,)
         latent = torch.arange(z, device=x.device).repeat(b)  # (B*Z,)
         gates_const, h = self._start(x, onehots, rows, latent)  # (4H, N), (H, N)
+        log_prob = self._teacher_forced(gates_const, h, start_action, target, velocity_scale, z, 0.0)
+        return log_prob.view(b, z)
+
+    def teacher_forced_log_prob_code(
+        self, x: Tensor, code: Tensor, start_action: Tensor, target: Tensor, velocity_scale: float, input_noise: float
+    ) -> Tensor:
+        """log p(y | x, z) for ONE latent code per row (training with sampled z).
+
+        x (B, X), code (B, N_K*K_z) a one-hot code (or a straight-through relaxation of one),
+        start_action (B, 2), target (B, S, 2) -> (B,). ``input_noise`` is the standard
+        deviation of Gaussian noise added to the teacher-forced previous action (scaled).
+        """
+        xz = torch.cat([x, code], dim=-1)  # (B, X + Z)
+        gates_const = torch.addmm(self.decoder_input.bias.unsqueeze(1), self.decoder_input.weight, xz.t())
+        h = torch.addmm(self.decoder_init.bias.unsqueeze(1), self.decoder_init.weight, xz.t())  # (H, B)
+        return self._teacher_forced(gates_const * self.gate_scale, h, start_action, target, velocity_scale, 1, input_noise)
+
+    def _teacher_forced(
+        self,
+        gates_const: Tensor,
+        h: Tensor,
+        start_action: Tensor,
+        target: Tensor,
+        velocity_scale: float,
+        repeat: int,
+        input_noise: float,
+    ) -> Tensor:
+        """The decoder fed the true previous actions: gates_const (4H, N) and h0 (H, N) for
+        N = B * repeat rows (row r is target row r // repeat) -> log p(actions) (N,)."""
         c = torch.zeros_like(h)
         previous = torch.cat([start_action.unsqueeze(1), target[:, :-1]], dim=1) / velocity_scale  # (B, S, 2)
-        previous = previous.permute(1, 2, 0).repeat_interleave(z, dim=2)  # (S, 2, N)
+        if input_noise > 0:
+            previous = previous + input_noise * torch.randn_like(previous)
+        previous = previous.permute(1, 2, 0)  # (S, 2, B)
+        if repeat > 1:
+            previous = previous.repeat_interleave(repeat, dim=2)  # (S, 2, N)
         w_rec = self.decoder_recurrent.weight * self.gate_scale
         hs = []
         for s in range(target.shape[1]):
@@ -336,13 +369,13 @@ class NodeModel(nn.Module):
         hidden = torch.stack(hs, dim=0).permute(2, 0, 1)  # (N, S, H)
         raw = self.mixture_head(hidden)  # (N, S, 6M)
         log_pi, mu, log_sigma, rho = self._mixture(raw, velocity_scale)
-        y = target.repeat_interleave(z, dim=0).unsqueeze(2)  # (N, S, 1, 2)
+        y = target.repeat_interleave(repeat, dim=0).unsqueeze(2) if repeat > 1 else target.unsqueeze(2)  # (N, S, 1, 2)
         d = (y - mu) / log_sigma.exp()
         one_minus = 1.0 - rho * rho
         quad = (d[..., 0] ** 2 + d[..., 1] ** 2 - 2.0 * rho * d[..., 0] * d[..., 1]) / one_minus
         log_n = -math.log(2 * math.pi) - log_sigma.sum(-1) - 0.5 * torch.log(one_minus) - 0.5 * quad
         step = torch.logsumexp(log_pi + log_n, dim=-1)  # (N, S)
-        return step.sum(dim=1).view(b, z)
+        return step.sum(dim=1)
 
 
 class NHumanModel(nn.Module):
@@ -634,30 +667,112 @@ class NHumanModel(nn.Module):
         return exact + self.position_log_density_offset(future.shape[1])
 
     @torch.jit.unused
-    def loss(self, inputs: tuple[Tensor, ...], future: Tensor, kl_weight: float = 1.0) -> dict[str, Tensor]:
-        """Negative ELBO with exact categorical KL, plus the exact NLL for monitoring.
-
-        E_q[log p(y|x,z)] is computed exactly over the Z joint values (no sampling).
-        ``kl_weight`` is the KL annealing hook (0 -> 1 over training). Values are means
-        over rows; ``nll`` is per row, in nats of the future positions.
-        """
-        x, log_lik, prior = self.latent_log_likelihoods(inputs, future)
-        log_prior = self.joint_log_prior(prior)
+    def posterior_logits(self, inputs: tuple[Tensor, ...], x: Tensor, future: Tensor) -> Tensor:
+        """q(z|x,y) per row (training and diagnostics): -> (B, N_K, K_z)."""
         future_s = future / self.state_scale
-        q_parts = []
+        parts = []
         for (start, n), node_model in zip(self._spans(inputs[5]), self.node_models.values(), strict=True):
             if n > 0:
                 sl = slice(start, start + n)
-                q_parts.append(node_model.posterior_logits(x[sl], node_model.encode_future(future_s[sl])))
-        log_q = torch.log_softmax(torch.cat(q_parts, dim=0), dim=-1)  # (B, N_K, K_z)
-        log_p = torch.log_softmax(prior, dim=-1)
-        kl = (log_q.exp() * (log_q - log_p)).sum(dim=(-1, -2))  # (B,)
-        q_joint = (log_q.flatten(1) @ self.latent_onehots.t()).exp()  # (B, Z)
-        expected = (q_joint * log_lik).sum(dim=-1)  # (B,)
-        elbo = expected - kl_weight * kl
+                parts.append(node_model.posterior_logits(x[sl], node_model.encode_future(future_s[sl])))
+        return torch.cat(parts, dim=0)
+
+    @torch.jit.unused
+    def sampled_log_likelihoods(
+        self, inputs: tuple[Tensor, ...], x: Tensor, code: Tensor, future: Tensor, input_noise: float = 0.0
+    ) -> Tensor:
+        """Teacher-forced log p(y|x,z) for one latent code per row: code (B, N_K*K_z) -> (B,)."""
+        history, row_type = inputs[0], inputs[5]
+        target = future[..., 2:4]
+        parts = []
+        for (start, n), node_model in zip(self._spans(row_type), self.node_models.values(), strict=True):
+            if n > 0:
+                sl = slice(start, start + n)
+                parts.append(
+                    node_model.teacher_forced_log_prob_code(
+                        x[sl], code[sl], history[sl, -1, 2:4], target[sl], self._velocity_scale(), input_noise
+                    )
+                )
+        return torch.cat(parts, dim=0)
+
+    @torch.jit.unused
+    def loss(
+        self,
+        inputs: tuple[Tensor, ...],
+        future: Tensor,
+        kl_weight: float = 1.0,
+        *,
+        objective: str = "elbo",
+        latent_samples: int = 0,
+        kl_floor: float = 0.0,
+        mi_weight: float = 0.0,
+        input_noise: float = 0.0,
+    ) -> dict[str, Tensor]:
+        """The training objective; values are means over rows, in nats of the future.
+
+        ``objective="elbo"``: the negative ELBO with the exact categorical KL (weighted by
+        ``kl_weight``, the annealing hook). With ``latent_samples == 0`` E_q[log p(y|x,z)] is
+        exact over the Z joint values; with k > 0 it is estimated from k draws of z ~ q per
+        row, straight-through Gumbel-softmax (the decoder runs B*k rows instead of B*Z).
+        ``kl_floor`` (nats per latent variable, on the batch mean, as Trajectron++) stops the
+        KL being pushed below it; ``mi_weight`` rewards the mutual information I(x; z) of
+        p(z|x) over the batch; ``input_noise`` perturbs the teacher-forced previous action.
+        ``objective="marginal"``: the exact negative log-likelihood log sum_z p(z|x) p(y|x,z)
+        (enumerated; q is not used). ``nll`` (exact) is returned whenever z is enumerated.
+        """
+        if objective not in ("elbo", "marginal"):
+            raise ValueError(f"objective: {objective!r} is not 'elbo' or 'marginal'")
+        enumerate_z = latent_samples == 0 or objective == "marginal"
         offset = self.position_log_density_offset(future.shape[1])
-        nll = -(torch.logsumexp(log_prior + log_lik, dim=-1) + offset)
-        return {"loss": -elbo.mean(), "nll": nll.mean(), "kl": kl.mean(), "reconstruction": -expected.mean()}
+        out: dict[str, Tensor] = {}
+        if enumerate_z:
+            x, log_lik, prior = self.latent_log_likelihoods(inputs, future)
+            log_prior = self.joint_log_prior(prior)  # (B, Z)
+            exact = torch.logsumexp(log_prior + log_lik, dim=-1)  # (B,)
+            out["nll"] = -(exact + offset).mean()
+        else:
+            x = self.encode(*inputs)
+            prior = self.prior_logits(x, inputs[5])
+        log_p = torch.log_softmax(prior, dim=-1)  # (B, N_K, K_z)
+        mi = _mutual_information(log_p)
+        out["mi"] = mi
+        if objective == "marginal":
+            out["loss"] = out["nll"] - mi_weight * mi
+            out["kl"] = torch.zeros((), device=x.device)
+            out["reconstruction"] = out["nll"]
+            return out
+        log_q = torch.log_softmax(self.posterior_logits(inputs, x, future), dim=-1)  # (B, N_K, K_z)
+        kl_per_variable = (log_q.exp() * (log_q - log_p)).sum(dim=-1)  # (B, N_K)
+        kl_term = kl_per_variable.mean(dim=0)  # (N_K,)
+        if kl_floor > 0:
+            kl_term = kl_term.clamp(min=kl_floor)
+        if enumerate_z:
+            q_joint = (log_q.flatten(1) @ self.latent_onehots.t()).exp()  # (B, Z)
+            expected = (q_joint * log_lik).sum(dim=-1)  # (B,)
+        else:
+            draws = []
+            for _ in range(latent_samples):
+                gumbel = -torch.log(-torch.log(torch.rand_like(log_q).clamp(1e-10, 1.0 - 1e-7)))
+                soft = torch.softmax(log_q + gumbel, dim=-1)
+                hard = torch.nn.functional.one_hot(soft.argmax(dim=-1), soft.shape[-1]).to(soft.dtype)
+                code = (hard - soft.detach() + soft).flatten(1)  # straight-through, (B, N_K*K_z)
+                draws.append(self.sampled_log_likelihoods(inputs, x, code, future, input_noise))
+            expected = torch.stack(draws).mean(dim=0)  # (B,)
+        kl = kl_per_variable.sum(dim=-1).mean()
+        out["loss"] = -expected.mean() + kl_weight * kl_term.sum() - mi_weight * mi
+        out["kl"] = kl
+        out["reconstruction"] = -expected.mean()
+        return out
+
+
+def _mutual_information(log_p: Tensor) -> Tensor:
+    """I(x; z) of each latent variable under p(z|x) over the batch rows, summed over the
+    variables: H(mean_x p(z|x)) - mean_x H(p(z|x)). log_p (B, N_K, K_z) -> scalar nats."""
+    p = log_p.exp()
+    marginal = p.mean(dim=0)  # (N_K, K_z)
+    h_marginal = -(marginal * torch.log(marginal.clamp(min=1e-12))).sum(dim=-1)
+    h_rows = -(p * log_p).sum(dim=-1).mean(dim=0)
+    return (h_marginal - h_rows).sum()
 
 
 def _latent_onehots(config: ModelConfig) -> Tensor:

@@ -32,6 +32,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, default=d.max_steps, help="stop after this many steps in total")
     p.add_argument("--patience", type=int, default=d.patience)
     p.add_argument("--kl-anneal-steps", type=int, default=d.kl_anneal_steps)
+    p.add_argument("--kl-schedule", choices=["linear", "sigmoid"], default=d.kl_schedule)
+    p.add_argument("--objective", choices=["elbo", "marginal"], default=d.objective)
+    p.add_argument(
+        "--latent-samples", type=int, default=d.latent_samples, help="z draws per row (0: sum over all values)"
+    )
+    p.add_argument("--kl-floor", type=float, default=d.kl_floor, help="nats per latent variable (free bits)")
+    p.add_argument("--mi-weight", type=float, default=d.mi_weight, help="weight of I(x; z) under p(z|x)")
+    p.add_argument("--input-noise", type=float, default=d.input_noise, help="noise on the teacher-forced input")
+    p.add_argument("--diagnostics-rows", type=int, default=d.diagnostics_rows, help="latent diagnostics (0: off)")
     p.add_argument("--conditioning-fraction", type=float, default=d.conditioning_fraction)
     p.add_argument("--no-rotation", action="store_true", help="no rotation augmentation")
     p.add_argument("--frame-stride", type=int, default=d.frame_stride)
@@ -205,6 +214,13 @@ def main(argv: list[str] | None = None) -> int:
             max_steps=args.max_steps,
             patience=args.patience,
             kl_anneal_steps=args.kl_anneal_steps,
+            kl_schedule=args.kl_schedule,
+            objective=args.objective,
+            latent_samples=args.latent_samples,
+            kl_floor=args.kl_floor,
+            mi_weight=args.mi_weight,
+            input_noise=args.input_noise,
+            diagnostics_rows=args.diagnostics_rows,
             conditioning_fraction=args.conditioning_fraction,
             rotation_augmentation=not args.no_rotation and args.dataset == "eth_ucy",
             frame_stride=args.frame_stride,

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 Dataset = Literal["eth_ucy", "nba"]
+Objective = Literal["elbo", "marginal"]
+KlSchedule = Literal["linear", "sigmoid"]
 
 
 @dataclass(frozen=True)
@@ -39,8 +41,24 @@ class TrainConfig:
     patience: int = 5
     # KL weight at step 0 (KL annealing).
     kl_start: float = 0.0
-    # Optimiser steps over which the KL weight rises linearly from kl_start to 1.
+    # Optimiser steps over which the KL weight rises from kl_start to 1.
     kl_anneal_steps: int = 500
+    # Shape of that rise: "linear", or "sigmoid" (centred on half of kl_anneal_steps).
+    kl_schedule: KlSchedule = "linear"
+    # "elbo" (the paper: negative ELBO, exact categorical KL) or "marginal" (the exact
+    # negative log-likelihood, summed over all latent values; q(z|x,y) is not trained).
+    objective: Objective = "elbo"
+    # Draws of z ~ q(z|x,y) per row and step for the ELBO's reconstruction term
+    # (straight-through Gumbel-softmax); 0 sums over all K_z ** N_K values exactly.
+    latent_samples: int = 1
+    # KL floor in nats per latent variable, on the batch mean (free bits); 0: none.
+    kl_floor: float = 0.0
+    # Weight of the mutual information I(x; z) under p(z|x), added to the objective.
+    mi_weight: float = 0.0
+    # Standard deviation of Gaussian noise on the teacher-forced previous action (scaled units).
+    input_noise: float = 0.0
+    # Held-out rows for the latent diagnostics at every validation (0: none).
+    diagnostics_rows: int = 256
     # Fraction of training snapshots given a conditioning agent (its true future as the plan),
     # so the Future Conditional Encoder is trained; evaluation uses none.
     conditioning_fraction: float = 0.5
@@ -63,6 +81,13 @@ class TrainConfig:
         for name in ("batch_rows", "max_epochs", "min_history_points", "frame_stride", "threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
+        if self.objective not in ("elbo", "marginal"):
+            raise ValueError(f"objective: {self.objective!r} is not 'elbo' or 'marginal'")
+        if self.kl_schedule not in ("linear", "sigmoid"):
+            raise ValueError(f"kl_schedule: {self.kl_schedule!r} is not 'linear' or 'sigmoid'")
+        for name in ("latent_samples", "kl_floor", "mi_weight", "input_noise", "diagnostics_rows"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must not be negative, got {getattr(self, name)}")
         if self.learning_rate <= 0 or self.grad_clip <= 0:
             raise ValueError("learning_rate and grad_clip must be positive")
 

@@ -35,6 +35,7 @@ from model.graph import GraphBatch, build_batch, feature_scale
 from model.network import NHumanModel
 from training import data as D
 from training.config import TrainConfig
+from training.diagnostics import latent_diagnostics
 
 CHECKPOINT_KIND = "nhuman-training-checkpoint"
 
@@ -145,17 +146,27 @@ def subset_rows(batches: Sequence[GraphBatch], max_rows: int, seed: int) -> list
 class _LossModule(nn.Module):
     """Makes `NHumanModel.loss` the forward, so DistributedDataParallel can wrap it."""
 
-    def __init__(self, model: NHumanModel) -> None:
+    def __init__(self, model: NHumanModel, cfg: TrainConfig) -> None:
         super().__init__()
         self.model = model
+        self.options = {
+            "objective": cfg.objective,
+            "latent_samples": cfg.latent_samples,
+            "kl_floor": cfg.kl_floor,
+            "mi_weight": cfg.mi_weight,
+            "input_noise": cfg.input_noise,
+        }
 
     def forward(self, inputs: tuple[torch.Tensor, ...], future: torch.Tensor, kl_weight: float) -> dict:
-        return self.model.loss(inputs, future, kl_weight)
+        return self.model.loss(inputs, future, kl_weight, **self.options)
 
 
 def kl_weight_at(cfg: TrainConfig, step: int) -> float:
     if cfg.kl_anneal_steps <= 0:
         return 1.0
+    if cfg.kl_schedule == "sigmoid":
+        rise = 1.0 / (1.0 + math.exp(-(step - cfg.kl_anneal_steps / 2) / (cfg.kl_anneal_steps / 10)))
+        return cfg.kl_start + (1.0 - cfg.kl_start) * rise
     return min(1.0, cfg.kl_start + (1.0 - cfg.kl_start) * step / cfg.kl_anneal_steps)
 
 
@@ -246,6 +257,7 @@ def train(
     val_snaps = training_snapshots(load_recordings(cfg, data_dir, "val"), cfg, model_cfg)
     train_batches = precompute(train_snaps, model_cfg, cfg.conditioning_fraction, cfg.seed)
     val_batches = chunks(subset_rows(precompute(val_snaps, model_cfg, 0.0, cfg.seed), cfg.max_val_rows, cfg.seed), 512)
+    diag_batches = val_batches
     val_batches = val_batches[rank::world]
 
     if ckpt is not None:
@@ -254,7 +266,7 @@ def train(
         model = NHumanModel(model_cfg)
         model.state_scale.copy_(state_scale_from(train_batches, model_cfg))
     model.train()
-    wrapped: nn.Module = _LossModule(model)
+    wrapped: nn.Module = _LossModule(model, cfg)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped, find_unused_parameters=True)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
@@ -293,7 +305,7 @@ def train(
         groups = groups[: len(groups) // world * world][rank::world]
         if cfg.max_steps_per_epoch > 0:
             groups = groups[: cfg.max_steps_per_epoch]
-        sums = np.zeros(4)  # loss, nll, kl, rows
+        sums = np.zeros(5)  # loss, nll (enumerated z only), kl, rows, mi
         bar = tqdm(groups, desc=f"epoch {epoch}", unit="step", disable=not progress or rank != 0, mininterval=2.0)
         t0 = time.monotonic()
         out_of_time = False
@@ -306,14 +318,17 @@ def train(
             optimizer.zero_grad(set_to_none=True)
             out["loss"].backward()
             out = {k: float(v.detach()) for k, v in out.items()}
+            out.setdefault("nll", math.nan)
             grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
             optimizer.step()
             scheduler.step()
             state["step"] += 1
             n = batch.num_rows
-            sums += [out["loss"] * n, out["nll"] * n, out["kl"] * n, n]
+            sums += [out["loss"] * n, out["nll"] * n, out["kl"] * n, n, out["mi"] * n]
             rate = (i + 1) / max(time.monotonic() - t0, 1e-9)
-            bar.set_postfix(loss=f"{out['loss']:.3f}", nll=f"{out['nll']:.3f}", steps_s=f"{rate:.2f}")
+            bar.set_postfix(
+                loss=f"{out['loss']:.3f}", kl=f"{out['kl']:.3f}", mi=f"{out['mi']:.3f}", steps_s=f"{rate:.2f}"
+            )
             if rank == 0 and state["step"] % 10 == 0:
                 log_event(
                     log_path,
@@ -324,6 +339,7 @@ def train(
                         "loss": out["loss"],
                         "nll": out["nll"],
                         "kl": out["kl"],
+                        "mi": out["mi"],
                         "kl_weight": kl_w,
                         "grad_norm": grad_norm,
                         "lr": scheduler.get_last_lr()[0],
@@ -344,6 +360,9 @@ def train(
         val_total, val_count = nll_sums(model, val_batches)
         val_total, val_count = _all_sum([val_total, float(val_count)], world)
         val_nll = val_total / max(val_count, 1.0)
+        latent = None
+        if rank == 0 and cfg.diagnostics_rows > 0:
+            latent = latent_diagnostics(model, diag_batches, max_rows=cfg.diagnostics_rows, seed=cfg.seed)
         state["epoch"] = epoch + 1
         state["wall_s"] = wall_before + time.monotonic() - started
         improved = val_nll < state["best_val_nll"]
@@ -360,7 +379,9 @@ def train(
             "train_loss": train_sums[0] / rows,
             "train_nll": train_sums[1] / rows,
             "train_kl": train_sums[2] / rows,
+            "train_mi": train_sums[4] / rows,
             "val_nll": val_nll,
+            "latent": latent,
             "steps": len(groups),
             "steps_per_s": len(groups) / max(time.monotonic() - t0, 1e-9),
             "wall_s": state["wall_s"],
@@ -374,9 +395,15 @@ def train(
                 save_checkpoint(out_dir / "best.pt", model, optimizer, **extra)
             plot_curves(log_path, out_dir / "curves.png")
             if progress:
+                diag = (
+                    f" | KL {latent['kl_per_variable']} MI {latent['mi_p']:.2f} values {latent['values_with_mass']}"
+                    f" spread {latent['mode_spread']:.2f} m R2 {latent['endpoint_r2']:.2f}"
+                    if latent
+                    else ""
+                )
                 tqdm.write(
                     f"epoch {epoch}: train loss {record['train_loss']:.3f} val nll {val_nll:.3f}"
-                    f"{' (best)' if improved else ''} [{state['wall_s']:.0f} s]"
+                    f"{' (best)' if improved else ''} [{state['wall_s']:.0f} s]{diag}"
                 )
         if out_of_time:
             break
