@@ -339,7 +339,9 @@ class NodeModel(nn.Module):
         xz = torch.cat([x, code], dim=-1)  # (B, X + Z)
         gates_const = torch.addmm(self.decoder_input.bias.unsqueeze(1), self.decoder_input.weight, xz.t())
         h = torch.addmm(self.decoder_init.bias.unsqueeze(1), self.decoder_init.weight, xz.t())  # (H, B)
-        return self._teacher_forced(gates_const * self.gate_scale, h, start_action, target, velocity_scale, 1, input_noise)
+        return self._teacher_forced(
+            gates_const * self.gate_scale, h, start_action, target, velocity_scale, 1, input_noise
+        )
 
     def _teacher_forced(
         self,

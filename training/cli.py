@@ -113,6 +113,31 @@ def _add_ablate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-rows", type=int, default=256)
 
 
+def _add_latent_study(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("latent-study", help="the latent remedies on one split, same budget, scored on validation")
+    p.add_argument("--data", required=True, help="eth_ucy/ data directory")
+    p.add_argument("--runs", default="runs/latent", help="folder for the variants' runs")
+    p.add_argument("--out", required=True, help="folder for latent.json and latent.md")
+    p.add_argument("--split", default="eth")
+    p.add_argument("--minutes", type=float, default=6.0, help="training budget per variant")
+    p.add_argument("--workers", type=int, default=2, help="variants trained at once (one thread each)")
+    p.add_argument("--stride", type=int, default=2, help="every k-th validation frame is scored")
+    p.add_argument("--only", default="", help="comma-separated variant names or slugs (default: all)")
+    p.add_argument("--report", action="store_true", help="only rebuild the table from finished variants")
+
+
+def _add_train_all(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-all", help="every shipped model (5 ETH/UCY splits, NBA), to convergence, two at a time")
+    p.add_argument("--eth-ucy", help="eth_ucy/ data directory")
+    p.add_argument("--nba", help="NBA array folder")
+    p.add_argument("--runs", default="runs", help="folder of the runs (<runs>/<split>/, <runs>/nba/)")
+    p.add_argument("--only", default="", help="comma-separated runs (eth,hotel,univ,zara1,zara2,nba)")
+    p.add_argument("--patience", type=int, default=8, help="epochs without a better validation NLL")
+    p.add_argument("--minutes", type=float, default=25.0, help="budget per run")
+    p.add_argument("--workers", type=int, default=2, help="runs at once (one thread each)")
+    p.add_argument("--seed", type=int, default=0)
+
+
 def _add_render(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("render", help="a held-out scene's sampled futures coloured by latent value, to PNG")
     p.add_argument("--checkpoint", required=True)
@@ -196,7 +221,42 @@ def main(argv: list[str] | None = None) -> int:
     _add_reexport(sub)
     _add_ablate(sub)
     _add_render(sub)
+    _add_latent_study(sub)
+    _add_train_all(sub)
     args = parser.parse_args(argv)
+    if args.command == "train-all":
+        from training.train_all import train_all
+
+        only = [s for s in args.only.split(",") if s]
+        train_all(
+            args.eth_ucy,
+            args.nba,
+            args.runs,
+            only=only,
+            patience=args.patience,
+            minutes=args.minutes,
+            workers=args.workers,
+            seed=args.seed,
+        )
+        return 0
+    if args.command == "latent-study":
+        from training.latent_study import report, study
+
+        if args.report:
+            report(args.runs, args.out, split=args.split, minutes=args.minutes)
+        else:
+            only = [s for s in args.only.split(",") if s]
+            study(
+                args.data,
+                args.runs,
+                args.out,
+                split=args.split,
+                minutes=args.minutes,
+                workers=args.workers,
+                stride=args.stride,
+                only=only,
+            )
+        return 0
 
     if args.command == "train":
         from training.train import default_model_config, train

@@ -71,8 +71,14 @@ def latent_diagnostics(
     latent = torch.arange(z).repeat(b)
     horizon = batch.future.shape[1]
     actions = model._decode_all(
-        x, row_type, rows, latent, inputs[0][:, -1, 2:4][rows], x.new_zeros(b * z, horizon),
-        x.new_zeros(b * z, horizon, 2), True,
+        x,
+        row_type,
+        rows,
+        latent,
+        inputs[0][:, -1, 2:4][rows],
+        x.new_zeros(b * z, horizon),
+        x.new_zeros(b * z, horizon, 2),
+        True,
     )
     ends = model._to_positions(actions)[:, -1].view(b, z, 2)  # (B, Z, 2)
     centre = (p.unsqueeze(-1) * ends).sum(dim=1, keepdim=True)

@@ -296,7 +296,8 @@ def train(
         )
 
     stop_reason = "max_epochs"
-    deadline = started + cfg.max_minutes * 60 if cfg.max_minutes > 0 else math.inf
+    # The budget covers the whole run: a resumed run gets what its earlier part left.
+    deadline = started + cfg.max_minutes * 60 - wall_before if cfg.max_minutes > 0 else math.inf
     while state["epoch"] < cfg.max_epochs:
         epoch = state["epoch"]
         rng = np.random.default_rng([cfg.seed, epoch])
@@ -337,7 +338,7 @@ def train(
                         "epoch": epoch,
                         "step": state["step"],
                         "loss": out["loss"],
-                        "nll": out["nll"],
+                        "nll": _finite(out["nll"]),
                         "kl": out["kl"],
                         "mi": out["mi"],
                         "kl_weight": kl_w,
@@ -377,7 +378,7 @@ def train(
             "epoch": epoch,
             "step": state["step"],
             "train_loss": train_sums[0] / rows,
-            "train_nll": train_sums[1] / rows,
+            "train_nll": _finite(train_sums[1] / rows),
             "train_kl": train_sums[2] / rows,
             "train_mi": train_sums[4] / rows,
             "val_nll": val_nll,
@@ -426,6 +427,11 @@ def train(
     return summary
 
 
+def _finite(value: float) -> float | None:
+    """JSON has no NaN: the training NLL is only known when z is enumerated."""
+    return value if math.isfinite(value) else None
+
+
 def log_event(path: Path, record: dict[str, Any]) -> None:
     with path.open("a") as f:
         f.write(json.dumps({"time": time.time(), **record}) + "\n")
@@ -436,29 +442,44 @@ def read_log(path: str | Path) -> list[dict[str, Any]]:
 
 
 def plot_curves(log_path: Path, png_path: Path) -> None:
-    """Training loss per logged step and validation NLL per epoch, to PNG (Agg)."""
+    """Training loss per logged step, validation NLL and the latent diagnostics per epoch, to PNG (Agg)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def values(records: list[dict], key: str) -> list[float]:
+        return [math.nan if r.get(key) is None else r[key] for r in records]
+
     records = read_log(log_path)
     steps = [r for r in records if r.get("kind") == "step"]
     epochs = [r for r in records if r.get("kind") == "epoch"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     if steps:
-        axes[0].plot([r["step"] for r in steps], [r["loss"] for r in steps], label="loss (-ELBO)", lw=0.8)
-        axes[0].plot([r["step"] for r in steps], [r["nll"] for r in steps], label="exact NLL", lw=0.8)
+        axes[0].plot([r["step"] for r in steps], values(steps, "loss"), label="training loss", lw=0.8)
+        if any(r.get("nll") is not None for r in steps):
+            axes[0].plot([r["step"] for r in steps], values(steps, "nll"), label="exact NLL", lw=0.8)
         axes[0].legend()
     axes[0].set_xlabel("step")
     axes[0].set_ylabel("nats per row")
     axes[0].set_title("training")
     if epochs:
-        axes[1].plot([r["step"] for r in epochs], [r["train_nll"] for r in epochs], "o-", label="train NLL")
-        axes[1].plot([r["step"] for r in epochs], [r["val_nll"] for r in epochs], "s-", label="validation NLL")
+        x = [r["step"] for r in epochs]
+        if any(r.get("train_nll") is not None for r in epochs):
+            axes[1].plot(x, values(epochs, "train_nll"), "o-", label="train NLL")
+        axes[1].plot(x, values(epochs, "val_nll"), "s-", label="validation NLL (exact)")
         axes[1].legend()
+        latent = [r for r in epochs if r.get("latent")]
+        if latent:
+            lx = [r["step"] for r in latent]
+            axes[2].plot(lx, [sum(r["latent"]["kl_per_variable"]) for r in latent], "o-", label="KL (nats)")
+            axes[2].plot(lx, [r["latent"]["mi_p"] for r in latent], "s-", label="I(x;z) under p (nats)")
+            axes[2].plot(lx, [r["latent"]["endpoint_r2"] for r in latent], "^-", label="endpoint R² of z")
+            axes[2].legend()
     axes[1].set_xlabel("step")
     axes[1].set_title("per epoch")
+    axes[2].set_xlabel("step")
+    axes[2].set_title("latent, validation")
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)

@@ -1,0 +1,68 @@
+"""Train every shipped model: the five ETH/UCY leave-one-out splits and NBA, two at a time.
+
+    python -m training train-all --eth-ucy DATA/eth_ucy --nba DATA/nba/cle_starters_5hz --runs runs
+
+Each run trains on one thread until its validation NLL stops improving (``--patience``
+epochs) or its budget (``--minutes``) is spent; ``--workers`` runs go at once. A finished
+run (its log ends with an "end" record) is skipped; an interrupted one resumes from its
+``last.pt``. Settings beyond the defaults are the ones below, the same for every run.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from pathlib import Path
+
+from training.config import TrainConfig
+from training.train import default_model_config, read_log, train
+
+SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
+
+
+def run_config(name: str, patience: int, minutes: float, seed: int) -> TrainConfig:
+    base = TrainConfig(patience=patience, max_minutes=minutes, seed=seed, max_epochs=1000)
+    if name == "nba":
+        return base.replace(dataset="nba", rotation_augmentation=False, frame_stride=5)
+    return base.replace(split=name)
+
+
+def finished(run_dir: Path) -> bool:
+    log = run_dir / "metrics.jsonl"
+    return log.is_file() and any(r.get("kind") == "end" for r in read_log(log))
+
+
+def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed: int) -> dict:
+    out = Path(runs) / name
+    if finished(out):
+        return {"run": name, "skipped": "finished"}
+    cfg = run_config(name, patience, minutes, seed)
+    last = out / "last.pt"
+    summary = train(
+        cfg, data, out, model_cfg=default_model_config(cfg), resume=last if last.is_file() else None, progress=False
+    )
+    print(json.dumps({"run": name, **summary}), flush=True)
+    return {"run": name, **summary}
+
+
+def train_all(
+    eth_ucy: str | None,
+    nba: str | None,
+    runs: str,
+    *,
+    only: list[str] | None = None,
+    patience: int = 8,
+    minutes: float = 25.0,
+    workers: int = 2,
+    seed: int = 0,
+) -> list[dict]:
+    jobs = []
+    if eth_ucy:
+        jobs += [(s, eth_ucy) for s in SPLITS]
+    if nba:
+        jobs.append(("nba", nba))
+    jobs = [(n, d, runs, patience, minutes, seed) for n, d in jobs if not only or n in only]
+    if workers > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            return pool.starmap(run_one, jobs, chunksize=1)
+    return [run_one(*j) for j in jobs]
