@@ -166,3 +166,18 @@ def test_the_fork_check_fails_on_a_collapsed_training():
     model = _train_on_fork(TrainConfig(kl_floor=0.0, **FORK_SCHEDULE))
     report = fork_report(model, fork_batch(128, SMALL, 2)[0])
     assert min(report["mass_left"], report["mass_right"]) < 0.3, report
+
+
+def test_latent_r2_through_the_predictor_is_a_share_for_each_evaluated_agent():
+    from pathlib import Path
+
+    from model.inference import ScenePredictor
+    from training import data as D
+    from training.evaluate import evaluation_snapshots, latent_r2
+
+    model, _ = _model()
+    eth = Path(__file__).parent / "data" / "eth_ucy"
+    snaps = evaluation_snapshots(D.load_eth_ucy(eth, "eth", "test"), SMALL)
+    out = latent_r2(ScenePredictor(model.eval(), SMALL), snaps, samples=40, max_snapshots=3)
+    assert 0.0 <= out["latent_endpoint_r2"] <= 1.0
+    assert 0.0 <= out["latent_endpoint_r2_chance"] <= 1.0

@@ -31,7 +31,7 @@ from training import data as D
 from training import metrics as M
 from training.train import load_checkpoint, read_log
 
-# Published best-of-20 ADE/FDE (metres) on the same protocol, as quoted in issue 3.
+# Published best-of-20 ADE/FDE (metres) on the same protocol, as the papers (and the leak-fixed rerun) report them.
 PUBLISHED = {
     "Trajectron++ (published; velocities leak the future)": {"average": (0.19, 0.41)},
     "Trajectron++ (leak fixed)": {
@@ -110,13 +110,43 @@ def displacement_metrics(
     }
 
 
+def latent_r2(
+    predictor: ScenePredictor,
+    snaps: Sequence[D.Snapshot],
+    *,
+    samples: int = 200,
+    max_snapshots: int = 100,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Through the service's predictor: the share of the variance of each evaluated agent's
+    ``samples`` sampled endpoints explained by their latent values (one-way R²), averaged over
+    the agents of up to ``max_snapshots`` evenly spaced snapshots; ``chance``: labels shuffled."""
+    from training.diagnostics import one_way_r2
+
+    pick = np.unique(np.linspace(0, len(snaps) - 1, min(max_snapshots, len(snaps))).astype(int))
+    rng = np.random.default_rng([seed, 9])
+    r2, chance = [], []
+    for i in pick:
+        snap = snaps[i]
+        [answer] = predictor.predict([Request(snap.scene, num_samples=samples, seed=seed + int(i))])
+        by_id = {p.agent_id: p for p in answer.predictions}
+        for a in _targets(snap):
+            pred = by_id[snap.scene.agents[a].id]
+            ends, labels = np.asarray(pred.samples)[:, -1], np.asarray(pred.latent)
+            r2.append(one_way_r2(ends, labels))
+            chance.append(one_way_r2(ends, rng.permutation(labels)))
+    return {"latent_endpoint_r2": float(np.mean(r2)), "latent_endpoint_r2_chance": float(np.mean(chance))}
+
+
 def model_errors(
     network: NHumanModel, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
 ) -> dict[str, float]:
     """Best-of-N and most-likely ADE/FDE and the exact NLL of one model on snapshots."""
     config = network.config
     network.eval()
-    result = displacement_metrics(ScenePredictor(network, config), snaps, samples=samples, seed=seed, chunk=chunk)
+    predictor = ScenePredictor(network, config)
+    result = displacement_metrics(predictor, snaps, samples=samples, seed=seed, chunk=chunk)
+    result.update(latent_r2(predictor, snaps, seed=seed))
     nll = []
     for start in range(0, len(snaps), chunk):
         part = snaps[start : start + chunk]
@@ -229,7 +259,7 @@ def markdown_table(results: dict[str, Any]) -> str:
         "# ETH/UCY leave-one-scene-out: ADE / FDE (metres)\n\n",
         "8 observed positions (3.2 s, present included), 12 predicted (4.8 s); agents with the full window only; ",
         "trained on the four other scenes. Produced by `python -m training evaluate`; published numbers are as ",
-        "quoted in issue 3, not rerun here.\n\n",
+        "quoted from their papers (Trajectron++ leak-fixed: as rerun by later work), not rerun here.\n\n",
         "## Best of 20 samples\n\n",
         header,
         rule,
@@ -249,20 +279,25 @@ def markdown_table(results: dict[str, Any]) -> str:
         lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
     lines += [
         "\n## Exact NLL of the true future positions (nats per agent, lower is better) and counts\n\n",
-        "| scene | NLL | evaluated agent-times | training wall time (s) | epochs run | stopped by | best epoch |\n",
-        "|---|---|---|---|---|---|---|\n",
+        "Latent R²: share of the variance of an agent's 200 sampled endpoints explained by the latent value "
+        "(mean over the agents of up to 100 evenly spaced snapshots; chance: labels shuffled).\n\n",
+        "| scene | NLL | latent R² (chance) | evaluated agent-times | training wall time (s) | epochs run | "
+        "stopped by | best epoch |\n",
+        "|---|---|---|---|---|---|---|---|\n",
     ]
     for s in scenes:
         r = results[s]
         if "model" in r:
             t = r["training"]
             wall = t.get("run_wall_s", t.get("wall_s")) or 0
+            r2 = r["model"].get("latent_endpoint_r2")
+            r2_cell = f"{r2:.2f} ({r['model']['latent_endpoint_r2_chance']:.2f})" if r2 is not None else "–"
             lines.append(
-                f"| {s} | {r['model']['nll']:.2f} | {r['model']['count']} | {wall:.0f} | "
+                f"| {s} | {r['model']['nll']:.2f} | {r2_cell} | {r['model']['count']} | {wall:.0f} | "
                 f"{t.get('run_epochs', '')} | {t.get('stop_reason', '')} | {t.get('epoch')} |\n"
             )
         else:
-            lines.append(f"| {s} | not trained | {r['baselines']['linear']['count']} | – | – | – | – |\n")
+            lines.append(f"| {s} | not trained | – | {r['baselines']['linear']['count']} | – | – | – | – |\n")
     return "".join(lines)
 
 

@@ -27,9 +27,9 @@ from training import data as D
 from training.config import TrainConfig
 from training.diagnostics import latent_diagnostics
 from training.evaluate import baseline_errors, displacement_metrics, evaluation_snapshots
-from training.train import load_checkpoint, train
+from training.train import default_model_config, load_checkpoint, train
 
-# Variant name -> TrainConfig changes from the defaults.
+# Variant name -> TrainConfig changes from the defaults ("model": ModelConfig changes).
 VARIANTS: dict[str, dict[str, Any]] = {
     "enumerated z (exact ELBO)": {"latent_samples": 0},
     "sampled z": {},
@@ -39,6 +39,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "sampled z + input noise 0.5": {"input_noise": 0.5},
     "exact marginal likelihood": {"objective": "marginal"},
     "sampled z + KL floor + MI + input noise": {"kl_floor": 0.07, "mi_weight": 1.0, "input_noise": 0.5},
+    "sampled z + input noise 0.25": {"input_noise": 0.25},
+    "sampled z + KL floor 0.5": {"kl_floor": 0.5},
+    "sampled z + input noise 0.5 + KL floor 0.07": {"input_noise": 0.5, "kl_floor": 0.07},
+    "sampled z + KL floor 0.07, N_GMM=2 (beyond the paper)": {"kl_floor": 0.07, "model": {"mixture_components": 2}},
 }
 
 
@@ -69,8 +73,10 @@ def score(checkpoint: Path, data_dir: str | Path, split: str, *, stride: int, se
 def run_variant(name: str, data_dir: str, runs_dir: str, split: str, minutes: float, seed: int, stride: int) -> None:
     torch.set_num_threads(1)
     out = Path(runs_dir) / slug(name)
-    cfg = TrainConfig(split=split, seed=seed, max_minutes=minutes, patience=1000, **VARIANTS[name])
-    summary = train(cfg, data_dir, out, progress=False)
+    changes = dict(VARIANTS[name])
+    model_changes = changes.pop("model", {})
+    cfg = TrainConfig(split=split, seed=seed, max_minutes=minutes, patience=1000, **changes)
+    summary = train(cfg, data_dir, out, model_cfg=default_model_config(cfg, **model_changes), progress=False)
     result = {"variant": name, "changes": VARIANTS[name], "summary": summary}
     result.update(score(out / "best.pt", data_dir, split, stride=stride, seed=seed))
     (out / "study.json").write_text(json.dumps(result, indent=1) + "\n")
