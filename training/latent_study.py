@@ -29,7 +29,18 @@ from training.diagnostics import latent_diagnostics
 from training.evaluate import baseline_errors, displacement_metrics, evaluation_snapshots
 from training.train import default_model_config, load_checkpoint, train
 
-# Variant name -> TrainConfig changes from the defaults ("model": ModelConfig changes).
+# Every variant starts from the remedy-free setting below, whatever the defaults are.
+PLAIN: dict[str, Any] = {
+    "objective": "elbo",
+    "latent_samples": 1,
+    "kl_floor": 0.0,
+    "mi_weight": 0.0,
+    "input_noise": 0.0,
+    "kl_schedule": "linear",
+    "kl_anneal_steps": 500,
+}
+
+# Variant name -> changes from PLAIN ("model": ModelConfig changes from the paper's).
 VARIANTS: dict[str, dict[str, Any]] = {
     "enumerated z (exact ELBO)": {"latent_samples": 0},
     "sampled z": {},
@@ -73,7 +84,7 @@ def score(checkpoint: Path, data_dir: str | Path, split: str, *, stride: int, se
 def run_variant(name: str, data_dir: str, runs_dir: str, split: str, minutes: float, seed: int, stride: int) -> None:
     torch.set_num_threads(1)
     out = Path(runs_dir) / slug(name)
-    changes = dict(VARIANTS[name])
+    changes = {**PLAIN, **VARIANTS[name]}
     model_changes = changes.pop("model", {})
     cfg = TrainConfig(split=split, seed=seed, max_minutes=minutes, patience=1000, **changes)
     summary = train(cfg, data_dir, out, model_cfg=default_model_config(cfg, **model_changes), progress=False)
@@ -133,8 +144,11 @@ def report(runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: fl
     ]
     for r in rows:
         lat, val, cv = r["latent"], r["val"], r["constant_velocity"]
+        changes = {**PLAIN, **{k: v for k, v in r["changes"].items() if k != "model"}}
+        is_default = TrainConfig(**changes) == TrainConfig() and not r["changes"].get("model")
+        name = f"**{r['variant']} (default)**" if is_default else r["variant"]
         lines.append(
-            f"| {r['variant']} | {r['steps']} | {r['best_val_nll']:.2f} | {lat['kl_per_variable']} | "
+            f"| {name} | {r['steps']} | {r['best_val_nll']:.2f} | {lat['kl_per_variable']} | "
             f"{lat['mi_p']:.2f} | {lat['values_with_mass']} | {lat['mode_spread']:.2f} | "
             f"{lat['endpoint_r2']:.2f} ({lat['r2_chance']:.2f}) | "
             f"{val['ade_best_of_20']:.3f} / {val['fde_best_of_20']:.3f} | "
