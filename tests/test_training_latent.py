@@ -162,8 +162,8 @@ def test_default_training_puts_each_branch_of_a_fork_on_its_own_latent_values():
 
 
 def test_the_fork_check_fails_on_a_collapsed_training():
-    """Without the KL floor the latent collapses on this fork (the mixture takes the modes)."""
-    model = _train_on_fork(TrainConfig(kl_floor=0.0, **FORK_SCHEDULE))
+    """Without the remedies the latent collapses on this fork (the mixture takes the modes)."""
+    model = _train_on_fork(TrainConfig(kl_floor=0.0, input_noise=0.0, **FORK_SCHEDULE))
     report = fork_report(model, fork_batch(128, SMALL, 2)[0])
     assert min(report["mass_left"], report["mass_right"]) < 0.3, report
 

@@ -51,12 +51,14 @@ class TrainConfig:
     # Draws of z ~ q(z|x,y) per row and step for the ELBO's reconstruction term
     # (straight-through Gumbel-softmax); 0 sums over all K_z ** N_K values exactly.
     latent_samples: int = 1
-    # KL floor in nats per latent variable, on the batch mean (free bits); 0: none.
-    kl_floor: float = 0.0
+    # KL floor in nats per latent variable, on the batch mean (free bits); 0: none. With the
+    # input noise below, the default keeps the latent carrying the modes (training/results/latent.md).
+    kl_floor: float = 0.07
     # Weight of the mutual information I(x; z) under p(z|x), added to the objective.
     mi_weight: float = 0.0
-    # Standard deviation of Gaussian noise on the teacher-forced previous action (scaled units).
-    input_noise: float = 0.0
+    # Standard deviation of Gaussian noise on the teacher-forced previous action (scaled units):
+    # the decoder cannot lean on its own last step alone, so z has to carry the mode.
+    input_noise: float = 0.5
     # Held-out rows for the latent diagnostics at every validation (0: none).
     diagnostics_rows: int = 256
     # Fraction of training snapshots given a conditioning agent (its true future as the plan),
