@@ -202,3 +202,14 @@ def test_max_steps_stops_mid_epoch_and_is_reported(tmp_path):
     summary = train(cfg, ETH, tmp_path / "run", model_cfg=TINY_CFG, progress=False)
     assert summary["stop_reason"] == "max_steps"
     assert summary["steps"] == 2 and summary["epochs"] == 1
+
+
+def test_train_all_trains_a_split_once_and_skips_it_when_finished(tmp_path):
+    from training.train_all import finished, train_all
+
+    runs = tmp_path / "runs"
+    first = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.02, workers=1)
+    assert first[0]["run"] == "eth" and first[0]["stop_reason"] in ("max_minutes", "early_stopping", "max_epochs")
+    assert finished(runs / "eth") and (runs / "eth" / "best.pt").is_file()
+    again = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.02, workers=1)
+    assert again == [{"run": "eth", "skipped": "finished"}]

@@ -51,16 +51,16 @@ def train_all(
     runs: str,
     *,
     only: list[str] | None = None,
-    patience: int = 8,
+    patience: int = 10,
     minutes: float = 25.0,
     workers: int = 2,
     seed: int = 0,
 ) -> list[dict]:
     jobs = []
+    if nba:  # the longest run first, so that the others fill the second core around it
+        jobs.append(("nba", nba))
     if eth_ucy:
         jobs += [(s, eth_ucy) for s in SPLITS]
-    if nba:
-        jobs.append(("nba", nba))
     jobs = [(n, d, runs, patience, minutes, seed) for n, d in jobs if not only or n in only]
     if workers > 1 and len(jobs) > 1:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
