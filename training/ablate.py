@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from model.network import NHumanModel, parameter_count
@@ -46,6 +48,21 @@ def _key(changes: dict[str, Any]) -> str:
     return json.dumps(changes, sort_keys=True)
 
 
+def _train_variant(
+    data_dir: str, runs_dir: str, key: str, seed: int, base: TrainConfig, minutes: float, steps: int
+) -> tuple[str, int, dict[str, Any]]:
+    torch.set_num_threads(1)
+    changes = json.loads(key)
+    model_cfg = default_model_config(base, **changes)
+    cfg = base.replace(seed=seed, max_minutes=minutes, max_steps=steps)
+    run = Path(runs_dir) / f"{hashlib.sha1(key.encode()).hexdigest()[:10]}_seed{seed}"
+    summary = train(cfg, data_dir, run, model_cfg=model_cfg, progress=False)
+    torch.manual_seed(0)
+    summary["parameters"] = parameter_count(NHumanModel(model_cfg))
+    summary["changes"] = changes
+    return key, seed, summary
+
+
 def ablate(
     data_dir: str | Path,
     out_dir: str | Path,
@@ -56,55 +73,96 @@ def ablate(
     seeds: list[int],
     base: TrainConfig,
     only: list[str] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Train every variant (identical changes are trained once) and tabulate."""
+    """Train every variant and seed (identical changes are trained once; ``workers`` at a time,
+    one thread each) and tabulate; the tables are rewritten after every finished run."""
     out_dir, runs_dir = Path(out_dir), Path(runs_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     results_path = out_dir / "ablations.json"
     results: dict[str, Any] = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    trained: dict[str, dict[str, Any]] = {}
-    for name, (group, changes, paper) in VARIANTS.items():
-        if only and group not in only and name not in only:
-            continue
-        key = _key(changes)
-        for seed in seeds:
-            cache = f"{key}|{seed}"
-            if cache not in trained:
-                model_cfg = default_model_config(base, **changes)
-                cfg = base.replace(seed=seed, max_minutes=minutes, max_steps=steps)
-                run = runs_dir / f"{hashlib.sha1(key.encode()).hexdigest()[:10]}_seed{seed}"
-                summary = train(cfg, data_dir, run, model_cfg=model_cfg, progress=False)
-                torch.manual_seed(0)
-                summary["parameters"] = parameter_count(NHumanModel(model_cfg))
-                summary["changes"] = changes
-                trained[cache] = summary
-            entry = results.setdefault(name, {"group": group, "changes": changes, "paper_val_nll": paper, "runs": {}})
-            entry["runs"][str(seed)] = trained[cache]
+    chosen = {n: v for n, v in VARIANTS.items() if not only or v[0] in only or n in only}
+    tasks = sorted({(_key(changes), seed) for _, changes, _ in chosen.values() for seed in seeds})
+    args = [(str(data_dir), str(runs_dir), key, seed, base, minutes, steps) for key, seed in tasks]
+
+    def record(key: str, seed: int, summary: dict[str, Any]) -> None:
+        for name, (group, changes, paper) in chosen.items():
+            if _key(changes) == key:
+                entry = results.setdefault(
+                    name, {"group": group, "changes": changes, "paper_val_nll": paper, "runs": {}}
+                )
+                entry["runs"][str(seed)] = summary
         results_path.write_text(json.dumps(results, indent=1) + "\n")
         (out_dir / "ablations.md").write_text(markdown(results, minutes, base.replace(max_steps=steps)))
+
+    if workers > 1 and len(args) > 1:
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            for done in pool.imap_unordered(_train_star, args):
+                record(*done)
+    else:
+        for a in args:
+            record(*_train_variant(*a))
     return results
 
 
+def _train_star(args: tuple) -> tuple[str, int, dict[str, Any]]:
+    return _train_variant(*args)
+
+
+def _order_verdict(
+    ours: float, ours_default: float, spread: float, paper: float | None, paper_default: float | None
+) -> str:
+    """Does this row sit on the same side of its group's default as in the paper (lower NLL is better)?"""
+    if paper is None or paper_default is None or paper == paper_default:
+        return "–"
+    diff = ours - ours_default
+    if abs(diff) <= spread:
+        return "within noise"
+    return "holds" if (diff > 0) == (paper > paper_default) else "reversed"
+
+
 def markdown(results: dict[str, Any], minutes: float, base: TrainConfig) -> str:
+    budget = (
+        f"the same {base.max_steps} optimiser steps"
+        if base.max_steps > 0
+        else f"training until the validation NLL stops improving ({base.patience} epochs of patience)"
+    )
     lines = [
         "# Ablations (NBA validation games)\n\n",
-        f"Every variant: same seed(s), the same {base.max_steps} optimiser steps of about {base.batch_rows} rows "
-        f"(with a {minutes:g}-minute cap per variant: see 'stopped by') on the 5 NBA training games ",
-        f"(every {base.frame_stride}th frame), 1 CPU thread, everything else at the defaults; score = best exact ",
-        f"validation NLL (nats per row, {base.max_val_rows} fixed validation rows) of the future positions at 5 Hz. ",
-        "The paper's numbers are on its own 25 Hz data with its own budget, so only the ORDER within a group is ",
-        "comparable, not the values. Rerun: `python -m training ablate` (see training/ablate.py).\n\n",
-        "| group | variant | ours: val NLL (mean over seeds) | epochs | stopped by | wall (s) | parameters "
-        "| paper: val NLL |\n",
-        "|---|---|---|---|---|---|---|---|\n",
+        f"Every variant: {budget} of about {base.batch_rows} rows, with a {minutes:g}-minute cap per run (see "
+        f"'stopped by'), on the 5 NBA training games (every {base.frame_stride}th frame), 1 CPU thread, everything "
+        f"else at the defaults; score = best exact validation NLL (nats per row, {base.max_val_rows} fixed validation "
+        "rows) of the future positions at 5 Hz, mean +- standard deviation over the seeds. The paper's numbers are on "
+        "its own 25 Hz data with its own budget, so only the ORDER within a group is comparable: 'order' says whether "
+        "the row sits on the same side of its group's default as in the paper, or within one standard deviation of "
+        "it. Rerun: `python -m training ablate` (see training/ablate.py).\n\n",
+        "| group | variant | ours: val NLL | seeds | epochs | stopped by | wall (s) | parameters | paper: val NLL "
+        "| order |\n",
+        "|---|---|---|---|---|---|---|---|---|---|\n",
     ]
+    stats = {}
+    for name, entry in results.items():
+        values = np.array([r["best_val_nll"] for r in entry["runs"].values()])
+        stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
+    defaults = {e["group"]: n for n, e in results.items() if "(default)" in n}
     for name, entry in results.items():
         runs = list(entry["runs"].values())
-        nll = sum(r["best_val_nll"] for r in runs) / len(runs)
+        mean, std = stats[name]
+        default = defaults.get(entry["group"])
+        verdict = "–"
+        if default and default != name:
+            spread = max(std, stats[default][1])
+            verdict = _order_verdict(
+                mean, stats[default][0], spread, entry["paper_val_nll"], results[default]["paper_val_nll"]
+            )
         epochs = "/".join(str(r["epochs"]) for r in runs)
+        spread_text = f" +- {std:.2f}" if len(runs) > 1 else ""
         paper = "–" if entry["paper_val_nll"] is None else f"{entry['paper_val_nll']:.2f}"
         params = runs[0].get("parameters", "")
-        stop = "/".join(str(r.get("stop_reason", "")) for r in runs)
+        stop = "/".join(sorted({str(r.get("stop_reason", "")) for r in runs}))
         wall = "/".join(f"{r.get('wall_s', 0):.0f}" for r in runs)
-        lines.append(f"| {entry['group']} | {name} | {nll:.2f} | {epochs} | {stop} | {wall} | {params} | {paper} |\n")
+        lines.append(
+            f"| {entry['group']} | {name} | {mean:.2f}{spread_text} | {len(runs)} | {epochs} | {stop} | {wall} | "
+            f"{params} | {paper} | {verdict} |\n"
+        )
     return "".join(lines)

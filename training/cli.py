@@ -104,7 +104,11 @@ def _add_ablate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="NBA array folder")
     p.add_argument("--out", required=True, help="folder for ablations.json and ablations.md")
     p.add_argument("--runs", default="runs/ablations", help="folder for the variants' runs")
-    p.add_argument("--steps", type=int, default=120, help="optimiser steps per variant (the same for all)")
+    p.add_argument(
+        "--steps", type=int, default=120, help="optimiser steps per variant (the same for all); 0: until a plateau"
+    )
+    p.add_argument("--patience", type=int, default=5, help="with --steps 0: epochs without a better validation NLL")
+    p.add_argument("--workers", type=int, default=1, help="runs at once (one thread each)")
     p.add_argument("--minutes", type=float, default=5.0, help="wall-clock cap per variant")
     p.add_argument("--seeds", default="0", help="comma-separated seeds")
     p.add_argument("--only", default="", help="comma-separated groups or variant names (default: all)")
@@ -325,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             batch_rows=args.batch_rows,
             learning_rate=3e-3,
             kl_anneal_steps=100,
-            patience=1000,
+            patience=args.patience if args.steps == 0 else 1000,
         )
         ablate(
             args.data,
@@ -336,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
             seeds=[int(s) for s in args.seeds.split(",")],
             base=base,
             only=[s for s in args.only.split(",") if s] or None,
+            workers=args.workers,
         )
         return 0
     if args.command == "render":
