@@ -157,7 +157,28 @@ def test_ablation_variants_cover_the_papers_tables_and_tabulate():
     for _, changes, _ in VARIANTS.values():
         ModelConfig(**changes)  # every variant is a valid config
     fake = {"v": {"group": "Table I", "paper_val_nll": -19.0, "runs": {"0": {"best_val_nll": -3.0, "epochs": 2}}}}
-    assert "| Table I | v | -3.00 | 2 |  | 0 |  | -19.00 |" in markdown(fake, 2.0, TrainConfig(max_steps=5))
+    assert "| Table I | v | -3.00 | 1 | 2 |  | 0 |  | -19.00 | – |" in markdown(fake, 2.0, TrainConfig(max_steps=5))
+
+
+def test_ablation_table_says_whether_the_papers_order_holds_beyond_the_seeds_spread():
+    from training.ablate import markdown
+    from training.config import TrainConfig
+
+    def entry(paper: float, *nll: float) -> dict:
+        runs = {str(i): {"best_val_nll": v, "epochs": 1} for i, v in enumerate(nll)}
+        return {"group": "g", "paper_val_nll": paper, "runs": runs}
+
+    results = {
+        "base (default)": entry(-20.0, -40.0, -41.0, -39.0),
+        "worse in the paper, worse here": entry(-10.0, -30.0, -31.0, -29.0),
+        "worse in the paper, better here": entry(-10.0, -50.0, -51.0, -49.0),
+        "better in the paper, tied here": entry(-30.0, -40.5, -39.5, -40.2),
+    }
+    table = markdown(results, 5.0, TrainConfig(max_steps=0, patience=4))
+    assert "-40.00 +- 1.00 | 3 |" in table
+    assert "| worse in the paper, worse here |" in table and table.count("| holds |") == 1
+    assert table.count("| reversed |") == 1 and table.count("| within noise |") == 1
+    assert "4 epochs of patience" in table
 
 
 def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_path):
