@@ -195,7 +195,9 @@ def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_p
     # one usable example of 144 steps: frames 7 .. 128 have the full 8 + 15 window; every 20th from 0
     assert result["model"]["count"] == 10 * len([t for t in range(0, 144, 20) if 7 <= t <= 128])
     assert (tmp_path / "nba.json").is_file()
-    assert "constant velocity" in (tmp_path / "nba.md").read_text()
+    table = (tmp_path / "nba.md").read_text()
+    assert "constant velocity" in table and "typed as his team's forward" in table
+    assert result["model_all_forwards"]["count"] == result["model"]["count"]
 
 
 def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):

@@ -16,6 +16,7 @@ import hashlib
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -329,6 +330,13 @@ def evaluate_nba(
     torch.set_num_threads(threads)
     result = evaluate_split(data_dir, "nba_val", checkpoint, samples=samples, seed=seed, dataset="nba", stride=stride)
     result["frame_stride"] = stride
+    ckpt = load_checkpoint(checkpoint)
+    if ckpt["train_config"].get("nba_types", "team_role") == "team_role":
+        # The same model and players, every player typed as a forward of his team: do the roles help?
+        network = model_from_checkpoint(ckpt).eval()
+        snaps = [as_forwards(s) for s in evaluation_snapshots(D.load_nba(data_dir, "val"), network.config, stride)]
+        predictor = ScenePredictor(network, network.config)
+        result["model_all_forwards"] = displacement_metrics(predictor, snaps, samples=samples, seed=seed)
     print(json.dumps(result))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -347,12 +355,31 @@ def evaluate_nba(
         if samples == 20
         else "",
         f"| nhuman most likely | {_fmt((m['ade_most_likely'], m['fde_most_likely']))} | | {m['count']} |\n",
+        *_forwards_rows(result, samples),
         f"| constant velocity | {_fmt((b['constant_velocity']['ade'], b['constant_velocity']['fde']))} | | "
         f"{b['constant_velocity']['count']} |\n",
         f"| linear least squares | {_fmt((b['linear']['ade'], b['linear']['fde']))} | | {b['linear']['count']} |\n",
     ]
     (out_dir / "nba.md").write_text("".join(lines))
     return result
+
+
+def as_forwards(snap: D.Snapshot) -> D.Snapshot:
+    """The snapshot with every player typed as a forward of his own team."""
+    agents = tuple(replace(a, type=a.type.split("_")[0] + "_FORWARD") for a in snap.scene.agents)
+    return replace(snap, scene=replace(snap.scene, agents=agents))
+
+
+def _forwards_rows(result: dict[str, Any], samples: int) -> list[str]:
+    f = result.get("model_all_forwards")
+    if not f:
+        return []
+    return [
+        f"| nhuman best of {samples}, every player typed as his team's forward | "
+        f"{_fmt((f[f'ade_best_of_{samples}'], f[f'fde_best_of_{samples}']))} | | {f['count']} |\n",
+        f"| nhuman most likely, every player typed as his team's forward | "
+        f"{_fmt((f['ade_most_likely'], f['fde_most_likely']))} | | {f['count']} |\n",
+    ]
 
 
 def update_card_file_rows(artifact: str | Path, card: str | Path) -> None:
