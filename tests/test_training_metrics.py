@@ -212,3 +212,6 @@ def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):
     assert set(results) == {"edge combine sum (default)", "edge combine mean"}
     assert all(r["runs"]["0"]["steps"] == 1 for r in results.values())
     assert "edge combine mean" in (tmp_path / "ablations.md").read_text()
+    # A second invocation with the same budget keeps the finished runs instead of training them again.
+    assert main(args) == 0
+    assert json.loads((tmp_path / "ablations.json").read_text()) == results

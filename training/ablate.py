@@ -60,6 +60,8 @@ def _train_variant(
     torch.manual_seed(0)
     summary["parameters"] = parameter_count(NHumanModel(model_cfg))
     summary["changes"] = changes
+    summary["budget"] = {"max_steps": steps, "max_minutes": minutes, "patience": base.patience}
+    summary["budget"]["batch_rows"] = base.batch_rows
     return key, seed, summary
 
 
@@ -81,8 +83,23 @@ def ablate(
     out_dir.mkdir(parents=True, exist_ok=True)
     results_path = out_dir / "ablations.json"
     results: dict[str, Any] = json.loads(results_path.read_text()) if results_path.is_file() else {}
+    pending_records: list[tuple[str, int, dict[str, Any]]] = []
     chosen = {n: v for n, v in VARIANTS.items() if not only or v[0] in only or n in only}
+    budget = {"max_steps": steps, "max_minutes": minutes, "patience": base.patience, "batch_rows": base.batch_rows}
+
+    def done_before(key: str, seed: int) -> dict[str, Any] | None:
+        """A run of this variant and seed under the same budget, from an earlier (cut) invocation."""
+        for entry in results.values():
+            run = entry["runs"].get(str(seed))
+            if _key(entry["changes"]) == key and run and run.get("budget") == budget:
+                return run
+        return None
+
     tasks = sorted({(_key(changes), seed) for _, changes, _ in chosen.values() for seed in seeds})
+    for key, seed in [t for t in tasks if done_before(*t)]:
+        record_only = done_before(key, seed)
+        tasks.remove((key, seed))
+        pending_records.append((key, seed, record_only))
     args = [(str(data_dir), str(runs_dir), key, seed, base, minutes, steps) for key, seed in tasks]
 
     def record(key: str, seed: int, summary: dict[str, Any]) -> None:
@@ -95,6 +112,8 @@ def ablate(
         results_path.write_text(json.dumps(results, indent=1) + "\n")
         (out_dir / "ablations.md").write_text(markdown(results, minutes, base.replace(max_steps=steps)))
 
+    for done in pending_records:  # variants that share changes with a finished one
+        record(*done)
     if workers > 1 and len(args) > 1:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             for done in pool.imap_unordered(_train_star, args):
