@@ -18,10 +18,10 @@ RUN python3 -m venv /opt/nhuman
 COPY . /src
 SHELL ["/bin/bash", "-o", "pipefail", "-c"]
 RUN if [ -d build/wheelhouse ]; then \
-      /opt/nhuman/bin/pip install --no-index --find-links build/wheelhouse -c constraints.txt . ; \
+      /opt/nhuman/bin/pip install --no-index --find-links build/wheelhouse -c constraints.txt ./clients . ; \
     else \
       /opt/nhuman/bin/pip install --index-url "$TORCH_INDEX_URL" torch==2.13.0 \
-      && /opt/nhuman/bin/pip install -c constraints.txt . ; \
+      && /opt/nhuman/bin/pip install -c constraints.txt ./clients . ; \
     fi \
     && /opt/nhuman/bin/python -c "import torch, service.settings as s; assert torch.__version__.startswith('2.13.0'); print(s.default_model_path())"
 # The C++ decoder loop (model/native/), compiled into /opt/nhuman/native (copied to the

@@ -6,10 +6,11 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install run test lint bench fuzz proto clean image-test
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml clients/pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	@# Two distributions: the service (model, training, service) and the client (clients/, no torch).
+	$(PY) -m pip install --quiet -c constraints.txt -e ./clients -e '.[dev]'
 	@# The C++ decoder loop (model/native/, ~10 s to compile); without a compiler the TorchScript one serves.
 	$(PY) -m model.native || echo "no native decoder: the TorchScript decoder will serve"
 	@touch $(STAMP)
@@ -38,7 +39,7 @@ bench: $(STAMP)
 fuzz: $(STAMP)
 	$(PY) benchmarks/fuzz.py
 
-# gRPC code in service/gen/ from proto/ (grpc_tools.protoc; tests/test_service_proto.py checks it is current).
+# gRPC code in service/gen/ and clients/_proto/ from proto/ (grpc_tools.protoc; tests check both are current).
 proto: $(STAMP)
 	$(PY) -m service.protogen
 

@@ -54,7 +54,7 @@ say "downloading wheels into build/wheelhouse (the build has no route to PyPI)"
 mkdir -p build/wheelhouse
 # shellcheck disable=SC2046
 "$PY" -m pip download --quiet -d build/wheelhouse -c constraints.txt setuptools wheel \
-  $("$PY" -c 'import tomllib; print(" ".join(tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]))')
+  $("$PY" -c 'import tomllib; print(" ".join(d for f in ("pyproject.toml", "clients/pyproject.toml") for d in tomllib.load(open(f, "rb"))["project"]["dependencies"]))')
 
 say "podman build (base $BASE)"
 build_started=$(date +%s)

@@ -5,6 +5,6 @@ this is the same protoc output under another package. Both copies register the s
 serialized file in protobuf's default pool, which accepts identical duplicates, so the
 service and the client can share one process (as the integration tests do).
 
-Regenerate with ``.venv/bin/python -m tests.test_clients_proto``;
-``tests/test_clients_proto.py`` fails when this copy differs from what ``proto/`` gives.
+``make proto`` writes it (with the service's copy); ``tests/test_clients_proto.py``
+fails when it differs from what ``proto/`` gives.
 """
