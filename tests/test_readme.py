@@ -1,4 +1,4 @@
-"""The README tells the truth about the settings and the set-up commands."""
+"""The README and the configuration doc tell the truth about the set-up commands and the settings."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+CONFIGURATION = (ROOT / "docs" / "configuration.md").read_text()
 
 
 def test_readme_opens_with_the_two_set_up_commands():
@@ -19,8 +20,8 @@ def test_readme_opens_with_the_two_set_up_commands():
     assert re.search(r"^run:", makefile, re.M) and re.search(r"^test:", makefile, re.M)
 
 
-def test_readme_lists_every_setting_with_its_default():
-    rows = dict(re.findall(r"^\| `(NHUMAN_[A-Z0-9_]+)` \| ([^|]+) \|", README, re.M))
+def test_configuration_doc_lists_every_setting_with_its_default():
+    rows = dict(re.findall(r"^\| `(NHUMAN_[A-Z0-9_]+)` \| ([^|]+) \|", CONFIGURATION, re.M))
     fields = Settings.model_fields
     assert set(rows) == {f"NHUMAN_{name.upper()}" for name in fields}
     defaults = Settings()

@@ -1,0 +1,67 @@
+"""The docs describe the product as it is: no diary of how it got there.
+
+Scans the READMEs, docs/, the results files, the model cards and every Python comment for
+the words that tell history (numbered sessions, rounds or runs of work, issue numbers, the
+owner, the VM's "slow spells").
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import tokenize
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+HISTORY = re.compile(
+    r"\bsessions?\b|\bslow spells?\b|\bfast spells?\b|\bissues? #?\d+|\bthe owner\b|\bowner's\b"
+    r"|\b(?:round|run) \d+\b|\bearlier sessions?\b|\bpreviously\b",
+    re.IGNORECASE,
+)
+DOCS = [
+    "README.md",
+    "docs/*.md",
+    "training/README.md",
+    "training/results/*.md",
+    "benchmarks/results/*.md",
+    "model/artifacts/**/*.md",
+]
+CODE = ["model", "training", "service", "clients", "benchmarks", "tests", "examples"]
+
+
+def doc_files() -> list[Path]:
+    return sorted({p for pattern in DOCS for p in ROOT.glob(pattern)})
+
+
+def comments(path: Path) -> list[tuple[int, str]]:
+    out = []
+    for tok in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+        if tok.type == tokenize.COMMENT:
+            out.append((tok.start[0], tok.string))
+    return out
+
+
+def test_docs_tell_no_history():
+    found = [
+        f"{p.relative_to(ROOT)}:{n}: {m.group(0)!r}"
+        for p in doc_files()
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if (m := HISTORY.search(line))
+    ]
+    assert not found, "history in the docs:\n" + "\n".join(found)
+
+
+def test_code_comments_tell_no_history():
+    found = []
+    for folder in CODE:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if "gen" in path.parts or "_proto" in path.parts or path.name == "test_docs.py":
+                continue
+            found += [
+                f"{path.relative_to(ROOT)}:{n}: {text.strip()}" for n, text in comments(path) if HISTORY.search(text)
+            ]
+    assert not found, "history in code comments:\n" + "\n".join(found)
+
+
+def test_readme_is_a_front_door():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150
