@@ -30,10 +30,8 @@ from torch import Tensor, nn
 from model.config import ModelConfig
 
 FORMAT_VERSION = 1
-# Decoder calls of 2 to 15 rows are padded to this many: MKL's sgemm takes a slow path
-# for 2 to 15 columns (a 512x130 by 130x10 product: ~95 us, by 130x16: ~29 us, by 130x1:
-# ~6 us), which made a 10-agent `most_likely` decode about three times slower than needed
-# (benchmarks/results/decoder.md).
+# Decoder calls of 2 to 15 rows are padded to this many: MKL's sgemm takes a slow path for
+# 2 to 15 columns (benchmarks/results/decoder.md, "narrow calls").
 MIN_DECODER_ROWS = 16
 
 
@@ -88,10 +86,9 @@ def _lstm_cell(gates: Tensor, c: Tensor, hidden: int, dim: int) -> tuple[Tensor,
     The cell pre-activation comes DOUBLED (its weights are scaled by `_gate_scale` before
     the matmul, which costs nothing per step), so one sigmoid serves all four gates:
     tanh(x) = 2 sigmoid(2x) - 1, here for the cell input and for the new cell state.
-    The same function, not an approximation; this torch's CPU tanh is about 6x slower
-    per element than its sigmoid, and these two tanh were a quarter of the decoder.
-    ``split`` rather than ``narrow``: its backward is one concatenation, where each
-    narrow's backward zero-fills a full-size gradient (a fifth of a training step).
+    The same function, not an approximation; torch's CPU tanh costs several times its
+    sigmoid per element. ``split`` rather than ``narrow``: its backward is one
+    concatenation, where each narrow's backward zero-fills a full-size gradient.
     """
     i, f, o, g = torch.split(torch.sigmoid(gates), [hidden, hidden, hidden, hidden], dim=dim)
     c = torch.addcmul(f * c, i, g, value=2.0) - i  # f c + i tanh(cell)
@@ -172,7 +169,7 @@ class NodeModel(nn.Module):
         self.register_buffer("gate_scale", _gate_scale(hidden).unsqueeze(1), persistent=False)  # (4H, 1)
         self.x_dim = x_dim
         # Inference option, not a model choice: run the decoder's recurrent matmul in
-        # bfloat16 (AMX on recent Xeons: about 2x faster; outputs differ by ~1e-2).
+        # bfloat16 (faster where the CPU has bfloat16 arithmetic; benchmarks/results/precision.md).
         self.bfloat16_decoder = False
 
     # Encoders ------------------------------------------------------------------------

@@ -141,7 +141,7 @@ def packed_samples(samples: np.ndarray) -> bytes:
     """``AgentPrediction.samples`` in protobuf's wire format (a packed repeated float: the
     key, the byte length, little-endian float32s), from the array's bytes. Merged into a
     message this is what ``samples=array.ravel().tolist()`` sets, without a Python float per
-    value: the standard scene's answer converts in 0.17 ms instead of 0.37."""
+    value, on the event loop."""
     data = np.ascontiguousarray(samples, dtype="<f4").tobytes()
     return _SAMPLES_KEY + _varint(len(data)) + data
 

@@ -42,30 +42,21 @@ class Settings(BaseSettings):
     model_require_sha256: bool = False
     # Run a few predictions after loading, before reporting ready.
     warmup: bool = True
-    # torch intra-op threads for the model (0: leave torch's default, one per core). One
-    # thread leaves the other core to the event loop (parsing, encoding) and avoids the
-    # OpenMP spin-wait collapse on a shared machine; scale out with processes instead.
+    # torch intra-op threads for the model (0: torch's default, one per core). One leaves the
+    # other core to the event loop and avoids OpenMP's spin-wait on a shared machine.
     torch_threads: int = Field(1, ge=0)
-    # Threads a model call's decoder samples are split between (each at torch_threads): 2 puts
-    # both cores on one scene (a standard scene ~25% faster back to back), without the
-    # spin-wait of 2 torch threads; calls with fewer than 64 samples per thread stay on one.
-    # The model calls running at once share them: a call that starts while another runs
-    # takes decoder_threads // calls (1 with the defaults), so under load each call keeps to
-    # one thread and the split's extra CPU (1-10%) is not spent (benchmarks/results/concurrency.md).
-    # On this VM the gain goes after 20 ms or more of idleness (the two threads then run at
-    # half speed each: benchmarks/results/decoder.md); 1 serves sporadic requests as fast.
+    # Threads a model call's decoder samples are split between: 2 puts both cores on one scene.
+    # Model calls running at once share them (decoder_threads // calls each), so under load a
+    # call keeps to one thread (benchmarks/results/concurrency.md, decoder.md).
     decoder_threads: int = Field(2, ge=1, le=64)
     # The decoder's matmuls: float32, bfloat16, or auto: bfloat16 where the C++ decoder's own
-    # bfloat16 kernel runs (AVX-512 BF16), else float32. That kernel takes ~25% off a standard
-    # scene, with the same accuracy on held-out data (benchmarks/results/precision.md); a
-    # sample moves by ~2 mm on average against float32. Either way a scene's answer does not
-    # depend on its batch company (bit for bit with the native code). GET /model says which.
+    # bfloat16 kernel runs (AVX-512 BF16), else float32 (benchmarks/results/precision.md).
+    # Either way a scene's answer does not depend on its batch company. GET /model says which.
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    # Which code runs the decoder's loop (samples and most_likely): native (C++, model/native/: ~20% less
-    # time per sample in float32; bfloat16 needs AVX-512 BF16), torchscript (the artifact's own code),
-    # or auto (native where it can be built and run the precision, else torchscript, with a warning in
-    # the log). In float32 both give the same answer to float rounding (~1e-6 m); GET /model says which
-    # one serves.
+    # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),
+    # torchscript (the artifact's own code), or auto (native where it can be built and run the
+    # precision, else torchscript with a warning). In float32 both give the same answer to float
+    # rounding; GET /model says which one serves.
     decoder: Literal["auto", "native", "torchscript"] = "auto"
 
     # Limits of one request -------------------------------------------------------
@@ -100,21 +91,14 @@ class Settings(BaseSettings):
     # Gather concurrent requests into one model call; false: one request per call.
     batching: bool = True
     # Most rows x samples (predicted agents x plans x num_samples) in one model call: 20
-    # standard scenes (10 agents x 20 samples). A call over 8 standard scenes costs 2.9 ms a
-    # scene and one over 32 2.5 ms, against 3.7 ms alone; at 32 clients a cap of 4096 served
-    # 255-288 scenes/s where 1024 (5 scenes) served 168-214, with lower latency too: under
-    # load every request waits in the queue anyway (benchmarks/results/service.md). Every
-    # request of a batch waits for all of it, so a lower cap bounds the worst wait instead.
+    # standard scenes. Every request of a batch waits for all of it, so a lower cap bounds the
+    # worst wait, at some throughput (benchmarks/results/service.md).
     batch_max_rows: int = Field(4096, ge=1)
     # Longest a request waits for others to join its batch, in milliseconds.
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
-    # Model calls running at once, batching on or off. With 2, the next batch is gathered,
-    # and its Python part (graph building, noise, encoders: about 15% of a call, holding the
-    # GIL) runs while the last one is in the C++ decoder (which does not hold it), so the two
-    # cores stay busy: at 32 clients on the standard scene, with batching, HTTP served
-    # 288-338 scenes/s against 277-306 with 1, gRPC 285-311 against 265-299; without batching
-    # 169-187 against 163-176 and 156-169 against 146-165 (three runs of
-    # benchmarks/service_bench.py). 1: one call at a time.
+    # Model calls running at once, batching on or off. With 2, the next batch's Python part
+    # (graph building, noise, encoders, holding the GIL) runs while the last one is in the C++
+    # decoder, which does not hold it (benchmarks/results/service.md). 1: one call at a time.
     model_concurrency: int = Field(2, ge=1, le=16)
     # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
     queue_max: int = Field(256, ge=1)
@@ -122,19 +106,17 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(10.0, gt=0.0)
 
     # Memory (glibc only; applied by `nhuman serve` at start) -------------------------
-    # malloc arenas (0: glibc default, 8 per core). Every arena keeps freed memory, but the
-    # model thread and its decoder helpers allocate on every step: with 2 arenas they share
-    # locks with the event loop's and gRPC's threads, and a standard scene took ~0.5 ms more
-    # (same peak RSS with 2, 4 or the default: 331-332 MB under 32 clients).
+    # malloc arenas (0: glibc default, 8 per core). Fewer arenas keep less freed memory, but
+    # the model's threads allocate on every step and would share locks with the event loop's.
     malloc_arena_max: int = Field(4, ge=0)
     # Allocations above this many bytes are mmapped and returned on free, so a large batch
-    # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold).
-    # Not lower: every mmapped tensor costs its page faults on each use, and at 256 KiB the
-    # decoder's per-step tensors of a standard scene (~400 KB) cost ~2,000 faults, ~2 ms, a scene.
+    # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold). Not
+    # lower: every mmapped tensor costs its page faults on each use, and the decoder's per-step
+    # tensors would be among them.
     malloc_mmap_threshold: int = Field(4 * 1024 * 1024, ge=0)
     # Free memory kept at the top of the heap rather than returned to the OS (0: glibc's
     # default). Fixing the mmap threshold pins this one at 128 KiB unless it is set too, and
-    # then each model step gives its memory back and faults it in again (~50% slower).
+    # then each model step gives its memory back and faults it in again.
     malloc_trim_threshold: int = Field(64 * 1024 * 1024, ge=0)
 
     # Who may call (service/auth.py) ---------------------------------------------------

@@ -332,10 +332,9 @@ class NativeDecoder:
 # A decoder call's rows are cut into parts, taken one at a time by the decoder's threads
 # (the C++ loop's own here; the TorchScript loop's in model.inference).
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
-# Most decoder samples per part: a call over more is cut into parts. A 1,000-sample call
-# works on 2 MB per step, more than a core's 1 MB L2 cache; in parts of at most 256 the
-# TorchScript loop is 10-25% faster (the C++ loop gains nothing measurable), and the
-# decoder's working memory stays bounded (benchmarks/results/decoder.md).
+# Most decoder samples per part: a call over more is cut into parts, so that a step's state
+# stays in a core's L2 cache and the decoder's working memory is bounded
+# (benchmarks/results/decoder.md).
 MAX_PART_ROWS = 256
 
 
