@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/service_bench.py
 	$(PY) benchmarks/concurrency_bench.py
 	$(PY) benchmarks/load_bench.py
+	$(PY) benchmarks/train_bench.py
 
 # Thousands of fuzz cases (schemathesis on the HTTP API, hypothesis on gRPC decoding); the
 # test suite runs a few hundred of each.

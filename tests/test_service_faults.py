@@ -157,8 +157,8 @@ def test_a_model_nothing_can_verify_loads_with_a_warning_unless_verification_is_
 
 
 def test_the_shipped_models_match_their_cards() -> None:
-    shipped = sorted((ROOT / "model" / "artifacts").glob("*.pt"))
-    assert shipped
+    shipped = sorted((ROOT / "model" / "artifacts").rglob("*.pt"))
+    assert len(shipped) >= 2
     for model in shipped:
         assert verify_model_file(model, required=True).source is not None, model
 
