@@ -16,6 +16,7 @@ import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,6 +35,19 @@ DECODERS = ("auto", "native", "torchscript")
 def native_bfloat16() -> bool:
     """Whether this CPU multiplies bfloat16 natively (AVX-512 BF16 or AMX), as oneDNN sees it."""
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU does bfloat16 arithmetic itself (AVX-512 BF16 or AMX); without it
+    torch emulates bfloat16 matmuls, several times slower than float32."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # a torch without these probes: read the kernel's flags
+        try:
+            flags = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+        return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def resolve_precision(precision: str, decoder: str = "auto") -> str:
@@ -112,6 +126,11 @@ class ScenePredictor:
         can_native = decoder != "torchscript" and hasattr(self.network, "decode_samples")
         precision = resolve_precision(self._precision_wanted, decoder if can_native else "torchscript")
         bfloat16 = precision == "bfloat16"
+        if bfloat16 and not cpu_has_bfloat16():
+            raise ValueError(
+                "precision: bfloat16 needs a CPU with bfloat16 arithmetic (AVX-512 BF16 or AMX); this one "
+                "would emulate it, several times slower than float32: use float32 or auto"
+            )
         wanted = decoder == "native" or (
             decoder == "auto" and can_native and (native.bfloat16_available() if bfloat16 else native.available())
         )

@@ -50,7 +50,8 @@ class Settings(BaseSettings):
     # call keeps to one thread (benchmarks/results/concurrency.md, decoder.md).
     decoder_threads: int = Field(2, ge=1, le=64)
     # The decoder's matmuls: float32, bfloat16, or auto: bfloat16 where the C++ decoder's own
-    # bfloat16 kernel runs (AVX-512 BF16), else float32 (benchmarks/results/precision.md).
+    # bfloat16 kernel runs (AVX-512 BF16), else float32 (benchmarks/results/precision.md);
+    # bfloat16 on a CPU that would emulate it is refused when the model loads.
     # Either way a scene's answer does not depend on its batch company. GET /model says which.
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
     # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),

@@ -308,7 +308,7 @@ def test_scene_without_conditioning_predicts_every_agent_with_no_plan():
     assert out.edges == [("a", "b")]
 
 
-def test_bfloat16_decoder_is_an_opt_in_that_stays_close_to_float32():
+def test_bfloat16_decoder_is_an_opt_in_that_stays_close_to_float32(emulated_bfloat16):
     model = make_model()
     scripted = script(model)
     request = Request(crowd(6), num_samples=8, seed=4)

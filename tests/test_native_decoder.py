@@ -404,7 +404,7 @@ def test_a_network_made_under_inference_mode_decodes_natively() -> None:
         assert_same_to_rounding(a, b)
 
 
-def test_decoder_choice_follows_the_setting_and_the_precision(monkeypatch) -> None:
+def test_decoder_choice_follows_the_setting_and_the_precision(monkeypatch, emulated_bfloat16) -> None:
     model = make_model()
     with pytest.raises(ValueError, match="decoder: 'fast' is not one of"):
         ScenePredictor(model, CFG, decoder="fast")
@@ -430,7 +430,9 @@ def test_decoder_choice_follows_the_setting_and_the_precision(monkeypatch) -> No
     assert Settings(decoder="native", precision="bfloat16").precision == "bfloat16"  # checked when loading
 
 
-def test_auto_falls_back_to_torchscript_with_the_reason_logged(monkeypatch, caplog, tmp_path) -> None:
+def test_auto_falls_back_to_torchscript_with_the_reason_logged(
+    monkeypatch, caplog, tmp_path, emulated_bfloat16
+) -> None:
     """No compiler: "auto" serves with the TorchScript decoder and says why; "native" fails."""
     monkeypatch.setattr(native, "_state", {})
     monkeypatch.setenv("NHUMAN_NATIVE_DIR", str(tmp_path))  # nothing built here

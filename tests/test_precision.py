@@ -23,7 +23,7 @@ def test_auto_means_bfloat16_only_where_the_native_kernel_runs() -> None:
         resolve_precision("float16")
 
 
-def test_bfloat16_is_deterministic_and_close_to_float32(artifact) -> None:
+def test_bfloat16_is_deterministic_and_close_to_float32(artifact, emulated_bfloat16) -> None:
     exact, fast = load(artifact), load(artifact, precision="bfloat16")
     assert (exact.precision, fast.precision) == ("float32", "bfloat16")
     request = Request(crowd(6), num_samples=16, seed=5)
@@ -48,7 +48,7 @@ def test_the_service_defaults_to_auto_and_auto_follows_the_decoder(artifact, mon
     assert predictor.model.precision == "float32"
 
 
-def test_the_service_setting_reaches_the_model_and_is_reported(artifact) -> None:
+def test_the_service_setting_reaches_the_model_and_is_reported(artifact, emulated_bfloat16) -> None:
     for precision, expected in (("float32", "float32"), ("bfloat16", "bfloat16"), ("auto", resolve_precision("auto"))):
         predictor = Predictor(Settings(model=artifact, precision=precision, warmup=False))
         predictor.load()
@@ -60,3 +60,24 @@ def test_the_service_setting_reaches_the_model_and_is_reported(artifact) -> None
 def test_an_unknown_precision_setting_is_refused_by_name() -> None:
     with pytest.raises(ValidationError, match="precision"):
         Settings(precision="float16")
+
+
+def test_bfloat16_on_a_cpu_that_would_emulate_it_is_refused_at_start_with_the_reason(artifact, monkeypatch) -> None:
+    import model.inference
+
+    monkeypatch.setattr(model.inference, "cpu_has_bfloat16", lambda: False)
+    predictor = Predictor(Settings(model=artifact, precision="bfloat16", warmup=False))
+    predictor.load()
+    assert not predictor.ready
+    assert "bfloat16 needs a CPU with bfloat16 arithmetic" in predictor.error
+    fine = load(artifact, precision="auto")
+    assert fine.precision == "float32" or model.inference.cpu_has_bfloat16()
+    with pytest.raises(ValueError, match="would emulate it"):
+        fine.set_precision("bfloat16")
+    assert fine.precision == "float32"  # the refused choice changed nothing
+
+
+def test_the_cpu_probe_answers_a_bool() -> None:
+    from model.inference import cpu_has_bfloat16
+
+    assert isinstance(cpu_has_bfloat16(), bool)
