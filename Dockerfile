@@ -45,7 +45,9 @@ ENV PATH=/opt/nhuman/bin:$PATH \
     NHUMAN_NATIVE_DIR=/opt/nhuman/native \
     NHUMAN_HOST=0.0.0.0 \
     NHUMAN_HTTP_PORT=8000 \
-    NHUMAN_GRPC_PORT=50051
+    NHUMAN_GRPC_PORT=50051 \
+    MALLOC_ARENA_MAX=4 \
+    GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4194304:glibc.malloc.trim_threshold=67108864
 RUN groupadd --system --gid 10001 nhuman \
     && useradd --system --uid 10001 --gid 10001 --no-create-home --shell /usr/sbin/nologin nhuman
 COPY --from=build /opt/nhuman /opt/nhuman

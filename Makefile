@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml clients/pyproject.toml constraints.txt
 
 install: $(STAMP)
 
+# glibc's malloc tuning (service/settings.py, GLIBC_MALLOC_ENV) is read when the process starts.
 run: $(STAMP)
-	$(VENV)/bin/nhuman serve
+	MALLOC_ARENA_MAX=4 GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4194304:glibc.malloc.trim_threshold=67108864 \
+		$(VENV)/bin/nhuman serve
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

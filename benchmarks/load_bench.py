@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.settings import default_model_path  # noqa: E402
+from service.settings import GLIBC_MALLOC_ENV, default_model_path  # noqa: E402
 from tests.load import load_scenes, references, run_load  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -51,7 +51,7 @@ class Server:
     """``python -m service serve`` on free ports of 127.0.0.1, until `stop`."""
 
     def __init__(self, model: Path, env: dict[str, str]) -> None:
-        env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", **env}
+        env = {**os.environ, **GLIBC_MALLOC_ENV, "NHUMAN_HOST": "127.0.0.1", **env}
         command = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0"]
         self.proc = subprocess.Popen(
             [*command, "--model", str(model)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True

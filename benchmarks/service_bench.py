@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
 from service.http_app import to_query  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
-from service.settings import Settings, default_model_path  # noqa: E402
+from service.settings import GLIBC_MALLOC_ENV, Settings, default_model_path  # noqa: E402
 from service.testing import export_test_model, grpc_request, scene_body  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -83,15 +83,17 @@ def model_time(model: Path, n: int = 100) -> dict:
 
 
 class ServerProcess:
-    def __init__(self, model: Path, batching: bool, extra_env: dict[str, str] | None = None) -> None:
+    def __init__(self, model: Path, batching: bool, internal: dict[str, str] | None = None) -> None:
         env = {
             **os.environ,
-            **(extra_env or {}),
+            **GLIBC_MALLOC_ENV,
             "NHUMAN_HOST": "127.0.0.1",
             "NHUMAN_BATCHING": "true" if batching else "false",
             "NHUMAN_QUEUE_MAX": "1024",
         }
-        cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(model)]
+        sets = [arg for k, v in (internal or {}).items() for arg in ("--set", f"{k}={v}")]
+        cmd = [sys.executable, "-m", "service.testing", "serve", *sets, "--http-port", "0", "--grpc-port", "0"]
+        cmd += ["--model", str(model)]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
         lines = []
         while (match := _LISTENING.search("".join(lines))) is None:
@@ -241,7 +243,9 @@ def main() -> None:
     parser.add_argument(
         "--model", type=Path, default=None, help="artifact (default: the shipped one, else random weights)"
     )
-    parser.add_argument("--torch-threads", type=int, default=None, help="NHUMAN_TORCH_THREADS for the server")
+    parser.add_argument(
+        "--torch-threads", type=int, default=None, help="torch threads of the server (an internal constant)"
+    )
     parser.add_argument(
         "--gain-rounds",
         type=int,
@@ -249,7 +253,7 @@ def main() -> None:
         help="repeated rounds (on, off, off, on) of the 32-client standard scene for the batching gain",
     )
     args = parser.parse_args()
-    extra_env = {} if args.torch_threads is None else {"NHUMAN_TORCH_THREADS": str(args.torch_threads)}
+    internal = {} if args.torch_threads is None else {"torch_threads": str(args.torch_threads)}
     model = args.model or default_model_path()
     tmp = None
     if not model.is_file():  # timing does not depend on the weights
@@ -265,19 +269,19 @@ def main() -> None:
     # Both servers stay up and every configuration runs on one, then on the other (the order
     # alternating), so that this VM's drifting speed weighs on batching on and off alike.
     rows = []
-    servers = {True: ServerProcess(model, True, extra_env), False: ServerProcess(model, False, extra_env)}
+    servers = {True: ServerProcess(model, True, internal), False: ServerProcess(model, False, internal)}
     # The code A/B/C, one client: the default server (NHUMAN_PRECISION=auto: bfloat16 where the
     # native kernel runs), the native code in float32, and the TorchScript code (float32).
     ab_servers = {
         "default": servers[True],
-        "native_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_PRECISION": "float32"}),
-        "torchscript_float32": ServerProcess(model, True, {**extra_env, "NHUMAN_DECODER": "torchscript"}),
+        "native_float32": ServerProcess(model, True, {**internal, "precision": "float32"}),
+        "torchscript_float32": ServerProcess(model, True, {**internal, "decoder": "torchscript"}),
     }
     # NHUMAN_MODEL_CONCURRENCY, 32 clients, batching on and off: the default (2 model calls at
     # once) against 1, timed in turns (A, B, B, A).
     one_call = {
-        True: ServerProcess(model, True, {**extra_env, "NHUMAN_MODEL_CONCURRENCY": "1"}),
-        False: ServerProcess(model, False, {**extra_env, "NHUMAN_MODEL_CONCURRENCY": "1"}),
+        True: ServerProcess(model, True, {**internal, "model_concurrency": "1"}),
+        False: ServerProcess(model, False, {**internal, "model_concurrency": "1"}),
     }
     concurrency_ab = {}
     gain_rounds: dict[str, list[float]] = {}

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import ctypes
 import gc
 import logging
 import signal
@@ -38,31 +37,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def tune_malloc(settings: Settings) -> None:
-    """Cap glibc malloc arenas, fix the mmap and trim thresholds (see the settings); no-op elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    m_trim_threshold, m_mmap_threshold, m_arena_max = -1, -3, -8  # <malloc.h>
-    if settings.malloc_arena_max:
-        libc.mallopt(m_arena_max, settings.malloc_arena_max)
-    if settings.malloc_mmap_threshold:
-        libc.mallopt(m_mmap_threshold, settings.malloc_mmap_threshold)
-    if settings.malloc_trim_threshold:
-        libc.mallopt(m_trim_threshold, settings.malloc_trim_threshold)
-
-
 def freeze_heap() -> int:
     """What the process holds once the model is loaded and warmed up (torch, the web
     frameworks, the model: ~200,000 objects the cyclic garbage collector tracks) goes into
     the collector's permanent generation, so that a full collection walks only what
-    requests have left rather than the whole heap. Under load a full collection took 100-130
-    ms before, every other thread held up meanwhile (benchmarks/results/reliability.md,
-    run 8). Called before the server reports ready, so no request waits for this one
-    collection. -> how many objects were frozen."""
+    requests have left rather than the whole heap, with every other thread held up
+    meanwhile (benchmarks/results/reliability.md). Called before the server reports ready,
+    so no request waits for this one collection. -> how many objects were frozen."""
     gc.collect()
     gc.freeze()
     frozen = gc.get_freeze_count()
@@ -85,13 +66,14 @@ async def serve(settings: Settings) -> None:
     await server.wait()
 
 
-def settings_from_args(argv: Sequence[str] | None = None) -> Settings:
-    """Settings from ``NHUMAN_*`` variables, overridden by the flags that were given."""
+def settings_from_args(argv: Sequence[str] | None = None, **internal: object) -> Settings:
+    """Settings from ``NHUMAN_*`` variables, overridden by the flags that were given (and by
+    ``internal`` constants, for `service.testing`'s server)."""
     args = _parser().parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if k != "command" and v is not None}
     try:
-        return Settings(**overrides)
-    except ValidationError as exc:
+        return Settings(**overrides, **internal)
+    except (ValidationError, ValueError) as exc:
         raise SystemExit(f"nhuman: bad settings:\n{exc}") from None
 
 
@@ -101,9 +83,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         from clients.cli import main as client_main  # the one place service reaches the clients
 
         sys.exit(client_main(argv))
-    settings = settings_from_args(argv)
+    run(settings_from_args(argv))
+
+
+def run(settings: Settings) -> None:
+    """Serve until SIGTERM or SIGINT, then exit 0."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    tune_malloc(settings)
     try:
         asyncio.run(serve(settings))
     except ConfigError as exc:

@@ -3,16 +3,25 @@
 ``NHUMAN_HTTP_PORT=9000 nhuman serve`` and ``nhuman serve --http-port 9000`` are the
 same; flags win over the environment. Nothing reads the environment at import time:
 `Settings()` is built by the CLI (or a test) and passed down explicitly.
+
+An operator tunes the settings of `OPERATOR_GROUPS` (network, model, limits, batching,
+security, lifecycle); their descriptions make the table of docs/configuration.md
+(``python -m service.settings`` prints it; a test checks the file). The other fields are
+the service's internal constants: fixed defaults that tests and benchmarks may set in
+code, never read from the environment. glibc's malloc is tuned by its own variables
+(``MALLOC_ARENA_MAX``, ``GLIBC_TUNABLES``), set by ``make run``, the Dockerfile and the
+Kubernetes manifests.
 """
 
 from __future__ import annotations
 
+import os
 from importlib.resources import files
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, SecretStr, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 
 def default_model_path() -> Path:
@@ -20,119 +29,166 @@ def default_model_path() -> Path:
     return Path(str(files("model") / "artifacts" / "pedestrians.pt"))
 
 
+# The settings an operator tunes, by group (the order of docs/configuration.md).
+OPERATOR_GROUPS: dict[str, tuple[str, ...]] = {
+    "network": ("host", "http_port", "grpc_port"),
+    "model": ("model", "model_sha256", "precision", "warmup"),
+    "limits": ("max_agents", "max_samples", "max_horizon", "max_body_bytes"),
+    "batching": ("batching", "queue_max"),
+    "security": ("model_require_sha256", "api_keys", "api_keys_file", "tls_cert_file", "tls_key_file"),
+    "lifecycle": ("request_timeout_s", "shutdown_grace_s"),
+}
+OPERATOR_SETTINGS = frozenset(name for names in OPERATOR_GROUPS.values() for name in names)
+# glibc's malloc tuning, in its own variables (read when the process starts): 4 arenas, so
+# the model's threads do not share locks with the event loop's; allocations over 4 MiB
+# mmapped, so a large batch does not leave its peak in the heap; 64 MiB of free heap top
+# kept, so each model step does not return its memory and fault it in again. make run, the
+# Dockerfile and the Kubernetes manifests set these (a test checks they agree).
+GLIBC_MALLOC_ENV = {
+    "MALLOC_ARENA_MAX": "4",
+    "GLIBC_TUNABLES": "glibc.malloc.mmap_threshold=4194304:glibc.malloc.trim_threshold=67108864",
+}
+# Former settings that glibc now reads from its own variables.
+_GLIBC = {
+    "MALLOC_ARENA_MAX": "MALLOC_ARENA_MAX",
+    "MALLOC_MMAP_THRESHOLD": "GLIBC_TUNABLES=glibc.malloc.mmap_threshold=...",
+    "MALLOC_TRIM_THRESHOLD": "GLIBC_TUNABLES=glibc.malloc.trim_threshold=...",
+}
+
+
+class _OperatorEnvironment(PydanticBaseSettingsSource):
+    """The environment source, for the operator settings only; a variable naming an
+    internal constant (or a setting glibc now reads itself) stops the start, with the reason."""
+
+    def __init__(self, settings_cls: type[BaseSettings], env: PydanticBaseSettingsSource) -> None:
+        super().__init__(settings_cls)
+        self.env = env
+
+    def get_field_value(self, field: Any, field_name: str) -> tuple[Any, str, bool]:  # unused: __call__ filters
+        return None, field_name, False
+
+    def __call__(self) -> dict[str, Any]:
+        for key in os.environ:
+            name = key.removeprefix("NHUMAN_")
+            if key.startswith("NHUMAN_") and name in _GLIBC:
+                raise ValueError(f"{key}: not a setting: glibc reads {_GLIBC[name]} itself")
+            if (
+                key.startswith("NHUMAN_")
+                and name.lower() in self.settings_cls.model_fields
+                and (name.lower() not in OPERATOR_SETTINGS)
+            ):
+                raise ValueError(f"{key}: not a setting: {name.lower()} is an internal constant of the service")
+        return {k: v for k, v in self.env().items() if k in OPERATOR_SETTINGS}
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="NHUMAN_", extra="forbid", frozen=True)
 
     # Network ---------------------------------------------------------------------
-    # Address both servers listen on; a container sets 0.0.0.0.
-    host: str = "127.0.0.1"
-    # HTTP port (0: any free port).
-    http_port: int = Field(8000, ge=0, le=65535)
-    # gRPC port (0: any free port).
-    grpc_port: int = Field(50051, ge=0, le=65535)
+    host: str = Field("127.0.0.1", description="listen address of both servers (a container sets `0.0.0.0`)")
+    http_port: int = Field(8000, ge=0, le=65535, description="HTTP port (0: any free port)")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: any free port)")
 
     # Model -----------------------------------------------------------------------
-    # TorchScript artifact written by model.export.export.
-    model: Path = Field(default_factory=default_model_path)
-    # Expected sha256 of the model file (64 hex digits). Unset: the model card next to the
-    # file (``<name>.md``, its ``| sha256 |`` row) says; a file that differs is never served.
-    model_sha256: str | None = Field(None, pattern=r"^[0-9a-fA-F]{64}$")
-    # Refuse a model file that nothing can verify (no card with a sha256 row, no model_sha256);
-    # false: such a file (your own export) loads with a warning in the log.
-    model_require_sha256: bool = False
-    # Run a few predictions after loading, before reporting ready.
-    warmup: bool = True
-    # torch intra-op threads for the model (0: torch's default, one per core). One leaves the
-    # other core to the event loop and avoids OpenMP's spin-wait on a shared machine.
-    torch_threads: int = Field(1, ge=0)
-    # Threads a model call's decoder samples are split between: 2 puts both cores on one scene.
-    # Model calls running at once share them (decoder_threads // calls each), so under load a
-    # call keeps to one thread (benchmarks/results/concurrency.md, decoder.md).
-    decoder_threads: int = Field(2, ge=1, le=64)
-    # The decoder's matmuls: float32, bfloat16, or auto: bfloat16 where the C++ decoder's own
-    # bfloat16 kernel runs (AVX-512 BF16), else float32 (benchmarks/results/precision.md);
-    # bfloat16 on a CPU that would emulate it is refused when the model loads.
-    # Either way a scene's answer does not depend on its batch company. GET /model says which.
-    precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),
-    # torchscript (the artifact's own code), or auto (native where it can be built and run the
-    # precision, else torchscript with a warning). In float32 both give the same answer to float
-    # rounding; GET /model says which one serves.
-    decoder: Literal["auto", "native", "torchscript"] = "auto"
+    model: Path = Field(
+        default_factory=default_model_path, description="TorchScript artifact to serve (default: the shipped one)"
+    )
+    model_sha256: str | None = Field(
+        None,
+        pattern=r"^[0-9a-fA-F]{64}$",
+        description="expected sha256 of the model file; unset: the model card next to it (`<name>.md`) says; "
+        "a file that differs is never served, and one nothing can verify loads with a warning",
+    )
+    precision: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto",
+        description="decoder matmuls: `float32`, `bfloat16`, or `auto` (bfloat16 where the native decoder's "
+        "own bfloat16 kernel runs, i.e. the CPU has AVX-512 BF16; else float32); `bfloat16` on a CPU that "
+        "would emulate it is refused at start ([precision.md](../benchmarks/results/precision.md))",
+    )
+    warmup: bool = Field(True, description="predict a few scenes before reporting ready")
 
     # Limits of one request -------------------------------------------------------
-    # Agents per request, the conditioning agent included.
-    max_agents: int = Field(256, ge=1)
-    # Candidate plans of the conditioning agent.
+    max_agents: int = Field(256, ge=1, description="agents per request, the conditioning agent included")
+    max_samples: int = Field(1000, ge=1, description="`num_samples` per agent and plan")
+    max_horizon: int = Field(100, ge=1, description="future steps a request may ask for")
+    max_body_bytes: int = Field(
+        4 * 1024 * 1024, ge=1024, description="HTTP body and gRPC message size received (413 / RESOURCE_EXHAUSTED)"
+    )
+
+    # Batching --------------------------------------------------------------------
+    batching: bool = Field(True, description="gather concurrent requests into one model call")
+    queue_max: int = Field(256, ge=1, description="requests waiting for the model before new ones get 503")
+
+    # Security (service/auth.py, service/integrity.py) ------------------------------------
+    model_require_sha256: bool = Field(
+        False,
+        description="refuse a model file that nothing can verify (no card with a sha256 row, no "
+        "`NHUMAN_MODEL_SHA256`); false: it loads with a warning",
+    )
+    api_keys: SecretStr | None = Field(
+        None,
+        description="API keys (commas or whitespace between them); with any key, `/predict`, `/model` and the "
+        "`nhuman.v1.Predictor` RPCs need `Authorization: Bearer <key>`; never logged",
+    )
+    api_keys_file: Path | None = Field(
+        None, description="file of API keys, one per line, `#` comment lines (read at start)"
+    )
+    tls_cert_file: Path | None = Field(
+        None, description="PEM certificate (chain): with the key, HTTP and gRPC speak TLS only"
+    )
+    tls_key_file: Path | None = Field(None, description="PEM private key of that certificate")
+
+    # Lifecycle -------------------------------------------------------------------
+    request_timeout_s: float = Field(
+        10.0, gt=0.0, description="longest a request may take in the server (504 / DEADLINE_EXCEEDED)"
+    )
+    shutdown_grace_s: float = Field(10.0, ge=0.0, description="on SIGTERM, time in-flight work gets to finish")
+
+    # Internal constants (not read from the environment; tests and benchmarks set them in code) ---
+    # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),
+    # torchscript (the artifact's own), or auto (native where it can be built, else
+    # torchscript with a warning); the same answers in float32 to float rounding. GET /model says.
+    decoder: Literal["auto", "native", "torchscript"] = "auto"
+    # torch intra-op threads for the model (0: torch's default): one leaves the other core to
+    # the event loop and avoids OpenMP's spin-wait on a shared machine.
+    torch_threads: int = Field(1, ge=0)
+    # Threads a model call's decoder samples are split between; model calls running at once
+    # share them (benchmarks/results/concurrency.md).
+    decoder_threads: int = Field(2, ge=1, le=64)
+    # Candidate plans per request, samples when a request gives none, points per history.
     max_plans: int = Field(16, ge=1)
-    # num_samples per agent and plan.
-    max_samples: int = Field(1000, ge=1)
-    # Default num_samples when the request gives none.
     default_samples: int = Field(20, ge=1)
-    # Future steps a request may ask for.
-    max_horizon: int = Field(100, ge=1)
-    # Points per history (longer histories are fine up to this; the model reads its last points).
     max_history_points: int = Field(1000, ge=1)
     # Output size of one request: predicted agents x plans x samples x horizon.
     max_output_points: int = Field(2_000_000, ge=1)
-    # HTTP request body in bytes (413 above it).
-    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024)
-    # gRPC message sizes in bytes.
-    grpc_max_receive_bytes: int = Field(4 * 1024 * 1024, ge=1024)
+    # gRPC: message size sent; concurrent RPCs (streams, health and reflection included);
+    # open StreamPredict streams; requests of one stream predicted at once (backpressure).
     grpc_max_send_bytes: int = Field(64 * 1024 * 1024, ge=1024)
-    # Concurrent gRPC RPCs (streams, health checks and reflection included) before RESOURCE_EXHAUSTED.
     grpc_max_concurrent_rpcs: int = Field(1024, ge=1)
-    # Open StreamPredict streams before a new one gets RESOURCE_EXHAUSTED (a stream lives as long
-    # as its robot; this keeps room for unary calls within grpc_max_concurrent_rpcs).
     grpc_max_streams: int = Field(256, ge=1)
-    # Requests of one gRPC stream being predicted at once (the rest wait: backpressure).
     stream_max_in_flight: int = Field(8, ge=1)
-
-    # Batching --------------------------------------------------------------------
-    # Gather concurrent requests into one model call; false: one request per call.
-    batching: bool = True
-    # Most rows x samples (predicted agents x plans x num_samples) in one model call: 20
-    # standard scenes. Every request of a batch waits for all of it, so a lower cap bounds the
-    # worst wait, at some throughput (benchmarks/results/service.md).
+    # Most rows x samples in one model call (20 standard scenes); longest a request waits for
+    # others to join its batch (benchmarks/results/service.md).
     batch_max_rows: int = Field(4096, ge=1)
-    # Longest a request waits for others to join its batch, in milliseconds.
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
-    # Model calls running at once, batching on or off. With 2, the next batch's Python part
-    # (graph building, noise, encoders, holding the GIL) runs while the last one is in the C++
-    # decoder, which does not hold it (benchmarks/results/service.md). 1: one call at a time.
+    # Model calls running at once: the next batch's Python part runs while the last one is in
+    # the C++ decoder, which does not hold the GIL (benchmarks/results/service.md).
     model_concurrency: int = Field(2, ge=1, le=16)
-    # Requests waiting for the model before new ones get 503 / RESOURCE_EXHAUSTED.
-    queue_max: int = Field(256, ge=1)
-    # Longest a request may take in the server, in seconds (504 / DEADLINE_EXCEEDED).
-    request_timeout_s: float = Field(10.0, gt=0.0)
 
-    # Memory (glibc only; applied by `nhuman serve` at start) -------------------------
-    # malloc arenas (0: glibc default, 8 per core). Fewer arenas keep less freed memory, but
-    # the model's threads allocate on every step and would share locks with the event loop's.
-    malloc_arena_max: int = Field(4, ge=0)
-    # Allocations above this many bytes are mmapped and returned on free, so a large batch
-    # does not leave its peak behind in the heap (0: glibc's default, dynamic threshold). Not
-    # lower: every mmapped tensor costs its page faults on each use, and the decoder's per-step
-    # tensors would be among them.
-    malloc_mmap_threshold: int = Field(4 * 1024 * 1024, ge=0)
-    # Free memory kept at the top of the heap rather than returned to the OS (0: glibc's
-    # default). Fixing the mmap threshold pins this one at 128 KiB unless it is set too, and
-    # then each model step gives its memory back and faults it in again.
-    malloc_trim_threshold: int = Field(64 * 1024 * 1024, ge=0)
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return init_settings, _OperatorEnvironment(settings_cls, env_settings)
 
-    # Who may call (service/auth.py) ---------------------------------------------------
-    # API keys, separated by commas or whitespace; with any key (here or in the file) /predict,
-    # /model and the nhuman.v1.Predictor RPCs need "Authorization: Bearer <key>". Never logged.
-    api_keys: SecretStr | None = None
-    # A file of API keys, one per line ("#" starts a comment line); read at start.
-    api_keys_file: Path | None = None
-    # PEM certificate (chain) and private key: both set, HTTP and gRPC speak TLS only.
-    tls_cert_file: Path | None = None
-    tls_key_file: Path | None = None
-
-    # Lifecycle -------------------------------------------------------------------
-    # On SIGTERM: seconds in-flight requests get to finish before the process exits.
-    shutdown_grace_s: float = Field(10.0, ge=0.0)
+    @property
+    def grpc_max_receive_bytes(self) -> int:
+        return self.max_body_bytes
 
     @model_validator(mode="after")
     def _consistent(self) -> Settings:
@@ -141,3 +197,22 @@ class Settings(BaseSettings):
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
         return self
+
+
+def markdown_table() -> str:
+    """The operator settings as docs/configuration.md shows them (generated; a test compares)."""
+    lines = []
+    for group, names in OPERATOR_GROUPS.items():
+        lines += [f"**{group}**", "", "| variable | default | meaning |", "|---|---|---|"]
+        for name in names:
+            field = Settings.model_fields[name]
+            default = "the shipped `pedestrians.pt`" if name == "model" else f"`{field.default}`"
+            if isinstance(field.default, bool):
+                default = f"`{str(field.default).lower()}`"
+            lines.append(f"| `NHUMAN_{name.upper()}` | {default} | {field.description} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(markdown_table())

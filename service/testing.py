@@ -5,6 +5,9 @@
 
 The server gets its own event loop in its own thread, so the caller can use blocking
 clients. Leaving the block shuts it down gracefully (as SIGTERM does).
+
+``python -m service.testing serve --set model_concurrency=1 [nhuman serve flags]`` is
+``nhuman serve`` with internal constants changed, for the benchmarks' A/B comparisons.
 """
 
 from __future__ import annotations
@@ -272,3 +275,26 @@ def grpc_request(body: dict[str, Any]) -> Any:
         for plan in cond["plans"]:
             request.conditioning.plans.add(points=points(plan))
     return request
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    import json
+    import sys
+
+    from service.cli import run, settings_from_args
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    internal: dict[str, Any] = {}
+    while "--set" in argv:
+        i = argv.index("--set")
+        name, _, value = argv[i + 1].partition("=")
+        try:
+            internal[name] = json.loads(value)
+        except json.JSONDecodeError:
+            internal[name] = value
+        del argv[i : i + 2]
+    run(settings_from_args(argv, **internal))
+
+
+if __name__ == "__main__":
+    main()

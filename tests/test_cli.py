@@ -33,29 +33,6 @@ def test_nhuman_without_a_command_is_refused(capsys):
     assert "serve" in capsys.readouterr().err
 
 
-def test_tune_malloc_sets_arenas_and_both_thresholds(monkeypatch) -> None:
-    """Fixing the mmap threshold alone pins glibc's trim threshold at 128 KiB (every model
-    step then returns its memory and faults it in again): both are set, with the arenas."""
-    import ctypes
-
-    from service import cli
-
-    calls: list[tuple[int, int]] = []
-
-    class FakeLibc:
-        def mallopt(self, param: int, value: int) -> int:
-            calls.append((param, value))
-            return 1
-
-    monkeypatch.setattr(ctypes, "CDLL", lambda name: FakeLibc())
-    monkeypatch.setattr(cli.sys, "platform", "linux")
-    cli.tune_malloc(Settings(malloc_arena_max=3, malloc_mmap_threshold=5 << 20, malloc_trim_threshold=70 << 20))
-    assert sorted(calls) == [(-8, 3), (-3, 5 << 20), (-1, 70 << 20)]
-    calls.clear()
-    cli.tune_malloc(Settings(malloc_arena_max=0, malloc_mmap_threshold=0, malloc_trim_threshold=0))
-    assert calls == []  # 0: glibc's own defaults
-
-
 def test_serve_freezes_the_heap_before_the_predictor_reports_ready(monkeypatch) -> None:
     made: list = []
 

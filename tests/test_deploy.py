@@ -60,7 +60,7 @@ def dockerfile() -> dict[str, list[str]]:
 
 def container_settings() -> Settings:
     """The service's settings as the Deployment's NHUMAN_* environment makes them."""
-    env = {e["name"]: e["value"] for e in container()["env"]}
+    env = {e["name"]: e["value"] for e in container()["env"] if e["name"].startswith("NHUMAN_")}
     values = {name.removeprefix("NHUMAN_").lower(): value for name, value in env.items()}
     return Settings(**values)
 
@@ -74,11 +74,25 @@ def test_every_manifest_parses_and_kustomization_lists_them_all() -> None:
     assert sorted(listed) == sorted(p.name for p in K8S.glob("*.yaml") if p.name != "kustomization.yaml")
 
 
-def test_container_environment_names_only_real_settings() -> None:
-    names = {e["name"] for e in container()["env"]}
-    assert all(n.startswith("NHUMAN_") for n in names)
-    assert {n.removeprefix("NHUMAN_").lower() for n in names} <= set(Settings.model_fields)
+def test_container_environment_names_only_operator_settings_and_glibcs_malloc_tuning() -> None:
+    from service.settings import GLIBC_MALLOC_ENV, OPERATOR_SETTINGS
+
+    env = {e["name"]: e["value"] for e in container()["env"]}
+    service = {n for n in env if n.startswith("NHUMAN_")}
+    assert {n.removeprefix("NHUMAN_").lower() for n in service} <= OPERATOR_SETTINGS
+    assert {n: v for n, v in env.items() if n not in service} == GLIBC_MALLOC_ENV
     assert container_settings().host == "0.0.0.0"
+
+
+def test_the_dockerfile_and_make_run_set_glibcs_malloc_tuning() -> None:
+    from service.settings import GLIBC_MALLOC_ENV
+
+    text = re.sub(r"\\\n\s*", " ", (ROOT / "Dockerfile").read_text())
+    makefile = (ROOT / "Makefile").read_text().replace("\\\n", " ")
+    run = makefile.split("\nrun:", 1)[1].split("\n\n", 1)[0]
+    for name, value in GLIBC_MALLOC_ENV.items():
+        assert f"{name}={value}" in text, name
+        assert f"{name}={value}" in run, name
 
 
 def test_container_ports_are_the_service_ports_and_the_dockerfile_exposes_them() -> None:

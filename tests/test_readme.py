@@ -20,12 +20,18 @@ def test_readme_opens_with_the_two_set_up_commands():
     assert re.search(r"^run:", makefile, re.M) and re.search(r"^test:", makefile, re.M)
 
 
-def test_configuration_doc_lists_every_setting_with_its_default():
-    rows = dict(re.findall(r"^\| `(NHUMAN_[A-Z0-9_]+)` \| ([^|]+) \|", CONFIGURATION, re.M))
-    fields = Settings.model_fields
-    assert set(rows) == {f"NHUMAN_{name.upper()}" for name in fields}
+def test_configuration_doc_holds_the_generated_table_of_the_operator_settings():
+    from service.settings import OPERATOR_GROUPS, markdown_table
+
+    block = CONFIGURATION.split("<!-- generated: python -m service.settings -->\n", 1)[1]
+    block = block.split("<!-- end generated -->", 1)[0]
+    assert block.strip() == markdown_table().strip(), "docs/configuration.md: run `python -m service.settings`"
+    names = [n for group in OPERATOR_GROUPS.values() for n in group]
+    assert len(names) == len(set(names)) <= 20
+    assert set(names) <= set(Settings.model_fields)
     defaults = Settings()
-    for name in fields:
+    rows = dict(re.findall(r"^\| `(NHUMAN_[A-Z0-9_]+)` \| ([^|]+) \|", block, re.M))
+    for name in names:
         shown = rows[f"NHUMAN_{name.upper()}"].strip().strip("`")
         value = getattr(defaults, name)
         if name == "model":
@@ -34,6 +40,22 @@ def test_configuration_doc_lists_every_setting_with_its_default():
             assert shown == str(value).lower()
         else:
             assert shown == str(value), name
+
+
+def test_an_internal_constant_in_the_environment_stops_the_start_with_the_reason(monkeypatch):
+    import pytest
+
+    monkeypatch.setenv("NHUMAN_MODEL_CONCURRENCY", "3")
+    with pytest.raises(ValueError, match="NHUMAN_MODEL_CONCURRENCY: not a setting: model_concurrency is an internal"):
+        Settings()
+    monkeypatch.delenv("NHUMAN_MODEL_CONCURRENCY")
+    monkeypatch.setenv("NHUMAN_MALLOC_ARENA_MAX", "2")
+    with pytest.raises(ValueError, match="glibc reads MALLOC_ARENA_MAX itself"):
+        Settings()
+    monkeypatch.delenv("NHUMAN_MALLOC_ARENA_MAX")
+    monkeypatch.setenv("NHUMAN_QUEUE_MAX", "7")
+    assert Settings().queue_max == 7  # an operator setting
+    assert Settings(model_concurrency=3).model_concurrency == 3  # internals are set in code
 
 
 def test_ci_runs_the_readme_test_command():

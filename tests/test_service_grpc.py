@@ -21,7 +21,7 @@ from service.testing import RunningServer, export_test_model, grpc_request, runn
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningServer]:
     artifact = export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
-    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, grpc_max_receive_bytes=64_000)
+    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, max_body_bytes=64_000)
     with running_server(settings) as srv:
         yield srv
 

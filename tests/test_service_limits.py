@@ -31,7 +31,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningServer]:
         model=artifact,
         warmup=False,
         max_body_bytes=64_000,
-        grpc_max_receive_bytes=64_000,
         grpc_max_send_bytes=200_000,
         grpc_max_concurrent_rpcs=4,
         grpc_max_streams=2,

@@ -36,8 +36,9 @@ spec:
             - {name: NHUMAN_HOST, value: "0.0.0.0"}
             - {name: NHUMAN_HTTP_PORT, value: "8000"}
             - {name: NHUMAN_GRPC_PORT, value: "50051"}
-            # One torch thread for the model; the second requested CPU runs the event loop (parsing, encoding).
-            - {name: NHUMAN_TORCH_THREADS, value: "1"}
+            # glibc malloc tuning (service/settings.py GLIBC_MALLOC_ENV); the service runs one torch thread.
+            - {name: MALLOC_ARENA_MAX, value: "4"}
+            - {name: GLIBC_TUNABLES, value: "glibc.malloc.mmap_threshold=4194304:glibc.malloc.trim_threshold=67108864"}
             - {name: NHUMAN_SHUTDOWN_GRACE_S, value: "10"}
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}
