@@ -638,20 +638,19 @@ class NHumanModel(nn.Module):
         Returns x (B, X), log p(y|x,z) over actions (B, Z), p(z|x) logits (B, N_K, K_z).
         """
         x = self.encode(*inputs)
-        row_type = inputs[5]
-        history = inputs[0]
-        target = future[..., 2:4]
-        parts = []
-        for (start, n), node_model in zip(self._spans(row_type), self.node_models.values(), strict=True):
-            if n > 0:
-                sl = slice(start, start + n)
-                parts.append(
-                    node_model.teacher_forced_log_prob(
-                        x[sl], self.latent_onehots, history[sl, -1, 2:4], target[sl], self._velocity_scale()
-                    )
-                )
-        prior = self.prior_logits(x, row_type)
-        return x, torch.cat(parts, dim=0), prior
+        history, target, vs = inputs[0], future[..., 2:4], self._velocity_scale()
+        log_lik = self._over_types(
+            inputs[5],
+            lambda m, sl: m.teacher_forced_log_prob(x[sl], self.latent_onehots, history[sl, -1, 2:4], target[sl], vs),
+        )
+        return x, log_lik, self.prior_logits(x, inputs[5])
+
+    @torch.jit.unused
+    def _over_types(self, row_type: Tensor, fn) -> Tensor:
+        """``fn(node_model, rows)`` for each node type's slice of the type-sorted rows, concatenated."""
+        spans = self._spans(row_type)
+        parts = [fn(m, slice(s, s + n)) for (s, n), m in zip(spans, self.node_models.values(), strict=True) if n > 0]
+        return torch.cat(parts, dim=0)
 
     @torch.jit.unused
     def position_log_density_offset(self, horizon: int) -> float:
@@ -669,30 +668,20 @@ class NHumanModel(nn.Module):
     def posterior_logits(self, inputs: tuple[Tensor, ...], x: Tensor, future: Tensor) -> Tensor:
         """q(z|x,y) per row (training and diagnostics): -> (B, N_K, K_z)."""
         future_s = future / self.state_scale
-        parts = []
-        for (start, n), node_model in zip(self._spans(inputs[5]), self.node_models.values(), strict=True):
-            if n > 0:
-                sl = slice(start, start + n)
-                parts.append(node_model.posterior_logits(x[sl], node_model.encode_future(future_s[sl])))
-        return torch.cat(parts, dim=0)
+        return self._over_types(inputs[5], lambda m, sl: m.posterior_logits(x[sl], m.encode_future(future_s[sl])))
 
     @torch.jit.unused
     def sampled_log_likelihoods(
         self, inputs: tuple[Tensor, ...], x: Tensor, code: Tensor, future: Tensor, input_noise: float = 0.0
     ) -> Tensor:
         """Teacher-forced log p(y|x,z) for one latent code per row: code (B, N_K*K_z) -> (B,)."""
-        history, row_type = inputs[0], inputs[5]
-        target = future[..., 2:4]
-        parts = []
-        for (start, n), node_model in zip(self._spans(row_type), self.node_models.values(), strict=True):
-            if n > 0:
-                sl = slice(start, start + n)
-                parts.append(
-                    node_model.teacher_forced_log_prob_code(
-                        x[sl], code[sl], history[sl, -1, 2:4], target[sl], self._velocity_scale(), input_noise
-                    )
-                )
-        return torch.cat(parts, dim=0)
+        history, target, vs = inputs[0], future[..., 2:4], self._velocity_scale()
+        return self._over_types(
+            inputs[5],
+            lambda m, sl: m.teacher_forced_log_prob_code(
+                x[sl], code[sl], history[sl, -1, 2:4], target[sl], vs, input_noise
+            ),
+        )
 
     @torch.jit.unused
     def loss(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import numpy as np
@@ -22,18 +22,9 @@ from clients import (
     Unavailable,
 )
 from clients.cli import main as cli_main
-from service.settings import Settings
-from service.testing import RunningServer, export_test_model, running_server, scene_body
+from service.testing import RunningServer, scene_body
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningServer]:
-    artifact = export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
-    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False)
-    with running_server(settings) as srv:
-        yield srv
 
 
 def small(**changes: object) -> Snapshot:

@@ -12,13 +12,11 @@ import json
 import os
 import subprocess
 import venv
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from service.settings import Settings
-from service.testing import RunningServer, export_test_model, running_server, scene_body
+from service.testing import scene_body
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,14 +56,6 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
         env={**os.environ, "PIP_NO_INPUT": "1"},
     )
     return python
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningServer]:
-    artifact = export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
-    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False)
-    with running_server(settings) as srv:
-        yield srv
 
 
 def test_the_client_alone_installs_without_torch_and_talks_to_a_real_server(client_venv, server, tmp_path):

@@ -5,26 +5,16 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from clients import Client, Snapshot
 from service.settings import Settings
-from service.testing import RunningServer, export_test_model, running_server
+from service.testing import RunningServer, running_server
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningServer]:
-    artifact = export_test_model(tmp_path_factory.mktemp("model") / "test.pt")
-    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False)
-    with running_server(settings) as srv:
-        yield srv
 
 
 def test_pedestrian_scene_is_real_eth_ucy_motion_with_three_robot_plans() -> None:

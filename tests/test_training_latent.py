@@ -26,11 +26,8 @@ SMALL = ModelConfig(
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+def _one_thread(one_thread):
+    """The machine is shared: one intra-op thread, as training uses by default."""
 
 
 def _model(config: ModelConfig = SMALL, seed: int = 0) -> tuple[NHumanModel, object]:

@@ -53,12 +53,8 @@ def _train_batches(cfg: ModelConfig = TINY_CFG) -> list[GraphBatch]:
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
+def _one_thread(one_thread):
     """The machine is shared: one intra-op thread, as training uses by default."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_a_few_training_steps_lower_the_loss():

@@ -18,12 +18,8 @@ DATA_NBA = Path(__file__).parent / "data" / "nba"
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
+def _one_thread(one_thread):
     """The machine is shared: one intra-op thread, as training uses by default."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_ade_and_fde_on_a_hand_computed_case():

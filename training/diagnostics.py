@@ -36,6 +36,34 @@ def one_way_r2(points: np.ndarray, groups: np.ndarray) -> float:
     return between / total
 
 
+@torch.no_grad()
+def most_likely_endpoints(model: NHumanModel, inputs: tuple[torch.Tensor, ...], x: torch.Tensor, horizon: int):
+    """The most-likely future of every (row, joint z), decoded with the mode at each step ->
+    endpoints (B, Z, 2), metres relative to each row's present."""
+    b, z = x.shape[0], model.latent_onehots.shape[0]
+    rows = torch.arange(b).repeat_interleave(z)
+    actions = model._decode_all(
+        x, inputs[5], rows, torch.arange(z).repeat(b), inputs[0][:, -1, 2:4][rows],
+        x.new_zeros(b * z, horizon), x.new_zeros(b * z, horizon, 2), True,
+    )  # fmt: skip
+    return model._to_positions(actions)[:, -1].view(b, z, 2)
+
+
+@torch.no_grad()
+def sampled_endpoints(
+    model: NHumanModel, inputs: tuple[torch.Tensor, ...], samples: int, horizon: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``samples`` futures per row, z ~ p(z|x) -> endpoints (B, samples, 2) and latents (B, samples)."""
+    b = inputs[0].shape[0]
+    k, m = model.config.latent_variables, model.config.latent_values
+    sample_row = torch.arange(b).repeat_interleave(samples)
+    r = sample_row.shape[0]
+    gumbel = -torch.log(-torch.log(torch.rand(r, k, m, generator=gen).clamp(1e-10, 1 - 1e-7)))
+    uniform, normal = torch.rand(r, horizon, generator=gen), torch.randn(r, horizon, 2, generator=gen)
+    positions, latent = model(*inputs, sample_row, gumbel, uniform, normal)
+    return positions[:, -1].view(b, samples, 2), latent.view(b, samples)
+
+
 def _entropy(log_p: torch.Tensor) -> torch.Tensor:
     return -(log_p.exp() * log_p).sum(dim=-1)
 
@@ -66,39 +94,14 @@ def latent_diagnostics(
     mi = float(-(marginal * marginal.clamp(min=1e-12).log()).sum() - _entropy(log_p).mean())
 
     # Most likely future of every (row, z): p-weighted spread of the endpoints.
-    z = model.latent_onehots.shape[0]
-    rows = torch.arange(b).repeat_interleave(z)
-    latent = torch.arange(z).repeat(b)
     horizon = batch.future.shape[1]
-    actions = model._decode_all(
-        x,
-        row_type,
-        rows,
-        latent,
-        inputs[0][:, -1, 2:4][rows],
-        x.new_zeros(b * z, horizon),
-        x.new_zeros(b * z, horizon, 2),
-        True,
-    )
-    ends = model._to_positions(actions)[:, -1].view(b, z, 2)  # (B, Z, 2)
+    ends = most_likely_endpoints(model, inputs, x, horizon)  # (B, Z, 2)
     centre = (p.unsqueeze(-1) * ends).sum(dim=1, keepdim=True)
     spread = float(((p * ((ends - centre) ** 2).sum(-1)).sum(dim=1)).mean().sqrt())
 
     # Sampled endpoints grouped by latent value.
-    gen = torch.Generator().manual_seed(seed)
-    k, m = model.config.latent_variables, model.config.latent_values
-    sample_row = torch.arange(b).repeat_interleave(samples)
-    r = sample_row.shape[0]
-    gumbel = -torch.log(-torch.log(torch.rand(r, k, m, generator=gen).clamp(1e-10, 1 - 1e-7)))
-    positions, lat = model(
-        *inputs,
-        sample_row,
-        gumbel,
-        torch.rand(r, horizon, generator=gen),
-        torch.randn(r, horizon, 2, generator=gen),
-    )
-    endpoints = positions[:, -1].view(b, samples, 2).numpy()
-    labels = lat.view(b, samples).numpy()
+    endpoints, labels = sampled_endpoints(model, inputs, samples, horizon, torch.Generator().manual_seed(seed))
+    endpoints, labels = endpoints.numpy(), labels.numpy()
     shuffle = np.random.default_rng([seed, 5])
     r2 = [one_way_r2(endpoints[i], labels[i]) for i in range(b)]
     r2_chance = [one_way_r2(endpoints[i], shuffle.permutation(labels[i])) for i in range(b)]

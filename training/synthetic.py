@@ -17,6 +17,7 @@ import torch
 from model.config import ModelConfig
 from model.graph import Agent, GraphBatch, Scene, build_batch
 from model.network import NHumanModel
+from training.diagnostics import most_likely_endpoints, sampled_endpoints
 
 SPEED = 1.2  # m/s
 TURN = np.pi / 4  # each branch's heading from +x
@@ -47,34 +48,14 @@ def fork_report(model: NHumanModel, batch: GraphBatch, *, samples: int = 20, see
     (lateral endpoint beyond half the branch's offset)."""
     model.eval()
     inputs = batch.network_inputs()
-    b = batch.num_rows
     x = model.encode(*inputs)
     p = model.joint_log_prior(model.prior_logits(x, inputs[5])).exp()  # (B, Z)
-    z = p.shape[1]
     horizon = batch.future.shape[1]
-    rows = torch.arange(b).repeat_interleave(z)
-    actions = model._decode_all(
-        x,
-        inputs[5],
-        rows,
-        torch.arange(z).repeat(b),
-        inputs[0][:, -1, 2:4][rows],
-        x.new_zeros(b * z, horizon),
-        x.new_zeros(b * z, horizon, 2),
-        True,
-    )
-    lateral = model._to_positions(actions)[:, -1, 1].view(b, z)  # (B, Z) metres
+    lateral = most_likely_endpoints(model, inputs, x, horizon)[..., 1]  # (B, Z) metres
     offset = SPEED * horizon * model.config.dt * np.sin(TURN)
     left = float((p * (lateral > offset / 2)).sum(dim=1).mean())
     right = float((p * (lateral < -offset / 2)).sum(dim=1).mean())
-    gen = torch.Generator().manual_seed(seed)
-    k, m = model.config.latent_variables, model.config.latent_values
-    sample_row = torch.arange(b).repeat_interleave(samples)
-    r = sample_row.shape[0]
-    gumbel = -torch.log(-torch.log(torch.rand(r, k, m, generator=gen).clamp(1e-10, 1 - 1e-7)))
-    positions, _ = model(
-        *inputs, sample_row, gumbel, torch.rand(r, horizon, generator=gen), torch.randn(r, horizon, 2, generator=gen)
-    )
-    ends = positions[:, -1, 1].view(b, samples)
+    ends, _ = sampled_endpoints(model, inputs, samples, horizon, torch.Generator().manual_seed(seed))
+    ends = ends[..., 1]  # (B, samples) lateral
     both = ((ends > offset / 2).any(dim=1) & (ends < -offset / 2).any(dim=1)).float().mean()
     return {"mass_left": left, "mass_right": right, "both_branches_covered": float(both)}
