@@ -24,9 +24,7 @@ import argparse
 import contextlib
 import datetime
 import json
-import math
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -42,13 +40,6 @@ from training import train as T  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-
-
-def cpu_name() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def cpu_flags() -> set[str]:
@@ -87,16 +78,9 @@ def rows_per_second(
     gen = torch.Generator().manual_seed(2)
 
     def step(group: list[int]) -> int:
-        batch = GraphBatch.concat([batches[j] for j in group])
-        if cfg.rotation_augmentation:
-            batch = batch.rotate(torch.rand(batch.num_rows, generator=gen) * (2 * math.pi))
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
-        with ctx:
-            out = loss_fn(batch.network_inputs(), batch.future, 0.5)
-        opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        batch = T.step_batch(batches, group, cfg, gen)
+        with torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext():
+            T.optimiser_step(loss_fn, model, opt, batch, 0.5, cfg.grad_clip)
         return batch.num_rows
 
     for g in groups[:2]:
@@ -189,7 +173,7 @@ def main() -> int:
             )
     result = {
         "date": datetime.date.today().isoformat(),
-        "cpu": cpu_name(),
+        "cpu": T.cpu_name(),
         "cores": len(os.sched_getaffinity(0)),
         "bf16_hardware": has_bf16,
         "torch": torch.__version__,

@@ -1,8 +1,8 @@
 """The docs describe the product as it is: no diary of how it got there.
 
 Scans the READMEs, docs/, the results files, the model cards and every Python comment for
-the words that tell history (numbered sessions, rounds or runs of work, issue numbers, the
-owner, the VM's "slow spells").
+the patterns in tests/data/history_words.txt (words that narrate the work rather than
+describe the product).
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 HISTORY = re.compile(
-    r"\bsessions?\b|\bslow spells?\b|\bfast spells?\b|\bissues? #?\d+|\bthe owner\b|\bowner's\b"
-    r"|\b(?:round|run) \d+\b|\bearlier sessions?\b|\bpreviously\b",
+    "|".join(p for p in (ROOT / "tests" / "data" / "history_words.txt").read_text().splitlines() if p),
     re.IGNORECASE,
 )
 DOCS = [

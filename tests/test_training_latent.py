@@ -12,7 +12,7 @@ from tests.scenes import crowd
 from training.config import TrainConfig
 from training.diagnostics import latent_diagnostics, one_way_r2
 from training.synthetic import fork_batch, fork_report
-from training.train import kl_weight_at, state_scale_from
+from training.train import _LossModule, kl_weight_at, optimiser_step, state_scale_from
 
 SMALL = ModelConfig(
     edge_hidden=4,
@@ -136,15 +136,10 @@ def _train_on_fork(cfg: TrainConfig, steps: int = 200) -> NHumanModel:
     model = NHumanModel(SMALL)
     model.state_scale.copy_(state_scale_from([train_batch], SMALL))
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    options = {k: getattr(cfg, k) for k in ("objective", "latent_samples", "kl_floor", "mi_weight", "input_noise")}
+    loss_fn = _LossModule(model, cfg)
     for step in range(steps):
         rows = np.sort(np.random.default_rng(step).choice(2048, 128, replace=False))
-        batch = train_batch.take(rows)
-        out = model.loss(batch.network_inputs(), batch.future, kl_weight_at(cfg, step), **options)
-        opt.zero_grad()
-        out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        optimiser_step(loss_fn, model, opt, train_batch.take(rows), kl_weight_at(cfg, step), cfg.grad_clip)
     return model
 
 

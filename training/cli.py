@@ -165,21 +165,9 @@ def parse_overrides(text: str) -> dict:
     return out
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown CPU"
-
-
 def _export(args: argparse.Namespace) -> int:
     from training.evaluate import export_checkpoint, write_model_card
-    from training.train import load_checkpoint
+    from training.train import cpu_name, load_checkpoint
 
     result: dict = {}
     if args.results:
@@ -213,7 +201,7 @@ def _export(args: argparse.Namespace) -> int:
             "wall time (s)": round(ckpt.get("wall_s", 0)),
             "best validation NLL": round(ckpt.get("best_val_nll", 0), 3),
             "parameters": meta["parameters"],
-            "machine": f"{_cpu_name()}, 1 thread",
+            "machine": f"{cpu_name()}, 1 thread",
         }
         write_model_card(
             out,

@@ -342,7 +342,7 @@ def evaluate_nba(
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "nba.json").write_text(json.dumps(result, indent=1) + "\n")
     m, b = result["model"], result["baselines"]
-    cfg = load_checkpoint(checkpoint)["config"]
+    cfg = ckpt["config"]
     lines = [
         "# NBA (Cleveland starters, 5 Hz): validation games\n\n",
         f"{cfg['history_length']} observed positions ({cfg['history_length'] * cfg['dt']:.1f} s, present included), ",

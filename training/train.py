@@ -170,6 +170,36 @@ def kl_weight_at(cfg: TrainConfig, step: int) -> float:
     return min(1.0, cfg.kl_start + (1.0 - cfg.kl_start) * step / cfg.kl_anneal_steps)
 
 
+def step_batch(
+    batches: Sequence[GraphBatch], group: Sequence[int], cfg: TrainConfig, angles: torch.Generator
+) -> GraphBatch:
+    """One optimiser step's rows: the group's snapshots together, rotated for pedestrians."""
+    batch = GraphBatch.concat([batches[j] for j in group])
+    if cfg.rotation_augmentation:
+        batch = batch.rotate(torch.rand(batch.num_rows, generator=angles) * (2 * math.pi))
+    return batch
+
+
+def optimiser_step(
+    loss_fn: nn.Module,
+    model: NHumanModel,
+    optimizer: torch.optim.Optimizer,
+    batch: GraphBatch,
+    kl_weight: float,
+    grad_clip: float,
+) -> tuple[dict[str, float], float]:
+    """Loss, backward, gradient-norm clipping, Adam -> the loss parts as floats (nll NaN unless
+    z is enumerated) and the gradient norm before clipping."""
+    out = loss_fn(batch.network_inputs(), batch.future, kl_weight)
+    optimizer.zero_grad(set_to_none=True)
+    out["loss"].backward()
+    values = {k: float(v.detach()) for k, v in out.items()}
+    values.setdefault("nll", math.nan)
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+    optimizer.step()
+    return values, grad_norm
+
+
 @torch.no_grad()
 def nll_sums(model: NHumanModel, batches: Sequence[GraphBatch]) -> tuple[float, int]:
     """Sum of exact per-row NLL (nats of the future positions) and the row count."""
@@ -311,17 +341,9 @@ def train(
         t0 = time.monotonic()
         out_of_time = False
         for i, group in enumerate(bar):
-            batch = GraphBatch.concat([train_batches[j] for j in group])
-            if cfg.rotation_augmentation:
-                batch = batch.rotate(torch.rand(batch.num_rows, generator=angles) * (2 * math.pi))
+            batch = step_batch(train_batches, group, cfg, angles)
             kl_w = kl_weight_at(cfg, state["step"])
-            out = wrapped(batch.network_inputs(), batch.future, kl_w)
-            optimizer.zero_grad(set_to_none=True)
-            out["loss"].backward()
-            out = {k: float(v.detach()) for k, v in out.items()}
-            out.setdefault("nll", math.nan)
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip))
-            optimizer.step()
+            out, grad_norm = optimiser_step(wrapped, model, optimizer, batch, kl_w, cfg.grad_clip)
             scheduler.step()
             state["step"] += 1
             n = batch.num_rows
@@ -430,6 +452,19 @@ def train(
 def _finite(value: float) -> float | None:
     """JSON has no NaN: the training NLL is only known when z is enumerated."""
     return value if math.isfinite(value) else None
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux), for benchmarks and model cards."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown CPU"
 
 
 def log_event(path: Path, record: dict[str, Any]) -> None:
