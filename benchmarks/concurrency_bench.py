@@ -17,7 +17,7 @@ tables give the median and the range over the rounds. CPU time is the process's
 
     .venv/bin/python benchmarks/concurrency_bench.py [--seconds 1.5] [--rounds 8]
 
-Writes benchmarks/results/concurrency.md and benchmarks/results/concurrency.json.
+Writes benchmarks/results/<cpu family>/concurrency.md and benchmarks/results/concurrency.json.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import sys
@@ -38,15 +37,16 @@ import orjson
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
 from service_bench import standard_scene  # noqa: E402  (benchmarks/, the script's folder)
 
-from service.cli import tune_malloc  # noqa: E402
 from service.http_app import to_query  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
 from service.settings import Settings, default_model_path  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 CONFIGS = ((1, 1), (1, 2), (2, 1), (2, 2))  # (model calls at once, decoder threads per call)
+DECODERS = ("native", "torchscript")
 SIZES = (13, 1)  # standard scenes per call
 
 
@@ -84,7 +84,6 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
     args = parser.parse_args()
     settings = Settings(model=args.model or default_model_path(), decoder_threads=2)
-    tune_malloc(settings)  # as `nhuman serve` does
     predictor = Predictor(settings)
     predictor.load()
     if not predictor.ready:
@@ -92,18 +91,24 @@ def main() -> None:
     load_before = os.getloadavg()
     scenes = [predictor.prepare(to_query(orjson.dumps(standard_scene(seed=s)))) for s in range(max(SIZES))]
     results: dict[str, list[dict]] = {}
+    decoders = [d for d in DECODERS if d == "torchscript" or predictor.model.decoder == "native"]
+    configs = [(d, c, t) for d in decoders for c, t in CONFIGS]
     for size in SIZES:
         requests = [job.request for job in scenes[:size]]
-        for _ in range(2):
-            predictor.model.predict(requests, validated=True)  # warm
-        runs: dict[tuple[int, int], list[tuple[float, float]]] = {c: [] for c in CONFIGS}
+        for decoder in decoders:
+            predictor.model.set_decoder(decoder)
+            for _ in range(2):
+                predictor.model.predict(requests, validated=True)  # warm
+        runs: dict[tuple[str, int, int], list[tuple[float, float]]] = {c: [] for c in configs}
         for r in range(args.rounds):
-            for calls, threads in CONFIGS if r % 2 == 0 else CONFIGS[::-1]:
-                runs[(calls, threads)].append(measure(predictor, requests, calls, threads, args.seconds))
+            for decoder, calls, threads in configs if r % 2 == 0 else configs[::-1]:
+                predictor.model.set_decoder(decoder)
+                runs[(decoder, calls, threads)].append(measure(predictor, requests, calls, threads, args.seconds))
         rows = []
-        for (calls, threads), values in runs.items():
+        for (decoder, calls, threads), values in runs.items():
             rate, cpu = [v[0] for v in values], [v[1] for v in values]
             row = {
+                "decoder": decoder,
                 "calls": calls,
                 "decoder_threads": threads,
                 "scenes_per_s": statistics.median(rate),
@@ -113,7 +118,7 @@ def main() -> None:
             }
             rows.append(row)
             print(
-                f"{size:2d} scene(s) per call, {calls} call(s) at once x {threads} decoder thread(s): "
+                f"{decoder}, {size:2d} scene(s) per call, {calls} call(s) at once x {threads} decoder thread(s): "
                 f"{row['scenes_per_s']:.0f} scenes/s, {row['cpu_ms_per_scene']:.2f} ms CPU a scene",
                 flush=True,
             )
@@ -122,15 +127,46 @@ def main() -> None:
     write(results, args, load_before, load_after)
 
 
+def verdicts(results: dict[str, list[dict]]) -> list[dict]:
+    """The gain of each thread-sharing mechanism, A against B in the same run."""
+
+    def rate(size: str, decoder: str, calls: int, threads: int) -> float | None:
+        for r in results[size]:
+            if (r["decoder"], r["calls"], r["decoder_threads"]) == (decoder, calls, threads):
+                return r["scenes_per_s"]
+        return None
+
+    out = []
+    for size in results:
+        for what, decoder, a, b in (
+            ("C++ decoder's thread pool: a lone call on 2 threads against 1", "native", (1, 2), (1, 1)),
+            ("TorchScript decoder's Python pool: a lone call on 2 threads against 1", "torchscript", (1, 2), (1, 1)),
+            ("decoder share: 2 calls at once on 1 decoder thread each against 2 each", "native", (2, 1), (2, 2)),
+        ):
+            with_it, without = rate(size, decoder, *a), rate(size, decoder, *b)
+            if with_it and without:
+                out.append({"scenes_per_call": int(size), "mechanism": what, "gain": with_it / without})
+    return out
+
+
+def best_gain(gains: list[dict]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for g in gains:
+        out[g["mechanism"]] = max(out.get(g["mechanism"], 0.0), g["gain"])
+    return out
+
+
 def write(results: dict[str, list[dict]], args: argparse.Namespace, load_before, load_after) -> None:
-    RESULTS.mkdir(exist_ok=True)
     meta = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "machine": machine.line(),
         "seconds": args.seconds,
         "rounds": args.rounds,
         "load_average_before_after": [load_before[0], load_after[0]],
     }
-    (RESULTS / "concurrency.json").write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
+    gains = verdicts(results)
+    (RESULTS / "concurrency.json").write_text(
+        json.dumps({"meta": meta, "results": results, "gains": gains}, indent=2) + "\n"
+    )
     lines = [
         "# Model calls at once against decoder threads per call (`benchmarks/concurrency_bench.py`)",
         "",
@@ -140,30 +176,32 @@ def write(results: dict[str, list[dict]], args: argparse.Namespace, load_before,
         "median [range] over the rounds. CPU: the whole process's. 1-minute load average before / after: "
         f"{load_before[0]:.2f} / {load_after[0]:.2f}.",
         "",
-        "| scenes per call | calls at once | decoder threads per call | scenes/s | CPU ms per scene |",
-        "|---:|---:|---:|---:|---:|",
+        "## Gain of each mechanism (throughput with it / without it)",
+        "",
+        "| mechanism | scenes per call | gain |",
+        "|---|---:|---:|",
+        *(f"| {g['mechanism']} | {g['scenes_per_call']} | x{g['gain']:.2f} |" for g in gains),
+        "",
+        "The service keeps a mechanism that gains 5% or more in one of these workloads: "
+        + "; ".join(
+            f"{m.split(':')[0]}: {'kept' if best >= 1.05 else 'dropped'}" for m, best in best_gain(gains).items()
+        )
+        + ".",
+        "",
+        "## Every configuration",
+        "",
+        "| decoder | scenes per call | calls at once | decoder threads per call | scenes/s | CPU ms per scene |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for size, rows in results.items():
         for row in rows:
             low, high = row["scenes_per_s_range"]
             c_low, c_high = row["cpu_ms_per_scene_range"]
             lines.append(
-                f"| {size} | {row['calls']} | {row['decoder_threads']} | {row['scenes_per_s']:.0f} "
-                f"[{low:.0f}-{high:.0f}] | {row['cpu_ms_per_scene']:.2f} [{c_low:.2f}-{c_high:.2f}] |"
+                f"| {row['decoder']} | {size} | {row['calls']} | {row['decoder_threads']} | "
+                f"{row['scenes_per_s']:.0f} [{low:.0f}-{high:.0f}] | "
+                f"{row['cpu_ms_per_scene']:.2f} [{c_low:.2f}-{c_high:.2f}] |"
             )
-
-    def find(size: str, calls: int, threads: int) -> dict:
-        return next(r for r in results[size] if (r["calls"], r["decoder_threads"]) == (calls, threads))
-
-    lines.append("")
-    for size in results:
-        shared, split = find(size, 2, 1), find(size, 2, 2)
-        lines.append(
-            f"{size} scene(s) per call, two calls at once: one decoder thread each (what the service's "
-            f"`decoder_share` gives them) {shared['scenes_per_s']:.0f} scenes/s at {shared['cpu_ms_per_scene']:.2f} "
-            f"ms CPU a scene, against {split['scenes_per_s']:.0f} at {split['cpu_ms_per_scene']:.2f} on two each "
-            f"(x{shared['scenes_per_s'] / split['scenes_per_s']:.2f})."
-        )
     lines.append("")
     (RESULTS / "concurrency.md").write_text("\n".join(lines))
 

@@ -13,7 +13,7 @@
    after 0, 2, 20 or 50 ms of sleep (a planner asking at 10 Hz leaves the machine idle).
 
 Every A/B pair is timed interleaved in one process (this VM's speed drifts by tens of
-percent within minutes). Writes benchmarks/results/decoder.{json,md}. A seeded random
+percent within minutes). Writes benchmarks/results/<cpu family>/decoder.{json,md}. A seeded random
 model of the paper's configuration: the weights do not change the time.
 """
 
@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -33,6 +31,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from model import native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
@@ -42,7 +42,7 @@ from model.native import NativeDecoder  # noqa: E402
 from model.network import NHumanModel  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 
 
 def p50_ms(fn, runs: int) -> float:
@@ -228,7 +228,7 @@ def write_markdown(s: dict) -> None:
     lines = [
         "# Decoder benchmark (`benchmarks/decoder_bench.py`)",
         "",
-        f"{m['cpu']}, {m['cores']} cores, torch {m['torch']}, 1 torch thread. A seeded random model of the "
+        f"{machine.line(m)}, 1 torch thread. A seeded random model of the "
         "paper's configuration. A/B pairs are timed interleaved in one process.",
         "",
         "## The floor: the decoder's matrix products (standard scene)",
@@ -330,12 +330,7 @@ def main() -> None:
     f = floor(ScenePredictor(script(model), config, decoder="torchscript"), config, runs)
     print(json.dumps(f, indent=1))
     summary = {
-        "machine": {
-            "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "python": platform.python_version(),
-        },
+        "machine": machine.describe(),
         "floor": f,
         "narrow": narrow(model, config, runs),
         "parts": parts(model, config, runs),

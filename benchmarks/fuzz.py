@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -32,6 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
 from hypothesis import strategies as st  # noqa: E402
 
 from service.gen.nhuman.v1 import predictor_pb2 as pb  # noqa: E402
@@ -47,7 +47,7 @@ from tests.fuzzing import (  # noqa: E402
     run_schemathesis,
 )
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 
 
 def grpc_server_check(channel: grpc.Channel):
@@ -135,7 +135,7 @@ def main() -> None:
     load_after = os.getloadavg()
     failed = [name for name, r in results.items() if r.get("failure") or r.get("failures")]
     summary = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "machine": machine.line(),
         "load_average_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "arguments": vars(args),
         "results": results,

@@ -16,7 +16,7 @@ Anything else (a wrong answer, another status, a broken stream) is an error and 
 
     .venv/bin/python benchmarks/load_bench.py [--memory-requests 10000] [--model PATH]
 
-Writes benchmarks/results/load.md and benchmarks/results/load.json; exits 1 on any error.
+Writes benchmarks/results/<cpu family>/load.md and benchmarks/results/load.json; exits 1 on any error.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -39,10 +38,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from service.settings import GLIBC_MALLOC_ENV, default_model_path  # noqa: E402
 from tests.load import load_scenes, references, run_load  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 LEVELS = ((1, 200), (8, 600), (32, 800), (64, 1000))  # clients, requests
 _LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
 
@@ -207,7 +208,7 @@ def main() -> None:
     total_s = time.monotonic() - started
 
     summary = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "machine": machine.line(),
         "model": str(args.model),
         "load_average_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "total_seconds": round(total_s, 1),

@@ -6,7 +6,7 @@ For 1, 5, 10, 20, 50, 100 agents plus a conditioning agent with one plan, horizo
 with 20 and 100 samples and `most_likely`: p50 and p90 of the time of one
 `ScenePredictor.predict` call (graph building, seeded noise, the network, unpacking),
 the network alone, peak memory (RSS of a fresh process, above its state after loading),
-and time and memory against nodes + edges. Writes benchmarks/results/model.{json,md}
+and time and memory against nodes + edges. Writes benchmarks/results/<cpu family>/model.{json,md}
 and model_scaling.png. The weights do not change the time, so a seeded random model of
 the paper's configuration is used.
 """
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import time
@@ -27,15 +26,17 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from model import native  # noqa: E402
 from model.config import ModelConfig  # noqa: E402
 from model.export import script  # noqa: E402
 from model.graph import build_batch  # noqa: E402
-from model.inference import Request, ScenePredictor, native_bfloat16, resolve_precision  # noqa: E402
+from model.inference import Request, ScenePredictor, cpu_has_bfloat16, native_bfloat16, resolve_precision  # noqa: E402
 from model.network import NHumanModel, parameter_count  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 SIZES = (1, 5, 10, 20, 50, 100)
 OUTPUTS = ("20", "100", "most_likely")
 PAPER_SECONDS = 0.25  # the paper's forward pass for a 10-node, 10-edge graph
@@ -56,14 +57,16 @@ def predictors() -> dict[str, ScenePredictor]:
     scripted = script(model)
     if not native.available():
         raise SystemExit(f"model_bench: the native decoder is unavailable: {native.unavailable_reason()}")
-    return {
+    out = {
         "eager": ScenePredictor(model, config, decoder="torchscript"),
         "torchscript": ScenePredictor(scripted, config, decoder="native"),
         "torchscript_loop": ScenePredictor(scripted, config, decoder="torchscript"),
-        # The same scripted network with its decoder matmuls in bfloat16 (NHUMAN_PRECISION=bfloat16,
-        # or auto where the CPU has native bfloat16); its accuracy: benchmarks/results/precision.md.
-        "torchscript_bf16": ScenePredictor(script(model), config, precision="bfloat16"),
     }
+    if cpu_has_bfloat16():  # elsewhere the service refuses bfloat16
+        # The same scripted network with its decoder matmuls in bfloat16 (NHUMAN_PRECISION=bfloat16,
+        # or auto where the CPU has native bfloat16); its accuracy: precision.md.
+        out["torchscript_bf16"] = ScenePredictor(script(model), config, precision="bfloat16")
+    return out
 
 
 def request(n: int, output: str, seed: int = 0) -> Request:
@@ -167,7 +170,7 @@ def standard_settings(preds: dict[str, ScenePredictor], calls: int) -> tuple[dic
     2-thread blocks (OpenMP's threads spin for a while and would take a core from the next).
     """
     req = request(10, "20")
-    backends = ("torchscript", "torchscript_loop", "torchscript_bf16")
+    backends = tuple(b for b in ("torchscript", "torchscript_loop", "torchscript_bf16") if b in preds)
     split_preds = {
         b: ScenePredictor(
             preds[b].network,
@@ -226,7 +229,7 @@ def main() -> None:
     preds = predictors()
     config = preds["torchscript"].config
     results = []
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+    print(f"{machine.line()}; {torch.get_num_threads()} torch threads")
     header = (
         f"{'agents':>6} {'nodes+edges':>11} {'output':>11} {'backend':>16} {'p50 ms':>8} {'p90 ms':>8} {'net p50':>8}"
     )
@@ -280,6 +283,7 @@ def main() -> None:
     one, two_threads, split = standard_settings(preds, 60 if args.quick else 400)
     torch.set_num_threads(threads)
     standard = {r["backend"]: r for r in results if r["agents"] == 10 and r["output"] == "20"}
+    bf16 = standard.get("torchscript_bf16")
     # NHUMAN_PRECISION=auto: bfloat16 where the native kernel runs here.
     service_default = "torchscript_bf16" if resolve_precision("auto") == "bfloat16" else "torchscript"
     ts = [r for r in results if r["backend"] == "torchscript" and r["output"] == "20"]
@@ -287,12 +291,7 @@ def main() -> None:
     mem20 = [m for m in memory if m["output"] == "20"]
     fit_mem = linear_fit(np.array([m["nodes"] + m["edges"] for m in mem20]), np.array([m["delta_mb"] for m in mem20]))
     summary = {
-        "machine": {
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
-            "cpu": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-        },
+        "machine": {**machine.describe(), "threads": torch.get_num_threads()},
         "standard_scene": {
             "description": "10 agents + conditioning agent (1 plan), 20 samples, horizon 12",
             "torchscript_p50_ms": standard["torchscript"]["p50_ms"],
@@ -300,18 +299,18 @@ def main() -> None:
             "torchscript_network_p50_ms": standard["torchscript"]["network_p50_ms"],
             "torchscript_loop_p50_ms": standard["torchscript_loop"]["p50_ms"],
             "torchscript_loop_network_p50_ms": standard["torchscript_loop"]["network_p50_ms"],
-            "torchscript_bf16_p50_ms": standard["torchscript_bf16"]["p50_ms"],
-            "torchscript_bf16_network_p50_ms": standard["torchscript_bf16"]["network_p50_ms"],
+            "torchscript_bf16_p50_ms": bf16 and bf16["p50_ms"],
+            "torchscript_bf16_network_p50_ms": bf16 and bf16["network_p50_ms"],
             "one_core_interleaved_p50_ms": one,
             "two_torch_threads_p50_ms": two_threads,
             "one_thread_two_decoder_threads_p50_ms": split,
             "service_default_backend": service_default,
             "speedup_vs_paper_service_default": PAPER_SECONDS * 1e3 / split[service_default],
             "bf16_native": native_bfloat16(),
-            "bf16_decoder": preds["torchscript_bf16"].decoder,
+            "bf16_decoder": "torchscript_bf16" in preds and preds["torchscript_bf16"].decoder,
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
-            "speedup_vs_paper_bf16": PAPER_SECONDS * 1e3 / standard["torchscript_bf16"]["p50_ms"],
+            "speedup_vs_paper_bf16": bf16 and PAPER_SECONDS * 1e3 / bf16["p50_ms"],
             "goal_ms": 5.0,
         },
         "time_fit_vs_nodes_plus_edges": fit_time,
@@ -335,18 +334,20 @@ def write_markdown(s: dict) -> None:
     bf16_how = (
         "C++ loop, its own AVX-512 BF16 kernel" if std.get("bf16_decoder") == "native" else "TorchScript loop, oneDNN"
     )
-    default, fast = (std["one_thread_two_decoder_threads_p50_ms"][b] for b in ("torchscript", "torchscript_bf16"))
+    split_ms = std["one_thread_two_decoder_threads_p50_ms"]
+    default, fast = split_ms["torchscript"], split_ms.get("torchscript_bf16")
     here = "bfloat16" if std["service_default_backend"] == "torchscript_bf16" else "float32"
-    goal = (
-        f"float32 {'met' if default <= std['goal_ms'] else 'missed'} at {default:.2f} ms, "
-        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms (the service's threads; "
-        f"its default precision here: {here})"
+    goal = f"float32 {'met' if default <= std['goal_ms'] else 'missed'} at {default:.2f} ms, " + (
+        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms"
+        if fast is not None
+        else "bfloat16 not run (this CPU has no bfloat16 arithmetic)"
     )
+    goal += f" (the service's threads; its default precision here: {here})"
     lines = [
         "# Model benchmark",
         "",
-        f"`python benchmarks/model_bench.py` (`make bench`) on {m['cpu']}, torch {m['torch']}, "
-        f"{m['threads']} threads, Python {m['python']}. Time of one `ScenePredictor.predict` call "
+        f"`python benchmarks/model_bench.py` (`make bench`) on {machine.line(m)}; {m['threads']} torch "
+        "thread(s). Time of one `ScenePredictor.predict` call "
         "(graph building + seeded noise + network + unpacking); `net` = the network alone (encoders, "
         "then the backend's decoder).",
         "",
@@ -369,6 +370,8 @@ def write_markdown(s: dict) -> None:
         "torchscript_loop": "TorchScript, float32, TorchScript code throughout",
     }
     for backend, label in labels.items():
+        if backend not in std["one_thread_two_decoder_threads_p50_ms"]:
+            continue
         split = std["one_thread_two_decoder_threads_p50_ms"][backend]
         mine = backend == std["service_default_backend"]
         lines.append(

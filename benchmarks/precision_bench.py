@@ -11,7 +11,7 @@ threads, and with the service's default of 1 torch thread and the decoder split 
 2 threads. bfloat16 is an inference option (``NHUMAN_PRECISION``, float32 by default);
 this is what it costs. Both load with ``decoder=auto``, as the service does: the C++ loop
 (bfloat16 in its own AVX-512 BF16 kernel) where it builds and the CPU runs it.
-Writes benchmarks/results/precision.{json,md}. ``DATA`` is the folder of the ETH/UCY
+Writes benchmarks/results/<cpu family>/precision.{json,md}. ``DATA`` is the folder of the ETH/UCY
 files (see training/README.md); nothing here reads it except this script.
 """
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -31,13 +30,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from model.export import load  # noqa: E402
-from model.inference import PRECISIONS, Request, native_bfloat16  # noqa: E402
+from model.inference import PRECISIONS, Request, cpu_has_bfloat16, native_bfloat16  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
 from training import data as D  # noqa: E402
 from training.evaluate import displacement_metrics, evaluation_snapshots  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 ARTIFACT = ROOT / "model" / "artifacts" / "pedestrians.pt"
 
 
@@ -77,6 +78,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--runs", type=int, default=300, help="timed runs per precision and thread count")
     args = parser.parse_args()
+    if not cpu_has_bfloat16():
+        raise SystemExit("precision_bench: this CPU has no bfloat16 arithmetic, so the service refuses bfloat16 here")
     predictors = {p: load(ARTIFACT, precision=p) for p in PRECISIONS}
     config = predictors["float32"].config
     snaps = evaluation_snapshots(D.load_eth_ucy(args.data, args.split, "test"), config)
@@ -96,8 +99,7 @@ def main() -> None:
     out["time"] = standard_times(predictors, settings, args.runs)
     out["decoder"] = {name: p.decoder for name, p in predictors.items()}
     out["machine"] = {
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
+        **machine.describe(),
         "bf16_native": native_bfloat16(),
         "load_average_before_after": [load_before, os.getloadavg()[0]],
     }

@@ -13,7 +13,7 @@ minimal keep-alive HTTP/1.1 connection each (`_Http1`), gRPC clients share one c
 
     .venv/bin/python benchmarks/service_bench.py [--seconds 5] [--model PATH]
 
-Writes benchmarks/results/service.md and benchmarks/results/service.json.
+Writes benchmarks/results/<cpu family>/service.md and benchmarks/results/service.json.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import re
 import statistics
 import subprocess
@@ -40,13 +39,15 @@ import orjson
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
 from service.http_app import to_query  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
 from service.settings import GLIBC_MALLOC_ENV, Settings, default_model_path  # noqa: E402
 from service.testing import export_test_model, grpc_request, scene_body  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 CLIENTS = (1, 8, 32)
 _LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
 
@@ -357,7 +358,7 @@ def main() -> None:
     small_gains = {t: gain(t, "small") for t in ("http", "grpc")}
     load_after = os.getloadavg()
     summary = {
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "machine": machine.line(),
         "model": str(model),
         "load_average_1m_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
         "scene": "10 agents + conditioning agent with 1 plan, 20 samples, horizon 12",

@@ -15,7 +15,7 @@ Each path on 1 and on 2 torch threads; the variants are timed in interleaved rou
 VM's speed drifts), each round a fresh model. bfloat16 autocast is measured only where the
 CPU has bfloat16 arithmetic (avx512_bf16 or amx_bf16). The data default to the excerpts in
 tests/data (so the script runs from a clean clone); point --data-eth / --data-nba at the
-full datasets for the committed numbers. Writes benchmarks/results/train.{json,md}.
+full datasets for the committed numbers. Writes benchmarks/results/<cpu family>/train.{json,md}.
 """
 
 from __future__ import annotations
@@ -35,11 +35,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
 from model.graph import GraphBatch  # noqa: E402
 from training import train as T  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = machine.results_dir()
 
 
 def cpu_flags() -> set[str]:

@@ -169,7 +169,7 @@ class ScenePredictor:
         slower). With the native decoder both of the loop's matmuls run in bfloat16 (float32
         sums) in its own kernel; with the TorchScript one, the recurrent matmul through
         oneDNN. A sample moves by a few mm, and accuracy on held-out data does not change
-        (benchmarks/results/precision.md). "auto" is bfloat16 where the native kernel runs
+        (benchmarks/results/xeon-avx512-amx/precision.md). "auto" is bfloat16 where the native kernel runs
         (`resolve_precision`), float32 elsewhere. It is an inference option: the model is
         unchanged. Raises (and changes nothing) where the decoder cannot run it.
         """

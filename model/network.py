@@ -31,7 +31,7 @@ from model.config import ModelConfig
 
 FORMAT_VERSION = 1
 # Decoder calls of 2 to 15 rows are padded to this many: MKL's sgemm takes a slow path for
-# 2 to 15 columns (benchmarks/results/decoder.md, "narrow calls").
+# 2 to 15 columns (benchmarks/results/*/decoder.md, "narrow calls").
 MIN_DECODER_ROWS = 16
 
 
@@ -169,7 +169,7 @@ class NodeModel(nn.Module):
         self.register_buffer("gate_scale", _gate_scale(hidden).unsqueeze(1), persistent=False)  # (4H, 1)
         self.x_dim = x_dim
         # Inference option, not a model choice: run the decoder's recurrent matmul in
-        # bfloat16 (faster where the CPU has bfloat16 arithmetic; benchmarks/results/precision.md).
+        # bfloat16 (faster where the CPU has bfloat16 arithmetic; benchmarks/results/xeon-avx512-amx/precision.md).
         self.bfloat16_decoder = False
 
     # Encoders ------------------------------------------------------------------------

@@ -104,11 +104,9 @@ class Prediction:
 
 def decoder_share(decoder_threads: int, calls: int) -> int:
     """Decoder threads for a model call that starts with ``calls`` calls running (itself
-    included): an even share of ``decoder_threads``, at least 1. Two calls at once on one
-    decoder thread each served 2-8% more scenes a second than on two each for calls of 13
-    standard scenes, 5-13% more for single scenes (two runs of benchmarks/concurrency_bench.py,
-    the second in results/concurrency.md); a lone
-    call still takes both (lower latency)."""
+    included): an even share of ``decoder_threads``, at least 1, so that concurrent calls do
+    not outnumber the cores; a lone call takes them all (lower latency). What it gains:
+    benchmarks/results/*/concurrency.md."""
     return max(1, decoder_threads // max(1, calls))
 
 
@@ -429,13 +427,16 @@ class Predictor:
         took = (time.monotonic() - started) * 1000.0
         return Prediction(scene, int(job.request.seed), job.horizon, Timing(0.0, took, 1, took))
 
-    async def predict(self, query: Query, *, timeout: float | None = None, received: float | None = None) -> Prediction:
-        """Validate, then predict through the batcher; ``timeout`` in seconds caps the wait."""
+    async def predict(
+        self, query: Query, *, timeout: float | None = None, received: float | None = None, job: Job | None = None
+    ) -> Prediction:
+        """Validate, then predict through the batcher; ``timeout`` in seconds (from ``received``)
+        caps the wait. ``job``: ``query`` as `prepare` gave it already (not validated again)."""
         self.last_request = time.monotonic()
         received = self.last_request if received is None else received
         if self._batcher is None:
             raise NotReady("predictor is not started")
-        job = self.prepare(query)
+        job = self.prepare(query) if job is None else job
         limit = self.settings.request_timeout_s if timeout is None else min(timeout, self.settings.request_timeout_s)
         left = limit - (time.monotonic() - received)
         self.metrics.in_flight.inc()

@@ -103,7 +103,7 @@ class Settings(BaseSettings):
         "auto",
         description="decoder matmuls: `float32`, `bfloat16`, or `auto` (bfloat16 where the native decoder's "
         "own bfloat16 kernel runs, i.e. the CPU has AVX-512 BF16; else float32); `bfloat16` on a CPU that "
-        "would emulate it is refused at start ([precision.md](../benchmarks/results/precision.md))",
+        "would emulate it is refused at start ([precision.md](../benchmarks/results/xeon-avx512-amx/precision.md))",
     )
     warmup: bool = Field(True, description="predict a few scenes before reporting ready")
 
@@ -153,7 +153,7 @@ class Settings(BaseSettings):
     # the event loop and avoids OpenMP's spin-wait on a shared machine.
     torch_threads: int = Field(1, ge=0)
     # Threads a model call's decoder samples are split between; model calls running at once
-    # share them (benchmarks/results/concurrency.md).
+    # share them (benchmarks/results/*/concurrency.md).
     decoder_threads: int = Field(2, ge=1, le=64)
     # Candidate plans per request, samples when a request gives none, points per history.
     max_plans: int = Field(16, ge=1)
@@ -167,12 +167,15 @@ class Settings(BaseSettings):
     grpc_max_concurrent_rpcs: int = Field(1024, ge=1)
     grpc_max_streams: int = Field(256, ge=1)
     stream_max_in_flight: int = Field(8, ge=1)
+    # Replies a newest-first stream holds unsent before its reader waits (backpressure): most
+    # are superseded replies of a few bytes, queued behind the answer being computed.
+    stream_max_replies: int = Field(64, ge=1)
     # Most rows x samples in one model call (20 standard scenes); longest a request waits for
-    # others to join its batch (benchmarks/results/service.md).
+    # others to join its batch (benchmarks/results/*/service.md).
     batch_max_rows: int = Field(4096, ge=1)
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
     # Model calls running at once: the next batch's Python part runs while the last one is in
-    # the C++ decoder, which does not hold the GIL (benchmarks/results/service.md).
+    # the C++ decoder, which does not hold the GIL (benchmarks/results/*/service.md).
     model_concurrency: int = Field(2, ge=1, le=16)
 
     @classmethod

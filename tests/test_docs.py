@@ -22,7 +22,7 @@ DOCS = [
     "docs/*.md",
     "training/README.md",
     "training/results/*.md",
-    "benchmarks/results/*.md",
+    "benchmarks/results/**/*.md",
     "model/artifacts/**/*.md",
 ]
 CODE = ["model", "training", "service", "clients", "benchmarks", "tests", "examples"]
@@ -64,3 +64,32 @@ def test_code_comments_tell_no_history():
 
 def test_readme_is_a_front_door():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 150
+
+
+LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+
+
+def test_relative_links_in_the_docs_resolve():
+    broken = [
+        f"{p.relative_to(ROOT)}: {target}"
+        for p in doc_files()
+        for target in LINK.findall(p.read_text())
+        if "://" not in target and not target.startswith("mailto:") and not (p.parent / target).exists()
+    ]
+    assert not broken, "links to nothing:\n" + "\n".join(broken)
+
+
+def test_every_benchmark_result_names_its_cpu_and_date():
+    """Results live in one folder per CPU family, and each file says which CPU and when."""
+    results = ROOT / "benchmarks" / "results"
+    files = sorted(results.glob("*/*.md"))
+    assert files, "no results files"
+    date = re.compile(r"\b20\d\d-\d\d-\d\d\b")
+    cpu = re.compile(r"EPYC|Xeon|Ryzen|Core|AMD|Intel")
+    missing = [
+        str(f.relative_to(ROOT))
+        for f in files
+        if not (date.search(f.read_text()[:1500]) and cpu.search(f.read_text()[:1500]))
+    ]
+    assert not missing, "results files without their CPU and date near the top:\n" + "\n".join(missing)
+    assert not list(results.glob("*.json")), "results belong in a CPU family's folder"

@@ -334,7 +334,7 @@ class NativeDecoder:
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
 # Most decoder samples per part: a call over more is cut into parts, so that a step's state
 # stays in a core's L2 cache and the decoder's working memory is bounded
-# (benchmarks/results/decoder.md).
+# (benchmarks/results/*/decoder.md).
 MAX_PART_ROWS = 256
 
 

@@ -1,0 +1,203 @@
+"""Each decoder backend's time as a multiple of this CPU's own floor: prints a table, writes results.
+
+    python benchmarks/floor_bench.py [--calls 200] [--quick]
+
+The floor of a scene is the FLOPs of the matrix products its sampling decoder must do (per
+step and sample: the LSTM's recurrent product [4H x (H+2)] and the mixture head's
+[6M x H]) divided by the rate at which this CPU multiplies float32 matrices of exactly
+those shapes, measured in the same run: on one thread, and on two threads each taking half
+of the samples (the service's default: one torch thread, the decoder's samples in two
+threads). Scenes: the standard one (10 people + a robot with one plan, 20 samples, horizon
+12) and 75 people (20 samples). Each backend is timed through `ScenePredictor.predict` (the
+whole call: graph, noise, encoders, decoder, unpacking) on the shipped default model, in
+blocks that take turns. Goals (float32): the standard scene within 1.5x of its floor,
+75 agents within 2x.
+
+Writes benchmarks/results/<cpu family>/floor.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+
+from model import native  # noqa: E402
+from model.export import load  # noqa: E402
+from model.inference import MAX_PART_ROWS, Request, ScenePredictor, cpu_has_bfloat16  # noqa: E402
+from model.synthetic import crowd  # noqa: E402
+from service.settings import default_model_path  # noqa: E402
+
+RESULTS = machine.results_dir()
+SCENES = {"standard (10 + robot)": 10, "75 agents + robot": 75}
+GOALS = {"standard (10 + robot)": 1.5, "75 agents + robot": 2.0}
+SAMPLES = 20
+FLOOR, FLOOR_ONE = "products alone, 2 threads", "products alone, 1 thread"
+
+
+def decoder_flops(rows: int, hidden: int, components: int, steps: int) -> int:
+    """Multiply-adds x 2 of the recurrent and the head product over the whole horizon."""
+    return 2 * rows * steps * (4 * hidden * (hidden + 2) + 6 * components * hidden)
+
+
+def products(rows: int, hidden: int, components: int, steps: int, threads: int, pool: ThreadPoolExecutor):
+    """A call that does only the decoder's products for ``rows`` samples over ``steps`` steps,
+    the samples split over ``threads`` threads (torch releases the GIL in a matmul), each on
+    one intra-op thread and in parts of at most MAX_PART_ROWS columns, as the decoder does."""
+    share = -(-rows // threads)
+    widths = [min(MAX_PART_ROWS, share - a) for a in range(0, share, MAX_PART_ROWS)]
+    w_rec, w_head = torch.randn(4 * hidden, hidden + 2), torch.randn(6 * components, hidden)
+
+    def buffers() -> list[tuple[torch.Tensor, ...]]:
+        return [
+            (
+                torch.randn(hidden + 2, w),
+                torch.randn(hidden, w),
+                torch.empty(4 * hidden, w),
+                torch.empty(6 * components, w),
+            )
+            for w in widths
+        ]
+
+    per_thread = [buffers() for _ in range(threads)]
+
+    def work(parts: list[tuple[torch.Tensor, ...]]) -> None:
+        torch.set_num_threads(1)  # per thread: a new thread would start OpenMP's team on every core
+        for _ in range(steps):
+            for a, h, out_rec, out_head in parts:
+                torch.mm(w_rec, a, out=out_rec)
+                torch.mm(w_head, h, out=out_head)
+
+    def call() -> None:
+        helpers = [pool.submit(work, parts) for parts in per_thread[1:]]
+        work(per_thread[0])
+        for f in helpers:
+            f.result()
+
+    return call
+
+
+def backends(artifact: Path) -> dict[str, ScenePredictor]:
+    """The decoders this CPU can run, each with the service's 2 decoder threads."""
+    kinds = [("TorchScript decoder, float32", "torchscript", "float32")]
+    if native.available():
+        kinds.insert(0, ("C++ decoder, float32", "native", "float32"))
+        if cpu_has_bfloat16() and native.bfloat16_available():
+            kinds.insert(1, ("C++ decoder, bfloat16", "native", "bfloat16"))
+    out = {}
+    for name, decoder, precision in kinds:
+        out[name] = load(artifact, decoder=decoder, precision=precision)
+        out[name].set_decoder_threads(2)
+    return out
+
+
+def time_blocks(calls_of: dict[str, Callable[[], object]], calls: int, rounds: int = 6) -> dict[str, dict]:
+    """p50 and p90 ms of each call, in blocks of back-to-back calls that take turns (this VM's
+    speed drifts within minutes: the floor and the backends see the same drift)."""
+    times: dict[str, list[float]] = {name: [] for name in calls_of}
+    for r in range(rounds):
+        for name, fn in calls_of.items() if r % 2 == 0 else reversed(calls_of.items()):
+            for i in range(3 + max(1, calls // rounds)):
+                t = time.perf_counter()
+                fn()
+                if i >= 3:
+                    times[name].append(time.perf_counter() - t)
+    ms = {n: np.array(v) * 1e3 for n, v in times.items()}
+    return {n: {"p50_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90))} for n, v in ms.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=200, help="timed calls per backend and scene")
+    parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
+    parser.add_argument("--quick", action="store_true", help="a few calls, nothing written (a smoke test)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    artifact = args.model or default_model_path()
+    predictors = backends(artifact)
+    config = next(iter(predictors.values())).config
+    hidden, components, steps = config.decoder_hidden, config.mixture_components, config.horizon
+    calls = 12 if args.quick else args.calls
+    info = machine.describe()
+    print(machine.line(info))
+    scenes = []
+    pool = ThreadPoolExecutor(1)
+    for label, agents in SCENES.items():
+        rows = agents * SAMPLES
+        flops = decoder_flops(rows, hidden, components, steps)
+        req = Request(crowd(agents, seed=0), num_samples=SAMPLES, seed=0)
+        calls_of: dict[str, Callable[[], object]] = {
+            FLOOR_ONE: products(rows, hidden, components, steps, 1, pool),
+            FLOOR: products(rows, hidden, components, steps, 2, pool),
+        }
+        calls_of.update({name: (lambda p=p, r=req: p.predict([r])) for name, p in predictors.items()})
+        timed = time_blocks(calls_of, calls)
+        one, floor = timed.pop(FLOOR_ONE), timed.pop(FLOOR)
+        for t in timed.values():
+            t["x_floor"] = t["p50_ms"] / floor["p50_ms"]
+        scenes.append(
+            {
+                "scene": label,
+                "agents": agents,
+                "decoder_samples": rows,
+                "decoder_mflop": flops / 1e6,
+                "gflops_one_thread": flops / one["p50_ms"] / 1e6,
+                "gflops_two_threads": flops / floor["p50_ms"] / 1e6,
+                "floor_ms_one_thread": one["p50_ms"],
+                "floor_ms": floor["p50_ms"],
+                "goal_x_floor": GOALS[label],
+                "backends": timed,
+            }
+        )
+        for name, t in timed.items():
+            print(
+                f"{label:>22} {name:>30}: p50 {t['p50_ms']:7.2f} ms = {t['x_floor']:.2f} x floor "
+                f"({floor['p50_ms']:.2f} ms)"
+            )
+    summary = {"machine": info, "calls": calls, "model": artifact.name, "scenes": scenes}
+    if not args.quick:
+        (RESULTS / "floor.json").write_text(json.dumps(summary, indent=1) + "\n")
+        write_markdown(summary)
+
+
+def write_markdown(s: dict) -> None:
+    lines = [
+        "# Time against this CPU's floor (`benchmarks/floor_bench.py`)",
+        "",
+        f"{machine.line(s['machine'])}. Model `{s['model']}`; 1 torch thread, the decoder's samples in 2 threads "
+        "(the service's default). Floor = the FLOPs of the decoder's matrix products (recurrent and "
+        "mixture-head product, every step and sample) divided by this CPU's float32 rate at those "
+        "shapes on two threads, measured in the same run. p50 of the whole "
+        f"`ScenePredictor.predict` call, {s['calls']} calls per backend and scene in blocks that take turns.",
+        "",
+        "| scene | decoder MFLOP | GFLOP/s, 1 thread | GFLOP/s, 2 threads | floor ms | backend | p50 ms | "
+        "p90 ms | x floor | goal |",
+        "|---|---:|---:|---:|---:|---|---:|---:|---:|---|",
+    ]
+    for sc in s["scenes"]:
+        for name, t in sc["backends"].items():
+            met = "met" if t["x_floor"] <= sc["goal_x_floor"] else "missed"
+            goal = f"<= {sc['goal_x_floor']:g}x: {met}" if "float32" in name else "-"
+            lines.append(
+                f"| {sc['scene']} | {sc['decoder_mflop']:.0f} | {sc['gflops_one_thread']:.0f} | "
+                f"{sc['gflops_two_threads']:.0f} | {sc['floor_ms']:.2f} | {name} | {t['p50_ms']:.2f} | "
+                f"{t['p90_ms']:.2f} | {t['x_floor']:.2f} | {goal} |"
+            )
+    lines.append("")
+    (RESULTS / "floor.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""The machine a benchmark runs on, and the results folder for its CPU family.
+
+Each CPU family keeps its own folder under ``benchmarks/results/`` (``epyc-avx2``,
+``xeon-avx512-amx``, ...), so that a run on one CPU never overwrites another's results.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import re
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+
+_WIDEST = (("amx_bf16", "avx512-amx"), ("avx512f", "avx512"), ("avx2", "avx2"))
+_ISA = (("avx2", "AVX2"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"), ("amx_bf16", "AMX"))
+
+
+def _cpuinfo() -> tuple[str, set[str]]:
+    name, flags = "", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not name:
+                name = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    return name or platform.processor() or platform.machine(), flags
+
+
+def describe() -> dict:
+    """CPU name, instruction sets that matter to the model's matmuls, cores, versions, date."""
+    name, flags = _cpuinfo()
+    return {
+        "cpu": name,
+        "isa": [label for flag, label in _ISA if flag in flags],
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "date": datetime.date.today().isoformat(),
+        "family": family(name, flags),
+    }
+
+
+def family(name: str, flags: set[str]) -> str:
+    """A folder name for the CPU family: the product line and its widest vector unit."""
+    line = next((w.lower() for w in ("EPYC", "Xeon", "Ryzen", "Core") if w.lower() in name.lower()), None)
+    line = line or re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")[:24] or platform.machine()
+    isa = next(
+        (tag for flag, tag in (("amx_bf16", "avx512-amx"), ("avx512f", "avx512"), ("avx2", "avx2")) if flag in flags),
+        "base",
+    )
+    return f"{line}-{isa}"
+
+
+def line(info: dict | None = None) -> str:
+    """One line for a results file: "AMD EPYC (AVX2), 2 cores, torch 2.13.0+cpu, Python 3.11.7, 2026-12-17"."""
+    d = info or describe()
+    isa = ", ".join(d["isa"]) or "no AVX2"
+    return f"{d['cpu']} ({isa}), {d['cores']} cores, torch {d['torch']}, Python {d['python']}, {d['date']}"
+
+
+def results_dir() -> Path:
+    """``benchmarks/results/<family>/`` for this machine's CPU (made if missing)."""
+    name, flags = _cpuinfo()
+    path = RESULTS / family(name, flags)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
