@@ -1,0 +1,209 @@
+"""Served throughput at 32 clients against the model's own rate in process: prints a table, writes results.
+
+    python benchmarks/serving_bench.py [--seconds 10] [--clients 32]
+
+The standard scene (10 people + a robot with one plan, 20 samples, horizon 12). In process:
+scenes per second of one model call handed ``--clients`` such scenes (validated, batched,
+predicted and unpacked, no transport), measured before and after the load and averaged.
+Served: ``nhuman serve`` with its default settings, loaded by generators that take almost
+no CPU from the server on a 2-core machine: `wrk` (HTTP/1.1, ``--clients`` keep-alive
+connections) and `h2load` from nghttp2 (gRPC unary calls: HTTP/2 POSTs of the
+length-prefixed protobuf, ``--clients`` connections with one call in flight each). Each
+generator's CPU time is reported. Goal: served >= 90% of in process over both transports.
+
+Needs `wrk` and `h2load` (Debian: ``apt install wrk nghttp2-client``).
+Writes benchmarks/results/<cpu family>/serving.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import orjson
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import machine  # noqa: E402  (benchmarks/, the script's folder)
+from service_bench import ServerProcess, standard_scene  # noqa: E402
+
+from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
+from service.http_app import to_query  # noqa: E402
+from service.predictor import Predictor  # noqa: E402
+from service.settings import Settings, default_model_path  # noqa: E402
+from service.testing import grpc_request  # noqa: E402
+
+RESULTS = machine.results_dir()
+GOAL = 0.90
+
+
+def in_process(model: Path, clients: int, seconds: float) -> float:
+    """Scenes per second of model calls of ``clients`` standard scenes, back to back."""
+    predictor = Predictor(Settings(model=model))
+    predictor.load()
+    queries = [to_query(orjson.dumps(standard_scene(seed=i))) for i in range(clients)]
+    rates = []
+    until = time.perf_counter() + seconds
+    while time.perf_counter() < until or len(rates) < 5:
+        t = time.perf_counter()
+        jobs = [predictor.prepare(q) for q in queries]
+        predictor._run(jobs)
+        rates.append(clients / (time.perf_counter() - t))
+    return float(np.median(rates))
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_wrk(url: str, body: bytes, clients: int, seconds: float) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        script = Path(tmp) / "post.lua"
+        (Path(tmp) / "body.json").write_bytes(body)
+        script.write_text(
+            'wrk.method = "POST"\n'
+            'wrk.headers["Content-Type"] = "application/json"\n'
+            f'local f = io.open("{tmp}/body.json", "rb")\nwrk.body = f:read("*a")\nf:close()\n'
+        )
+        cpu = _children_cpu()
+        out = subprocess.run(
+            ["wrk", "-t1", f"-c{clients}", f"-d{seconds:g}s", "-s", str(script), f"{url}/predict"],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+        cpu = _children_cpu() - cpu
+    rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
+    bad = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    errors = re.search(r"Socket errors:.*", out)
+    return {
+        "scenes_per_s": rate,
+        "non_2xx": int(bad.group(1)) if bad else 0,
+        "socket_errors": errors.group(0) if errors else None,
+        "generator_cpu_cores": cpu / seconds,
+    }
+
+
+def run_h2load(target: str, message: bytes, clients: int, seconds: float) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "call.bin"
+        data.write_bytes(b"\x00" + len(message).to_bytes(4, "big") + message)  # gRPC's message frame
+        cpu = _children_cpu()
+        out = subprocess.run(
+            [
+                "h2load",
+                "-c",
+                str(clients),
+                "-m",
+                "1",
+                "-D",
+                f"{seconds:g}",
+                "-d",
+                str(data),
+                "-H",
+                "content-type: application/grpc",
+                "-H",
+                "te: trailers",
+                f"http://{target}/nhuman.v1.Predictor/Predict",
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+        cpu = _children_cpu() - cpu
+    rate = float(re.search(r"finished in [\d.]+\w*, ([\d.]+) req/s", out).group(1))
+    codes = re.search(r"status codes: (\d+) 2xx, (\d+) 3xx, (\d+) 4xx, (\d+) 5xx", out)
+    done = re.search(r"requests: \d+ total, \d+ started, (\d+) done, (\d+) succeeded, (\d+) failed, (\d+) errored", out)
+    return {
+        "scenes_per_s": rate,
+        "non_2xx": sum(int(codes.group(i)) for i in (2, 3, 4)) if codes else None,
+        "failed": int(done.group(3)) + int(done.group(4)) if done else None,
+        "generator_cpu_cores": cpu / seconds,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="seconds per load run")
+    parser.add_argument("--clients", type=int, default=32)
+    parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
+    args = parser.parse_args()
+    for tool in ("wrk", "h2load"):
+        if shutil.which(tool) is None:
+            raise SystemExit(f"serving_bench: {tool} is not installed (apt install wrk nghttp2-client)")
+    model = args.model or default_model_path()
+    body = orjson.dumps(standard_scene())
+    message = grpc_request(standard_scene()).SerializeToString()
+    before = in_process(model, args.clients, args.seconds / 2)
+    server = ServerProcess(model, batching=True)
+    try:
+        with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
+            reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
+            assert reply.predictions, "empty gRPC answer"
+        served = {}
+        for name, run in (
+            ("HTTP (wrk)", lambda: run_wrk(server.http, body, args.clients, args.seconds)),
+            ("gRPC (h2load)", lambda: run_h2load(server.grpc, message, args.clients, args.seconds)),
+        ):
+            run()  # warm: the first seconds fill the batcher's and the allocator's pools
+            served[name] = run()
+            print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s", flush=True)
+    finally:
+        server.stop()
+    after = in_process(model, args.clients, args.seconds / 2)
+    reference = (before + after) / 2
+    for row in served.values():
+        row["ratio"] = row["scenes_per_s"] / reference
+    summary = {
+        "machine": machine.describe(),
+        "model": model.name,
+        "clients": args.clients,
+        "seconds": args.seconds,
+        "in_process_scenes_per_s": {"before": before, "after": after, "mean": reference},
+        "served": served,
+        "goal_ratio": GOAL,
+    }
+    (RESULTS / "serving.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_markdown(summary)
+    print((RESULTS / "serving.md").read_text())
+
+
+def write_markdown(s: dict) -> None:
+    ref = s["in_process_scenes_per_s"]
+    lines = [
+        "# Served against in process (`benchmarks/serving_bench.py`)",
+        "",
+        f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings; "
+        f"standard scene (10 people + robot, 20 samples, horizon 12); {s['clients']} clients, "
+        f"{s['seconds']:g} s per run after a warm-up run. In process: one model call of {s['clients']} scenes, "
+        f"back to back: {ref['before']:.0f} scenes/s before the load and {ref['after']:.0f} after "
+        f"(mean {ref['mean']:.0f}).",
+        "",
+        "| transport (generator) | served scenes/s | served / in process | errors | generator CPU (cores) | goal |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
+    for name, r in s["served"].items():
+        errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0)
+        met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
+        lines.append(
+            f"| {name} | {r['scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | {r['generator_cpu_cores']:.2f} | "
+            f">= {s['goal_ratio']:.0%}: {met} |"
+        )
+    lines.append("")
+    (RESULTS / "serving.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
