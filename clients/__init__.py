@@ -1,7 +1,7 @@
 """Python clients of the nhuman prediction service (HTTP and gRPC), for planners.
 
-Only httpx, grpcio, protobuf and numpy are needed: nothing here imports the model, the
-service or torch.
+Only httpx, grpcio (with grpcio-status, for the rich error details), protobuf and numpy
+are needed: nothing here imports the model, the service or torch.
 
     from clients import Client, Snapshot, Agent
 
@@ -9,7 +9,7 @@ service or torch.
         prediction = client.predict(Snapshot(agents=[...], dt=0.4))
 """
 
-from clients.errors import InvalidRequest, NhumanError, ServerError, Timeout, Unavailable
+from clients.errors import InvalidRequest, NhumanError, ServerError, Superseded, Timeout, Unavailable
 from clients.grpc import AsyncGrpcClient, GrpcClient
 from clients.http import AsyncClient, Client
 from clients.retry import Retry
@@ -42,6 +42,7 @@ __all__ = [
     "ServerError",
     "Snapshot",
     "StreamReply",
+    "Superseded",
     "Timeout",
     "Timing",
     "Unavailable",

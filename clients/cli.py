@@ -5,6 +5,10 @@ model, the graph, the server's timings and, for each predicted agent and plan, w
 its sampled futures end and how far they spread; with a conditioning agent, the
 closest any sample comes to each of its plans. ``--plot`` draws the histories, the
 plans (dashed) and every sampled future coloured by its latent mode, to a PNG.
+``--deadline-ms`` sets the request's server-side deadline. ``--stream N`` sends the scene
+N times over one gRPC stream instead (``--rate`` Hz, ``--newest-first``), as a perception
+loop would, and prints what came back: answered, superseded, errors, and the age of the
+answers (from sending a snapshot to its answer).
 
 `main` takes the words after the program name (``["predict", "scene.json", ...]``);
 `predict_main` takes those after ``predict``.
@@ -16,7 +20,8 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +44,15 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--samples", type=int, help="num_samples (overrides the scene's)")
     parser.add_argument("--seed", type=int, help="seed (overrides the scene's)")
     parser.add_argument("--timeout", type=float, default=10.0, help="seconds per call (default 10)")
+    parser.add_argument(
+        "--deadline-ms", type=int, help="the server answers DEADLINE_EXCEEDED / 504 past this, without predicting"
+    )
+    parser.add_argument("--stream", type=int, metavar="N", help="send the scene N times over one gRPC stream")
+    parser.add_argument("--rate", type=float, metavar="HZ", help="with --stream: snapshots a second (default: no wait)")
+    parser.add_argument(
+        "--newest-first", action="store_true", help="with --stream: predict the newest waiting snapshot only"
+    )
+    parser.add_argument("--max-in-flight", type=int, help="with --stream: snapshots in the model at once")
     parser.add_argument(
         "--api-key",
         default=os.environ.get(API_KEY_ENV),
@@ -146,20 +160,68 @@ def plot(snapshot: Snapshot, prediction: Prediction, out: Path, *, plan_index: i
     return out
 
 
+def _percentile(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def run_stream(args: argparse.Namespace, snapshot: Snapshot) -> int:
+    """``--stream N``: the scene N times over one stream (paced at ``--rate``), and a summary."""
+    sent: dict[str, float] = {}
+
+    def ticks() -> Iterator[tuple[str, Snapshot]]:
+        start = time.monotonic()
+        for n in range(args.stream):
+            if args.rate:
+                time.sleep(max(0.0, start + n / args.rate - time.monotonic()))
+            sent[f"tick-{n}"] = time.monotonic()
+            yield f"tick-{n}", snapshot
+
+    ages: list[float] = []
+    superseded = 0
+    errors: list[str] = []
+    tls = {"api_key": args.api_key, "tls": args.tls, "root_certificates": args.cacert}
+    options = {"newest_first": args.newest_first, "max_in_flight": args.max_in_flight, "deadline_ms": args.deadline_ms}
+    started = time.monotonic()
+    try:
+        with GrpcClient(args.target, **tls) as client:
+            for reply in client.stream(ticks(), **options):
+                if reply.ok:
+                    ages.append((time.monotonic() - sent[reply.request_id]) * 1000.0)
+                elif reply.superseded:
+                    superseded += 1
+                else:
+                    errors.append(f"{reply.request_id}: {reply.error}")
+    except NhumanError as exc:
+        print(f"nhuman predict: the stream failed: {exc.message}", file=sys.stderr)
+        return 1
+    took = time.monotonic() - started
+    mode = "newest first" if args.newest_first else "in order"
+    rate = f"{args.rate:g} Hz" if args.rate else "no wait"
+    print(f"{args.stream} snapshots over one stream ({mode}, {rate}) in {took:.2f} s")
+    print(f"answered {len(ages)} ({len(ages) / took:.1f}/s), superseded {superseded}, errors {len(errors)}")
+    p50, p99 = _percentile(ages, 50), _percentile(ages, 99)
+    print(f"age of the answers (sent to answered): p50 {p50:.1f} ms, p99 {p99:.1f} ms")
+    for line in errors[:5]:
+        print(f"  {line}", file=sys.stderr)
+    return 1 if errors else 0
+
+
 def run_predict(args: argparse.Namespace) -> int:
     snapshot = load_scene(args.scene)
     if args.samples is not None:
         snapshot = snapshot.replace(num_samples=args.samples)
     if args.seed is not None:
         snapshot = snapshot.replace(seed=args.seed)
+    if args.stream is not None:
+        return run_stream(args, snapshot)
     try:
         if args.grpc:
             tls = {"api_key": args.api_key, "tls": args.tls, "root_certificates": args.cacert}
             with GrpcClient(args.target, timeout=args.timeout, **tls) as grpc_client:
-                prediction = grpc_client.predict(snapshot)
+                prediction = grpc_client.predict(snapshot, deadline_ms=args.deadline_ms)
         else:
             with Client(args.url, timeout=args.timeout, api_key=args.api_key, root_certificates=args.cacert) as client:
-                prediction = client.predict(snapshot)
+                prediction = client.predict(snapshot, deadline_ms=args.deadline_ms)
     except NhumanError as exc:
         print(f"nhuman predict: {exc.message}", file=sys.stderr)
         return 1

@@ -8,8 +8,14 @@
 ``stream`` keeps one bidirectional ``StreamPredict`` call open: snapshots go in as an
 iterator (an async iterator for `AsyncGrpcClient`), replies come out as they are
 answered, each a `StreamReply` tagged with its request id. A bad snapshot gives a reply
-whose ``error`` is set, and the stream goes on. Unary calls retry RESOURCE_EXHAUSTED and
-UNAVAILABLE with backoff (a `Retry`); a stream is not retried (its replies would repeat).
+whose ``error`` is set, and the stream goes on. ``newest_first=True`` asks the server to
+predict only the newest of the snapshots waiting: each older one comes back at once with a
+`clients.errors.Superseded` error (``reply.superseded``), still in order. ``deadline_ms``
+(on ``predict`` and ``stream``, or per snapshot, `Snapshot.deadline_ms`) lets the server
+answer DEADLINE_EXCEEDED instead of predicting a snapshot that is too old. Unary calls retry
+RESOURCE_EXHAUSTED (when overloaded) and UNAVAILABLE with backoff (a `Retry`); a stream is
+not retried (its replies would repeat). Errors carry the server's status, kind, field and
+reason, read from the rich status details of a unary call (``google.rpc.Status``).
 
 Options are keyword-only: ``timeout`` (seconds per unary call; streams have none unless
 given), ``retry``, ``options`` (channel arguments), ``api_key`` (sent as the metadata
@@ -32,10 +38,11 @@ from typing import Any, TypeVar
 import grpc
 import grpc.aio
 import numpy as np
+from grpc_status import rpc_status
 
 from clients._proto.nhuman.v1 import predictor_pb2 as pb
 from clients._proto.nhuman.v1 import predictor_pb2_grpc as pb_grpc
-from clients.errors import InvalidRequest, NhumanError, ServerError, Timeout, Unavailable
+from clients.errors import InvalidRequest, NhumanError, ServerError, Superseded, Timeout, Unavailable
 from clients.retry import Retry
 from clients.types import (
     AgentPrediction,
@@ -54,6 +61,7 @@ DEFAULT_TIMEOUT = 10.0
 # The service may send up to 64 MiB (grpc_max_send_bytes); gRPC's own default is 4 MiB.
 DEFAULT_OPTIONS: tuple[tuple[str, Any], ...] = (("grpc.max_receive_message_length", 64 * 1024 * 1024),)
 _RETRY_CODES = frozenset({"RESOURCE_EXHAUSTED", "UNAVAILABLE"})
+_STATUS_CODES = {code.value[0]: code for code in grpc.StatusCode}
 _OUTPUT = {"samples": pb.OUTPUT_SAMPLES, "most_likely": pb.OUTPUT_MOST_LIKELY}
 
 StreamItem = Snapshot | Mapping[str, Any] | tuple[str, Snapshot | Mapping[str, Any]]
@@ -67,15 +75,18 @@ def _points(array: np.ndarray) -> list[pb.Point]:
     return [pb.Point(x=x, y=y) for x, y in array.tolist()]
 
 
-def to_request(snapshot: Snapshot | Mapping[str, Any]) -> pb.PredictRequest:
-    """The ``PredictRequest`` of a snapshot (the same fields as the HTTP JSON)."""
+def to_request(snapshot: Snapshot | Mapping[str, Any], *, deadline_ms: int | None = None) -> pb.PredictRequest:
+    """The ``PredictRequest`` of a snapshot (the same fields as the HTTP JSON); ``deadline_ms``
+    applies where the snapshot sets none."""
     s = as_snapshot(snapshot)
+    if s.deadline_ms is None and deadline_ms is not None:
+        s = s.replace(deadline_ms=deadline_ms)
     request = pb.PredictRequest(
         dt=s.dt,
         agents=[pb.Agent(id=a.id, type=a.type, history=_points(a.history)) for a in s.agents],
         output=_OUTPUT[s.output],
     )
-    for name in ("horizon", "num_samples", "seed"):
+    for name in ("horizon", "num_samples", "seed", "deadline_ms"):
         value = getattr(s, name)
         if value is not None:
             setattr(request, name, int(value))
@@ -131,18 +142,48 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
     )
 
 
-def error_for(code: str, message: str) -> NhumanError:
-    """The client error for a gRPC status code name and message."""
+def error_for(
+    code: str, message: str, *, kind: str | None = None, field: str | None = None, reason: str | None = None
+) -> NhumanError:
+    """The client error for a gRPC status code name and message (and, from a server that sends
+    them, the error's kind, field and reason)."""
+    grpc_code = grpc.StatusCode.__members__.get(code, grpc.StatusCode.UNKNOWN)
+    extra = {"status": code, "grpc_code": grpc_code, "field": field, "reason": reason}
     if code == "INVALID_ARGUMENT":
-        return InvalidRequest(message, status=code)
+        return InvalidRequest(message, code=kind or "invalid_argument", **extra)
     if code in _RETRY_CODES:
-        return Unavailable(message, code=code.lower(), status=code)
+        return Unavailable(message, code=kind or code.lower(), **extra)
     if code == "DEADLINE_EXCEEDED":
-        return Timeout(message, code="deadline_exceeded", status=code)
-    return ServerError(message, code=code.lower(), status=code)
+        return Timeout(message, code=kind or "deadline_exceeded", **extra)
+    return ServerError(message, code=kind or code.lower(), **extra)
+
+
+def from_error(error: pb.Error) -> NhumanError:
+    """The client error of an ``nhuman.v1.Error`` (a stream's error reply, or a unary call's details)."""
+    status = _STATUS_CODES.get(error.status)  # absent (0): an older server, which sends ``code`` alone
+    code = status.name if error.status and status is not None else error.code or "UNKNOWN"
+    field = error.field if error.HasField("field") else None
+    return error_for(code, error.message, kind=error.kind or None, field=field, reason=error.reason or None)
+
+
+def _rich_error(exc: grpc.RpcError) -> pb.Error | None:
+    """The ``nhuman.v1.Error`` in a failed call's status details, if the server sent one."""
+    try:
+        status = rpc_status.from_call(exc)  # a sync call's error and grpc.aio's both answer synchronously
+    except (ValueError, AttributeError, TypeError):
+        return None
+    for detail in status.details if status is not None else ():
+        if detail.Is(pb.Error.DESCRIPTOR):
+            error = pb.Error()
+            detail.Unpack(error)
+            return error
+    return None
 
 
 def _rpc_error(exc: grpc.RpcError) -> NhumanError:
+    rich = _rich_error(exc)
+    if rich is not None:
+        return from_error(rich)
     code = exc.code() if hasattr(exc, "code") else None
     details = exc.details() if hasattr(exc, "details") else None
     name = code.name if code is not None else "UNKNOWN"
@@ -150,19 +191,45 @@ def _rpc_error(exc: grpc.RpcError) -> NhumanError:
 
 
 def _retryable(error: NhumanError) -> bool:
-    # RESOURCE_EXHAUSTED also means "message too large", which no retry cures.
-    return error.status in _RETRY_CODES and "larger than" not in error.message
+    # RESOURCE_EXHAUSTED also means "message too large", which no retry cures (gRPC's own
+    # size check sends no kind, only its message).
+    return error.status in _RETRY_CODES and error.code != "payload_too_large" and "larger than" not in error.message
 
 
-def _stream_messages(items: Iterable[StreamItem]) -> Iterator[pb.StreamPredictRequest]:
+def _stream_messages(
+    items: Iterable[StreamItem], options: pb.StreamOptions | None, deadline_ms: int | None
+) -> Iterator[pb.StreamPredictRequest]:
     for n, item in enumerate(items):
-        request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
-        yield pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot))
+        yield _stream_message(n, item, options, deadline_ms)
+
+
+def _stream_message(
+    n: int, item: StreamItem, options: pb.StreamOptions | None, deadline_ms: int | None
+) -> pb.StreamPredictRequest:
+    request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
+    message = pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot, deadline_ms=deadline_ms))
+    if options is not None:
+        message.options.CopyFrom(options)
+    return message
+
+
+def stream_options(newest_first: bool, max_in_flight: int | None) -> pb.StreamOptions | None:
+    """The ``StreamOptions`` every message carries (None: the server's defaults, in order): the
+    first fixes them, and should it be refused, the next ones are refused alike, not run in order."""
+    if not newest_first and max_in_flight is None:
+        return None
+    options = pb.StreamOptions(mode=pb.STREAM_MODE_NEWEST_FIRST if newest_first else pb.STREAM_MODE_IN_ORDER)
+    if max_in_flight is not None:
+        options.max_in_flight = max_in_flight
+    return options
 
 
 def _reply(message: pb.StreamPredictResponse) -> StreamReply:
-    if message.WhichOneof("result") == "error":
-        return StreamReply(message.request_id, error=error_for(message.error.code, message.error.message))
+    result = message.WhichOneof("result")
+    if result == "error":
+        return StreamReply(message.request_id, error=from_error(message.error))
+    if result == "superseded":
+        return StreamReply(message.request_id, error=Superseded(message.request_id, message.superseded.by_request_id))
     return StreamReply(message.request_id, prediction=from_response(message.prediction, request_id=message.request_id))
 
 
@@ -240,22 +307,39 @@ class GrpcClient:
             time.sleep(self.retry.delay(attempt))
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
-        """Unary ``Predict``: the futures of every agent of ``snapshot``."""
-        return from_response(self._unary(self._stub.Predict, to_request(snapshot), timeout))
+    def predict(
+        self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None, deadline_ms: int | None = None
+    ) -> Prediction:
+        """Unary ``Predict``: the futures of every agent of ``snapshot``; ``deadline_ms``: the
+        server's deadline for it where the snapshot sets none (DEADLINE_EXCEEDED raises `Timeout`)."""
+        request = to_request(snapshot, deadline_ms=deadline_ms)
+        return from_response(self._unary(self._stub.Predict, request, timeout))
 
     def model(self, *, timeout: float | None = None) -> ModelInfo:
         """``GetModel``: the served model and the request limits."""
         return from_model_info(self._unary(self._stub.GetModel, pb.GetModelRequest(), timeout))
 
-    def stream(self, snapshots: Iterable[StreamItem], *, timeout: float | None = None) -> Iterator[StreamReply]:
+    def stream(
+        self,
+        snapshots: Iterable[StreamItem],
+        *,
+        timeout: float | None = None,
+        newest_first: bool = False,
+        max_in_flight: int | None = None,
+        deadline_ms: int | None = None,
+    ) -> Iterator[StreamReply]:
         """One ``StreamPredict`` call: a reply per snapshot, in order, as each is answered.
 
         Items are snapshots (request ids "0", "1", ... by position) or ``(request_id,
         snapshot)`` pairs. The iterator is read on gRPC's own thread, so it may block
         (waiting for the next perception tick). A failure of the whole stream raises.
+        ``newest_first``: of the snapshots waiting, the server predicts the newest and
+        answers the older ones superseded (``reply.superseded``); ``max_in_flight``: the
+        stream's snapshots in the model at once (server default: 1 newest first, 8 in
+        order); ``deadline_ms``: each snapshot's deadline where it sets none.
         """
-        call = self._stub.StreamPredict(_stream_messages(snapshots), timeout=timeout, metadata=self._metadata)
+        messages = _stream_messages(snapshots, stream_options(newest_first, max_in_flight), deadline_ms)
+        call = self._stub.StreamPredict(messages, timeout=timeout, metadata=self._metadata)
         try:
             for message in call:
                 yield _reply(message)
@@ -326,25 +410,35 @@ class AsyncGrpcClient:
             await asyncio.sleep(self.retry.delay(attempt))
         raise AssertionError("unreachable")  # pragma: no cover
 
-    async def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
-        """Unary ``Predict``: the futures of every agent of ``snapshot``."""
-        return from_response(await self._unary(self._stub.Predict, to_request(snapshot), timeout))
+    async def predict(
+        self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None, deadline_ms: int | None = None
+    ) -> Prediction:
+        """Unary ``Predict``: the futures of every agent of ``snapshot`` (``deadline_ms`` as `GrpcClient.predict`)."""
+        request = to_request(snapshot, deadline_ms=deadline_ms)
+        return from_response(await self._unary(self._stub.Predict, request, timeout))
 
     async def model(self, *, timeout: float | None = None) -> ModelInfo:
         """``GetModel``: the served model and the request limits."""
         return from_model_info(await self._unary(self._stub.GetModel, pb.GetModelRequest(), timeout))
 
     async def stream(
-        self, snapshots: AsyncIterable[StreamItem] | Iterable[StreamItem], *, timeout: float | None = None
+        self,
+        snapshots: AsyncIterable[StreamItem] | Iterable[StreamItem],
+        *,
+        timeout: float | None = None,
+        newest_first: bool = False,
+        max_in_flight: int | None = None,
+        deadline_ms: int | None = None,
     ) -> AsyncIterator[StreamReply]:
-        """One ``StreamPredict`` call: a reply per snapshot (an async or plain iterable), in order."""
+        """One ``StreamPredict`` call: a reply per snapshot (an async or plain iterable), in order;
+        the options of `GrpcClient.stream`."""
         counter = itertools.count()
+        options = stream_options(newest_first, max_in_flight)
 
         async def messages() -> AsyncIterator[pb.StreamPredictRequest]:
             async for item in _aiter(snapshots):
                 n = next(counter)
-                request_id, snapshot = item if isinstance(item, tuple) else (str(n), item)
-                yield pb.StreamPredictRequest(request_id=request_id, request=to_request(snapshot))
+                yield _stream_message(n, item, options, deadline_ms)
 
         call = self._stub.StreamPredict(messages(), timeout=timeout, metadata=self._metadata)
         try:

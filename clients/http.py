@@ -9,7 +9,10 @@ Both take the same keyword-only options: ``timeout`` (seconds or an ``httpx.Time
 ``headers``, ``api_key`` (sent as ``Authorization: Bearer <key>``), ``root_certificates``
 (the PEM file of the CA to trust for an ``https://`` URL; without it the system's CAs),
 and ``transport``, the seam that lets tests answer without a network
-(``httpx.MockTransport``). Errors are those of `clients.errors`.
+(``httpx.MockTransport``). ``predict(..., deadline_ms=...)`` sends the body's
+``deadline_ms`` (where the snapshot sets none): the server answers 504 (`Timeout`) rather
+than predict a snapshot it cannot answer in time. Errors are those of `clients.errors`,
+with the status, kind, field and reason of the server's JSON error body.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import grpc
 import httpx
 
 from clients.errors import InvalidRequest, NhumanError, ServerError, Timeout, Unavailable
@@ -30,6 +34,16 @@ from clients.types import ModelInfo, Prediction, Snapshot, as_snapshot
 DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = 10.0
 _RETRY_STATUS = frozenset({503})
+# The canonical code of an error body without ``status`` (an older server), by HTTP status.
+_GRPC_CODE = {
+    401: grpc.StatusCode.UNAUTHENTICATED,
+    404: grpc.StatusCode.NOT_FOUND,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    422: grpc.StatusCode.INVALID_ARGUMENT,
+    500: grpc.StatusCode.INTERNAL,
+    503: grpc.StatusCode.UNAVAILABLE,
+    504: grpc.StatusCode.DEADLINE_EXCEEDED,
+}
 
 
 class _RetryLater(Exception):
@@ -66,14 +80,18 @@ def _check(response: httpx.Response) -> dict[str, Any]:
     body = _body(response)
     status = response.status_code
     message = str(body.get("message") or response.reason_phrase or f"HTTP {status}")
-    code = str(body.get("code") or "http_error")
+    code = str(body.get("kind") or body.get("code") or "http_error")
+    fallback = _GRPC_CODE.get(status, grpc.StatusCode.UNKNOWN)
+    grpc_code = grpc.StatusCode.__members__.get(str(body.get("status")), fallback)
+    field, reason = body.get("field"), body.get("reason")
+    extra: dict[str, Any] = {"code": code, "status": status, "grpc_code": grpc_code, "field": field, "reason": reason}
     if status in _RETRY_STATUS:
-        raise _RetryLater(Unavailable(message, code=code, status=status), _retry_after(response))
+        raise _RetryLater(Unavailable(message, **extra), _retry_after(response))
     if status in (413, 422):
-        raise InvalidRequest(message, code=code, status=status, field=body.get("field"), reason=body.get("reason"))
+        raise InvalidRequest(message, **extra)
     if status == 504:
-        raise Timeout(message, code=code, status=status)
-    raise ServerError(message, code=code, status=status)
+        raise Timeout(message, **extra)
+    raise ServerError(message, **extra)
 
 
 def _transport_error(exc: httpx.TransportError) -> NhumanError:
@@ -102,8 +120,11 @@ class _Base:
         self.retry = Retry() if retry is None else retry
 
     @staticmethod
-    def _predict_body(snapshot: Snapshot | Mapping[str, Any]) -> dict[str, Any]:
-        return as_snapshot(snapshot).to_json()
+    def _predict_body(snapshot: Snapshot | Mapping[str, Any], deadline_ms: int | None) -> dict[str, Any]:
+        body = as_snapshot(snapshot).to_json()
+        if deadline_ms is not None:
+            body.setdefault("deadline_ms", int(deadline_ms))
+        return body
 
 
 class Client(_Base):
@@ -158,9 +179,13 @@ class Client(_Base):
                 time.sleep(self.retry.delay(attempt, later.retry_after))
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
-        """``POST /predict``: the futures of every agent of ``snapshot`` (a `Snapshot` or its JSON)."""
-        return Prediction.from_json(self._call("POST", "/predict", json=self._predict_body(snapshot), timeout=timeout))
+    def predict(
+        self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None, deadline_ms: int | None = None
+    ) -> Prediction:
+        """``POST /predict``: the futures of every agent of ``snapshot`` (a `Snapshot` or its JSON);
+        ``deadline_ms``: the server's deadline for it where the snapshot sets none (504: `Timeout`)."""
+        body = self._predict_body(snapshot, deadline_ms)
+        return Prediction.from_json(self._call("POST", "/predict", json=body, timeout=timeout))
 
     def model(self) -> ModelInfo:
         """``GET /model``: the served model and the request limits."""
@@ -241,10 +266,12 @@ class AsyncClient(_Base):
                 await asyncio.sleep(self.retry.delay(attempt, later.retry_after))
         raise AssertionError("unreachable")  # pragma: no cover
 
-    async def predict(self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None) -> Prediction:
-        """``POST /predict``: the futures of every agent of ``snapshot`` (a `Snapshot` or its JSON)."""
-        body = await self._call("POST", "/predict", json=self._predict_body(snapshot), timeout=timeout)
-        return Prediction.from_json(body)
+    async def predict(
+        self, snapshot: Snapshot | Mapping[str, Any], *, timeout: float | None = None, deadline_ms: int | None = None
+    ) -> Prediction:
+        """``POST /predict``: the futures of every agent of ``snapshot`` (``deadline_ms`` as `Client.predict`)."""
+        body = self._predict_body(snapshot, deadline_ms)
+        return Prediction.from_json(await self._call("POST", "/predict", json=body, timeout=timeout))
 
     async def model(self) -> ModelInfo:
         """``GET /model``: the served model and the request limits."""

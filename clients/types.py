@@ -16,6 +16,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from clients.errors import Superseded
+
 Output = Literal["samples", "most_likely"]
 
 
@@ -46,7 +48,9 @@ class Snapshot:
 
     ``plans`` is a sequence of (horizon, 2) arrays, future positions of ``conditioning_agent``
     one every ``dt`` seconds. ``horizon``, ``num_samples`` and ``seed`` left as None take the
-    server's defaults (the seed it drew comes back in `Prediction.seed`).
+    server's defaults (the seed it drew comes back in `Prediction.seed`). ``deadline_ms``:
+    milliseconds the server may take from receiving the snapshot to answering it; past that
+    it answers DEADLINE_EXCEEDED / 504 (`clients.errors.Timeout`) without predicting it.
     """
 
     agents: Sequence[Agent]
@@ -57,6 +61,7 @@ class Snapshot:
     num_samples: int | None = None
     output: Output = "samples"
     seed: int | None = None
+    deadline_ms: int | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "agents", tuple(self.agents))
@@ -79,7 +84,7 @@ class Snapshot:
         }
         if self.conditioning_agent is not None:
             body["conditioning"] = {"agent_id": self.conditioning_agent, "plans": [p.tolist() for p in self.plans]}
-        for name in ("horizon", "num_samples", "seed"):
+        for name in ("horizon", "num_samples", "seed", "deadline_ms"):
             value = getattr(self, name)
             if value is not None:
                 body[name] = int(value)
@@ -98,6 +103,7 @@ class Snapshot:
             num_samples=body.get("num_samples"),
             output=body.get("output") or "samples",
             seed=body.get("seed"),
+            deadline_ms=body.get("deadline_ms"),
         )
 
 
@@ -236,7 +242,9 @@ def _samples(values: Iterable[Any]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StreamReply:
-    """One answer on a gRPC stream: a prediction, or the error of that one snapshot (the stream goes on)."""
+    """One answer on a gRPC stream: a prediction, or why that one snapshot has none (the stream
+    goes on): its error, or, newest first, `clients.errors.Superseded` (a newer snapshot took
+    its place; ``superseded`` is true)."""
 
     request_id: str
     prediction: Prediction | None = None
@@ -245,6 +253,10 @@ class StreamReply:
     @property
     def ok(self) -> bool:
         return self.error is None
+
+    @property
+    def superseded(self) -> bool:
+        return isinstance(self.error, Superseded)
 
     def result(self) -> Prediction:
         """The prediction, or raise the snapshot's error (a `clients.errors.NhumanError`)."""

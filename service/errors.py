@@ -1,74 +1,171 @@
-"""The service's one exception tree; each transport maps it in one place.
+"""The service's one exception tree and its one error model, the same over both transports.
 
 ::
 
-    ServiceError                    HTTP   gRPC
-    ├── InvalidInput(field, reason)  422   INVALID_ARGUMENT
-    ├── Unauthenticated              401   UNAUTHENTICATED      (no valid API key)
-    ├── PayloadTooLarge              413   RESOURCE_EXHAUSTED
-    ├── Overloaded                   503   RESOURCE_EXHAUSTED   (queue full: retry later)
-    ├── Unavailable                  503   UNAVAILABLE
-    │   ├── NotReady                                            (model loading, or failed to load)
-    │   └── ShuttingDown                                        (SIGTERM received: draining)
-    ├── DeadlineExceeded             504   DEADLINE_EXCEEDED
-    └── ModelFailure                 500   INTERNAL             (the model call raised)
+    ServiceError                      kind               HTTP  gRPC status
+    ├── InvalidInput(field, reason)   invalid_argument    422  INVALID_ARGUMENT
+    ├── Unauthenticated               unauthenticated     401  UNAUTHENTICATED
+    ├── PayloadTooLarge               payload_too_large   413  RESOURCE_EXHAUSTED
+    ├── Overloaded                    overloaded          503  RESOURCE_EXHAUSTED
+    ├── Unavailable                                       503  UNAVAILABLE
+    │   ├── NotReady                  not_ready
+    │   └── ShuttingDown              shutting_down
+    ├── DeadlineExceeded              deadline_exceeded   504  DEADLINE_EXCEEDED
+    └── ModelFailure                  model_failure       500  INTERNAL
+    (ServiceError itself)             internal            500  INTERNAL
 
-The mapping tables are `service.http_app.HTTP_STATUS` and `service.grpc_app.GRPC_CODE`.
-The message of every error is ``"field: reason"`` where a field is at fault, and is the
-same on both transports.
+Every error carries the same fields on both transports: ``status`` (the canonical gRPC
+status code, `Code`), ``kind`` (the stable name above), ``field`` (the path of the request
+field at fault, or None), ``reason`` (why, without the field) and ``message`` (``"field:
+reason"``, or the reason). HTTP sends them as the JSON error body (its HTTP status from
+`service.http_app.HTTP_STATUS`); gRPC as ``nhuman.v1.Error``, in a stream's answer and in
+the rich status details of a unary call (`service.grpc_app`). ``python -m service.errors``
+prints the table of docs/errors.md.
 """
 
 from __future__ import annotations
+
+from enum import IntEnum
+
+
+class Code(IntEnum):
+    """The canonical gRPC status codes (google.rpc.Code; ``nhuman.v1.Code`` has the same numbers)."""
+
+    OK = 0
+    CANCELLED = 1
+    UNKNOWN = 2
+    INVALID_ARGUMENT = 3
+    DEADLINE_EXCEEDED = 4
+    NOT_FOUND = 5
+    ALREADY_EXISTS = 6
+    PERMISSION_DENIED = 7
+    RESOURCE_EXHAUSTED = 8
+    FAILED_PRECONDITION = 9
+    ABORTED = 10
+    OUT_OF_RANGE = 11
+    UNIMPLEMENTED = 12
+    INTERNAL = 13
+    UNAVAILABLE = 14
+    DATA_LOSS = 15
+    UNAUTHENTICATED = 16
 
 
 class ServiceError(Exception):
     """Anything the service answers with an error instead of a prediction."""
 
-    code = "internal"  # stable machine-readable name, in the HTTP error body
+    kind = "internal"  # stable machine-readable name (HTTP's JSON ``code``, gRPC's ``Error.kind``)
+    status = Code.INTERNAL  # canonical gRPC status code
+    when = "an unexpected failure in the server (logged there)"
+    action = "report it; retrying may help"
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, reason: str, *, field: str | None = None) -> None:
+        message = reason if field is None else f"{field}: {reason}"
         super().__init__(message)
         self.message = message
+        self.field = field
+        self.reason = reason
 
 
 class InvalidInput(ServiceError):
     """The request cannot be used: ``field`` names the culprit, ``reason`` says why."""
 
-    code = "invalid_argument"
+    kind = "invalid_argument"
+    status = Code.INVALID_ARGUMENT
+    when = "the request breaks a rule: `field` names the part at fault, `reason` says which rule"
+    action = "fix the request; the same request always fails"
 
     def __init__(self, field: str, reason: str) -> None:
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
+        super().__init__(reason, field=field)
 
 
 class Unauthenticated(ServiceError):
-    code = "unauthenticated"
+    kind = "unauthenticated"
+    status = Code.UNAUTHENTICATED
+    when = "the server wants an API key and the request has none, or a wrong one"
+    action = "send `Authorization: Bearer <key>` (metadata `authorization` over gRPC)"
 
 
 class PayloadTooLarge(ServiceError):
-    code = "payload_too_large"
+    kind = "payload_too_large"
+    status = Code.RESOURCE_EXHAUSTED
+    when = "the body (or gRPC message) is over `max_body_bytes`"
+    action = "send less (fewer agents, shorter histories); do not retry as is"
 
 
 class Overloaded(ServiceError):
-    code = "overloaded"
+    kind = "overloaded"
+    status = Code.RESOURCE_EXHAUSTED
+    when = "the model's queue is full (`queue_max`), or too many streams are open"
+    action = "retry after a short wait (HTTP: `Retry-After`)"
 
 
 class Unavailable(ServiceError):
-    code = "unavailable"
+    kind = "unavailable"
+    status = Code.UNAVAILABLE
 
 
 class NotReady(Unavailable):
-    code = "not_ready"
+    kind = "not_ready"
+    when = "the model is still loading, or failed to load (the reason says which)"
+    action = "retry once `/readyz` (or gRPC health) says ready"
 
 
 class ShuttingDown(Unavailable):
-    code = "shutting_down"
+    kind = "shutting_down"
+    when = "the server is draining (SIGTERM); a stream ends with this status"
+    action = "retry on another replica (reconnect)"
 
 
 class DeadlineExceeded(ServiceError):
-    code = "deadline_exceeded"
+    kind = "deadline_exceeded"
+    status = Code.DEADLINE_EXCEEDED
+    when = "no answer within the earliest of `deadline_ms`, the call's deadline and `request_timeout_s`"
+    action = "send a newer snapshot; one that expired while waiting never reached the model"
 
 
 class ModelFailure(ServiceError):
-    code = "model_failure"
+    kind = "model_failure"
+    status = Code.INTERNAL
+    when = "the model call that held this request raised (the other requests of its batch fail too)"
+    action = "retry; report it if it persists"
+
+
+class RouteError(ServiceError):
+    """HTTP only: the router's own answer (no such route: 404, method not allowed: 405)."""
+
+    kind = "http_error"
+
+    def __init__(self, reason: str, status: Code) -> None:
+        super().__init__(reason)
+        self.status = status
+
+
+# Every error the service answers with, in the order of the docs' table.
+ERRORS: tuple[type[ServiceError], ...] = (
+    InvalidInput,
+    Unauthenticated,
+    PayloadTooLarge,
+    Overloaded,
+    NotReady,
+    ShuttingDown,
+    DeadlineExceeded,
+    ModelFailure,
+    ServiceError,
+)
+
+
+def markdown_table() -> str:
+    """The table of docs/errors.md: every error's kind, HTTP status, gRPC status, meaning and remedy."""
+    from service.http_app import http_status_of
+
+    lines = [
+        "| `kind` | HTTP | gRPC `status` | when | what to do |",
+        "|---|---|---|---|---|",
+    ]
+    for cls in ERRORS:
+        lines.append(f"| `{cls.kind}` | {http_status_of(cls)} | `{cls.status.name}` | {cls.when} | {cls.action} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(markdown_table(), end="")

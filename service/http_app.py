@@ -29,11 +29,13 @@ from model.graph import MAX_COORDINATE, Agent
 from service import schemas
 from service.auth import CHALLENGE, INVALID, api_keys
 from service.errors import (
+    Code,
     DeadlineExceeded,
     InvalidInput,
     ModelFailure,
     Overloaded,
     PayloadTooLarge,
+    RouteError,
     ServiceError,
     Unauthenticated,
     Unavailable,
@@ -53,6 +55,8 @@ HTTP_STATUS: dict[type[ServiceError], int] = {
     ModelFailure: 500,
     ServiceError: 500,
 }
+# The canonical code of the router's own errors (no such route, method not allowed).
+_ROUTE_STATUS = {404: Code.NOT_FOUND, 405: Code.UNIMPLEMENTED}
 _DRAIN_LIMIT = 16  # read (and discard) at most this many times max_body_bytes of an oversize body
 CLIENT_CLOSED = 499  # the status counted for a request whose client disconnected (nginx's convention)
 
@@ -60,11 +64,15 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
-def http_status(error: ServiceError) -> int:
-    for cls in type(error).__mro__:
+def http_status_of(error_type: type[ServiceError]) -> int:
+    for cls in error_type.__mro__:
         if cls in HTTP_STATUS:
             return HTTP_STATUS[cls]
     return 500
+
+
+def http_status(error: ServiceError) -> int:
+    return http_status_of(type(error))
 
 
 def _json(content: Any, status: int = 200, headers: dict[str, str] | None = None) -> Response:
@@ -76,11 +84,21 @@ def _json(content: Any, status: int = 200, headers: dict[str, str] | None = None
     )
 
 
+def error_body(error: ServiceError) -> dict[str, Any]:
+    """The JSON error body: the fields of ``nhuman.v1.Error`` with the same values (``status``
+    as the code's name, as protobuf's JSON mapping writes an enum), except ``code``: the kind."""
+    return {
+        "code": error.kind,
+        "message": error.message,
+        "status": error.status.name,
+        "kind": error.kind,
+        "field": error.field,
+        "reason": error.reason,
+    }
+
+
 def error_response(error: ServiceError) -> Response:
-    body: dict[str, Any] = {"code": error.code, "message": error.message}
-    if isinstance(error, InvalidInput):
-        body["field"] = error.field
-        body["reason"] = error.reason
+    body = error_body(error)
     status = http_status(error)
     headers = {"Retry-After": "1"} if status == 503 else None
     if status == 401:
@@ -114,11 +132,16 @@ def _points(points: list[tuple[float, float]]) -> np.ndarray:
     return np.asarray(points, dtype=np.float64).reshape(-1, 2)
 
 
-def to_query(body: bytes) -> Query:
+def parse(body: bytes) -> schemas.PredictRequest:
+    """The ``/predict`` body, structurally checked; raises InvalidInput naming the field."""
     try:
-        req = schemas.PredictRequest.model_validate_json(body)
+        return schemas.PredictRequest.model_validate_json(body)
     except ValidationError as exc:
         raise _invalid(exc) from None
+
+
+def to_query(body: bytes | schemas.PredictRequest) -> Query:
+    req = parse(body) if isinstance(body, bytes) else body
     agents = [Agent(a.id, a.type, _points(a.history)) for a in req.agents]
     cond = req.conditioning
     return Query(
@@ -157,7 +180,7 @@ def server_timing(t: Timing) -> str:
 async def _read_body(request: Request, limit: int) -> bytes:
     """The body, or PayloadTooLarge; an oversize body is drained so the client reads the 413."""
     length = request.headers.get("content-length")
-    too_large = PayloadTooLarge(f"body: larger than the limit of {limit} bytes")
+    too_large = PayloadTooLarge(f"larger than the limit of {limit} bytes", field="body")
     if length is not None and length.isdigit() and int(length) > _DRAIN_LIMIT * limit:
         raise too_large
     chunks: list[bytes] = []
@@ -251,7 +274,8 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
-        return _json({"code": "http_error", "message": str(exc.detail)}, exc.status_code, exc.headers)
+        body = error_body(RouteError(str(exc.detail), _ROUTE_STATUS.get(exc.status_code, Code.UNKNOWN)))
+        return _json(body, exc.status_code, exc.headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> Response:
@@ -273,9 +297,10 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
         received = time.monotonic()
         try:
             authorize(request)  # before the body is read
-            body = await _read_body(request, settings.max_body_bytes)
-            query = to_query(body)
-            prediction = await _unless_disconnected(request, predictor.predict(query, received=received))
+            body = parse(await _read_body(request, settings.max_body_bytes))
+            timeout = None if body.deadline_ms is None else body.deadline_ms / 1000.0  # from `received`
+            work = predictor.predict(to_query(body), timeout=timeout, received=received)
+            prediction = await _unless_disconnected(request, work)
             content = from_prediction(prediction, predictor.model_ref())
             if prediction.values > LARGE_ANSWER:
                 response = await asyncio.to_thread(_json, content)

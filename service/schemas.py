@@ -16,6 +16,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 _STRICT = ConfigDict(strict=True, extra="forbid")
 
 Point = tuple[float, float]
+MAX_DEADLINE_MS = 2**32 - 1  # the gRPC field is a uint32
 
 
 def _integral(value: object) -> object:
@@ -61,6 +62,14 @@ class PredictRequest(BaseModel):
     )
     seed: Integer | None = Field(
         None, description="Seed of the random draws; same request and seed, same answer. Default: drawn by the server."
+    )
+    deadline_ms: Integer | None = Field(
+        None,
+        ge=0,
+        le=MAX_DEADLINE_MS,
+        description="Milliseconds the server may take from receiving the request to answering it; past that the "
+        "answer is 504 and a request still waiting for the model never runs (0: already expired). Default: "
+        "the server's request timeout only.",
     )
 
 
@@ -118,10 +127,14 @@ class ModelInfo(BaseModel):
 
 
 class ErrorBody(BaseModel):
-    code: str = Field(description="Stable name: invalid_argument, payload_too_large, overloaded, not_ready...")
-    message: str = Field(description="'field: reason' where a field is at fault.")
-    field: str | None = None
-    reason: str | None = None
+    """The fields of the gRPC ``nhuman.v1.Error`` with the same values (docs/errors.md)."""
+
+    code: str = Field(description="The kind, as `kind` (kept for older clients).")
+    message: str = Field(description="'field: reason' where a field is at fault, else the reason.")
+    status: str = Field(description="Canonical gRPC status code name: INVALID_ARGUMENT, UNAVAILABLE...")
+    kind: str = Field(description="Stable name: invalid_argument, payload_too_large, overloaded, not_ready...")
+    field: str | None = Field(description="Path of the request field at fault, e.g. agents[2].history; else null.")
+    reason: str = Field(description="Why, without the field path.")
 
 
 class Status(BaseModel):

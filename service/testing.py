@@ -264,7 +264,7 @@ def grpc_request(body: dict[str, Any]) -> Any:
     request = pb.PredictRequest(
         agents=[pb.Agent(id=a["id"], type=a["type"], history=points(a["history"])) for a in body.get("agents", [])]
     )
-    for name in ("dt", "horizon", "num_samples", "seed"):
+    for name in ("dt", "horizon", "num_samples", "seed", "deadline_ms"):
         if body.get(name) is not None:
             setattr(request, name, body[name])
     if body.get("output") is not None:

@@ -1,6 +1,8 @@
 """schemathesis hooks for fuzzing the HTTP API (loaded with ``SCHEMATHESIS_HOOKS=tests.fuzz_hooks``).
 
-One check replaces schemathesis's ``positive_data_acceptance``. The OpenAPI schema of
+Two checks replace schemathesis's own. ``not_a_server_error`` gives way to one that also
+accepts the 504 of a body whose ``deadline_ms`` passed (a fuzzer sends 0 and 1 ms), and no
+other 5xx. ``positive_data_acceptance`` gives way to the following. The OpenAPI schema of
 ``POST /predict`` states every rule JSON Schema can express (limits, non-empty ids and
 lists, coordinate bounds, the model's dt and node types), so a schema-valid body must be
 accepted, except where it breaks one of the few rules that relate fields to each other
@@ -50,3 +52,18 @@ def positive_data_accepted_unless_cross_field(ctx, response, case) -> bool | Non
         f"schema-valid request to {case.method} {case.path} rejected with {response.status_code} "
         f"for a reason the schema could state: {response.text[:300]}"
     )
+
+
+@schemathesis.check
+def no_server_error_but_an_expired_deadline(ctx, response, case) -> bool | None:
+    """No 5xx answer, except a 504 ``deadline_exceeded`` to a body that set ``deadline_ms``."""
+    if response.status_code < 500:
+        return None
+    body = case.body if isinstance(case.body, dict) else {}
+    if response.status_code == 504 and body.get("deadline_ms") is not None:
+        try:
+            if json.loads(response.text).get("kind") == "deadline_exceeded":
+                return None
+        except ValueError:
+            pass
+    raise AssertionError(f"server error {response.status_code} for {case.method} {case.path}: {response.text[:300]}")

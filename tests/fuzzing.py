@@ -100,7 +100,7 @@ def run_schemathesis(
         "--checks",
         "all",
         "--exclude-checks",
-        "positive_data_acceptance",
+        "positive_data_acceptance,not_a_server_error",
         "--max-examples",
         str(max_examples),
         *(["--generation-deterministic"] if seed is None else ["--seed", str(seed), "--generation-database", "none"]),

@@ -138,7 +138,14 @@ def test_http_predict_and_model_need_a_bearer_key_and_401_says_how(keyed: Runnin
             missing = client.request(method, path, **kwargs)
             assert missing.status_code == 401, missing.text
             assert missing.headers["www-authenticate"] == 'Bearer realm="nhuman"'
-            assert missing.json() == {"code": "unauthenticated", "message": auth.MISSING}
+            assert missing.json() == {
+                "code": "unauthenticated",
+                "message": auth.MISSING,
+                "status": "UNAUTHENTICATED",
+                "kind": "unauthenticated",
+                "field": None,
+                "reason": auth.MISSING,
+            }
             wrong = client.request(method, path, headers={"Authorization": "Bearer nope"}, **kwargs)
             assert wrong.status_code == 401 and 'error="invalid_token"' in wrong.headers["www-authenticate"]
             for key in (ENV_KEY, FILE_KEY):

@@ -362,12 +362,21 @@ def test_a_failing_model_call_fails_only_its_batch_and_the_next_batch_succeeds(
         assert h.results.get(timeout=5).status_code == 200  # the batch before
         for seed in (POISON, 501):
             r = http_results[seed]
-            assert r.status_code == 500 and r.json() == {"code": "model_failure", "message": message}, r.text
+            assert r.status_code == 500, r.text
+            assert r.json() == {
+                "code": "model_failure",
+                "message": message,
+                "status": "INTERNAL",
+                "kind": "model_failure",
+                "field": None,
+                "reason": message,
+            }
         with pytest.raises(grpc.RpcError) as err:
             unary.result(timeout=60)
         assert err.value.code() == grpc.StatusCode.INTERNAL and err.value.details() == message
         reply = next(stream)
         assert reply.request_id == "tick-1" and reply.error.code == "INTERNAL" and reply.error.message == message
+        assert (reply.error.status, reply.error.kind, reply.error.reason) == (pb.INTERNAL, "model_failure", message)
         ticks.put(pb.StreamPredictRequest(request_id="tick-2", request=grpc_request(body(505))))
         assert next(stream).prediction.seed == 505  # the stream goes on
         ticks.put(None)

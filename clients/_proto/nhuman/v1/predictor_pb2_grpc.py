@@ -67,7 +67,9 @@ class PredictorServicer:
     def StreamPredict(self, request_iterator, context):
         """One snapshot per message (e.g. one per perception tick); exactly one response per
         request, in request order, tagged with the request's id. A bad snapshot gets an
-        error response on the stream and the stream stays open.
+        error response on the stream and the stream stays open. The first message's
+        `options` choose the mode: in order (every snapshot predicted, the default) or
+        newest first (only the newest waiting snapshot predicted, older ones `superseded`).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -25,15 +25,19 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19nhuman/v1/predictor.proto\x12\tnhuman.v1\"\x1d\n\x05Point\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\"D\n\x05\x41gent\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0c\n\x04type\x18\x02 \x01(\t\x12!\n\x07history\x18\x03 \x03(\x0b\x32\x10.nhuman.v1.Point\"(\n\x04Plan\x12 \n\x06points\x18\x01 \x03(\x0b\x32\x10.nhuman.v1.Point\"@\n\x0c\x43onditioning\x12\x10\n\x08\x61gent_id\x18\x01 \x01(\t\x12\x1e\n\x05plans\x18\x02 \x03(\x0b\x32\x0f.nhuman.v1.Plan\"\x9a\x02\n\x0ePredictRequest\x12\x0f\n\x02\x64t\x18\x01 \x01(\x01H\x00\x88\x01\x01\x12 \n\x06\x61gents\x18\x02 \x03(\x0b\x32\x10.nhuman.v1.Agent\x12\x32\n\x0c\x63onditioning\x18\x03 \x01(\x0b\x32\x17.nhuman.v1.ConditioningH\x01\x88\x01\x01\x12\x14\n\x07horizon\x18\x04 \x01(\rH\x02\x88\x01\x01\x12\x18\n\x0bnum_samples\x18\x05 \x01(\rH\x03\x88\x01\x01\x12!\n\x06output\x18\x06 \x01(\x0e\x32\x11.nhuman.v1.Output\x12\x11\n\x04seed\x18\x07 \x01(\x04H\x04\x88\x01\x01\x42\x05\n\x03_dtB\x0f\n\r_conditioningB\n\n\x08_horizonB\x0e\n\x0c_num_samplesB\x07\n\x05_seed\"\x1c\n\x04\x45\x64ge\x12\t\n\x01\x61\x18\x01 \x01(\t\x12\t\n\x01\x62\x18\x02 \x01(\t\"\x92\x01\n\x0f\x41gentPrediction\x12\x10\n\x08\x61gent_id\x18\x01 \x01(\t\x12\x17\n\nplan_index\x18\x02 \x01(\rH\x00\x88\x01\x01\x12\x13\n\x0bnum_samples\x18\x03 \x01(\r\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x0f\n\x07samples\x18\x05 \x03(\x02\x12\x0e\n\x06latent\x18\x06 \x03(\rB\r\n\x0b_plan_index\"R\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x10\n\x08model_ms\x18\x02 \x01(\x01\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"Z\n\x08ModelRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\n\n\x02\x64t\x18\x03 \x01(\x01\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x12\n\nnode_types\x18\x05 \x03(\t\"\xb7\x01\n\x0fPredictResponse\x12\"\n\x05model\x18\x01 \x01(\x0b\x32\x13.nhuman.v1.ModelRef\x12\x1e\n\x05\x65\x64ges\x18\x02 \x03(\x0b\x32\x0f.nhuman.v1.Edge\x12/\n\x0bpredictions\x18\x03 \x03(\x0b\x32\x1a.nhuman.v1.AgentPrediction\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12!\n\x06timing\x18\x05 \x01(\x0b\x32\x11.nhuman.v1.Timing\"V\n\x14StreamPredictRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12*\n\x07request\x18\x02 \x01(\x0b\x32\x19.nhuman.v1.PredictRequest\"&\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\"\x8a\x01\n\x15StreamPredictResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12\x30\n\nprediction\x18\x02 \x01(\x0b\x32\x1a.nhuman.v1.PredictResponseH\x00\x12!\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x10.nhuman.v1.ErrorH\x00\x42\x08\n\x06result\"\x11\n\x0fGetModelRequest\"\x90\x01\n\x06Limits\x12\x12\n\nmax_agents\x18\x01 \x01(\r\x12\x11\n\tmax_plans\x18\x02 \x01(\r\x12\x13\n\x0bmax_samples\x18\x03 \x01(\r\x12\x13\n\x0bmax_horizon\x18\x04 \x01(\r\x12\x1a\n\x12max_history_points\x18\x05 \x01(\r\x12\x19\n\x11max_output_points\x18\x06 \x01(\x04\"\xe3\x01\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\n\n\x02\x64t\x18\x03 \x01(\x01\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x16\n\x0ehistory_length\x18\x05 \x01(\r\x12\x12\n\nnode_types\x18\x06 \x03(\t\x12\x13\n\x0b\x65\x64ge_radius\x18\x07 \x01(\x01\x12\x12\n\nparameters\x18\x08 \x01(\x04\x12!\n\x06limits\x18\t \x01(\x0b\x32\x11.nhuman.v1.Limits\x12\x11\n\tprecision\x18\n \x01(\t\x12\x0f\n\x07\x64\x65\x63oder\x18\x0b \x01(\t*L\n\x06Output\x12\x16\n\x12OUTPUT_UNSPECIFIED\x10\x00\x12\x12\n\x0eOUTPUT_SAMPLES\x10\x01\x12\x16\n\x12OUTPUT_MOST_LIKELY\x10\x02\x32\xe3\x01\n\tPredictor\x12@\n\x07Predict\x12\x19.nhuman.v1.PredictRequest\x1a\x1a.nhuman.v1.PredictResponse\x12V\n\rStreamPredict\x12\x1f.nhuman.v1.StreamPredictRequest\x1a .nhuman.v1.StreamPredictResponse(\x01\x30\x01\x12<\n\x08GetModel\x12\x1a.nhuman.v1.GetModelRequest\x1a\x14.nhuman.v1.ModelInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19nhuman/v1/predictor.proto\x12\tnhuman.v1\"\x1d\n\x05Point\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\"D\n\x05\x41gent\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0c\n\x04type\x18\x02 \x01(\t\x12!\n\x07history\x18\x03 \x03(\x0b\x32\x10.nhuman.v1.Point\"(\n\x04Plan\x12 \n\x06points\x18\x01 \x03(\x0b\x32\x10.nhuman.v1.Point\"@\n\x0c\x43onditioning\x12\x10\n\x08\x61gent_id\x18\x01 \x01(\t\x12\x1e\n\x05plans\x18\x02 \x03(\x0b\x32\x0f.nhuman.v1.Plan\"\xc4\x02\n\x0ePredictRequest\x12\x0f\n\x02\x64t\x18\x01 \x01(\x01H\x00\x88\x01\x01\x12 \n\x06\x61gents\x18\x02 \x03(\x0b\x32\x10.nhuman.v1.Agent\x12\x32\n\x0c\x63onditioning\x18\x03 \x01(\x0b\x32\x17.nhuman.v1.ConditioningH\x01\x88\x01\x01\x12\x14\n\x07horizon\x18\x04 \x01(\rH\x02\x88\x01\x01\x12\x18\n\x0bnum_samples\x18\x05 \x01(\rH\x03\x88\x01\x01\x12!\n\x06output\x18\x06 \x01(\x0e\x32\x11.nhuman.v1.Output\x12\x11\n\x04seed\x18\x07 \x01(\x04H\x04\x88\x01\x01\x12\x18\n\x0b\x64\x65\x61\x64line_ms\x18\x08 \x01(\rH\x05\x88\x01\x01\x42\x05\n\x03_dtB\x0f\n\r_conditioningB\n\n\x08_horizonB\x0e\n\x0c_num_samplesB\x07\n\x05_seedB\x0e\n\x0c_deadline_ms\"\x1c\n\x04\x45\x64ge\x12\t\n\x01\x61\x18\x01 \x01(\t\x12\t\n\x01\x62\x18\x02 \x01(\t\"\x92\x01\n\x0f\x41gentPrediction\x12\x10\n\x08\x61gent_id\x18\x01 \x01(\t\x12\x17\n\nplan_index\x18\x02 \x01(\rH\x00\x88\x01\x01\x12\x13\n\x0bnum_samples\x18\x03 \x01(\r\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x0f\n\x07samples\x18\x05 \x03(\x02\x12\x0e\n\x06latent\x18\x06 \x03(\rB\r\n\x0b_plan_index\"R\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x10\n\x08model_ms\x18\x02 \x01(\x01\x12\x12\n\nbatch_size\x18\x03 \x01(\r\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"Z\n\x08ModelRef\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\n\n\x02\x64t\x18\x03 \x01(\x01\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x12\n\nnode_types\x18\x05 \x03(\t\"\xb7\x01\n\x0fPredictResponse\x12\"\n\x05model\x18\x01 \x01(\x0b\x32\x13.nhuman.v1.ModelRef\x12\x1e\n\x05\x65\x64ges\x18\x02 \x03(\x0b\x32\x0f.nhuman.v1.Edge\x12/\n\x0bpredictions\x18\x03 \x03(\x0b\x32\x1a.nhuman.v1.AgentPrediction\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12!\n\x06timing\x18\x05 \x01(\x0b\x32\x11.nhuman.v1.Timing\"b\n\rStreamOptions\x12#\n\x04mode\x18\x01 \x01(\x0e\x32\x15.nhuman.v1.StreamMode\x12\x1a\n\rmax_in_flight\x18\x02 \x01(\rH\x00\x88\x01\x01\x42\x10\n\x0e_max_in_flight\"\x92\x01\n\x14StreamPredictRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12*\n\x07request\x18\x02 \x01(\x0b\x32\x19.nhuman.v1.PredictRequest\x12.\n\x07options\x18\x03 \x01(\x0b\x32\x18.nhuman.v1.StreamOptionsH\x00\x88\x01\x01\x42\n\n\x08_options\"\x83\x01\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x1f\n\x06status\x18\x03 \x01(\x0e\x32\x0f.nhuman.v1.Code\x12\x0c\n\x04kind\x18\x04 \x01(\t\x12\x12\n\x05\x66ield\x18\x05 \x01(\tH\x00\x88\x01\x01\x12\x0e\n\x06reason\x18\x06 \x01(\tB\x08\n\x06_field\"#\n\nSuperseded\x12\x15\n\rby_request_id\x18\x01 \x01(\t\"\xb7\x01\n\x15StreamPredictResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12\x30\n\nprediction\x18\x02 \x01(\x0b\x32\x1a.nhuman.v1.PredictResponseH\x00\x12!\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x10.nhuman.v1.ErrorH\x00\x12+\n\nsuperseded\x18\x04 \x01(\x0b\x32\x15.nhuman.v1.SupersededH\x00\x42\x08\n\x06result\"\x11\n\x0fGetModelRequest\"\x90\x01\n\x06Limits\x12\x12\n\nmax_agents\x18\x01 \x01(\r\x12\x11\n\tmax_plans\x18\x02 \x01(\r\x12\x13\n\x0bmax_samples\x18\x03 \x01(\r\x12\x13\n\x0bmax_horizon\x18\x04 \x01(\r\x12\x1a\n\x12max_history_points\x18\x05 \x01(\r\x12\x19\n\x11max_output_points\x18\x06 \x01(\x04\"\xe3\x01\n\tModelInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\n\n\x02\x64t\x18\x03 \x01(\x01\x12\x0f\n\x07horizon\x18\x04 \x01(\r\x12\x16\n\x0ehistory_length\x18\x05 \x01(\r\x12\x12\n\nnode_types\x18\x06 \x03(\t\x12\x13\n\x0b\x65\x64ge_radius\x18\x07 \x01(\x01\x12\x12\n\nparameters\x18\x08 \x01(\x04\x12!\n\x06limits\x18\t \x01(\x0b\x32\x11.nhuman.v1.Limits\x12\x11\n\tprecision\x18\n \x01(\t\x12\x0f\n\x07\x64\x65\x63oder\x18\x0b \x01(\t*L\n\x06Output\x12\x16\n\x12OUTPUT_UNSPECIFIED\x10\x00\x12\x12\n\x0eOUTPUT_SAMPLES\x10\x01\x12\x16\n\x12OUTPUT_MOST_LIKELY\x10\x02*a\n\nStreamMode\x12\x1b\n\x17STREAM_MODE_UNSPECIFIED\x10\x00\x12\x18\n\x14STREAM_MODE_IN_ORDER\x10\x01\x12\x1c\n\x18STREAM_MODE_NEWEST_FIRST\x10\x02*\xb7\x02\n\x04\x43ode\x12\x06\n\x02OK\x10\x00\x12\r\n\tCANCELLED\x10\x01\x12\x0b\n\x07UNKNOWN\x10\x02\x12\x14\n\x10INVALID_ARGUMENT\x10\x03\x12\x15\n\x11\x44\x45\x41\x44LINE_EXCEEDED\x10\x04\x12\r\n\tNOT_FOUND\x10\x05\x12\x12\n\x0e\x41LREADY_EXISTS\x10\x06\x12\x15\n\x11PERMISSION_DENIED\x10\x07\x12\x16\n\x12RESOURCE_EXHAUSTED\x10\x08\x12\x17\n\x13\x46\x41ILED_PRECONDITION\x10\t\x12\x0b\n\x07\x41\x42ORTED\x10\n\x12\x10\n\x0cOUT_OF_RANGE\x10\x0b\x12\x11\n\rUNIMPLEMENTED\x10\x0c\x12\x0c\n\x08INTERNAL\x10\r\x12\x0f\n\x0bUNAVAILABLE\x10\x0e\x12\r\n\tDATA_LOSS\x10\x0f\x12\x13\n\x0fUNAUTHENTICATED\x10\x10\x32\xe3\x01\n\tPredictor\x12@\n\x07Predict\x12\x19.nhuman.v1.PredictRequest\x1a\x1a.nhuman.v1.PredictResponse\x12V\n\rStreamPredict\x12\x1f.nhuman.v1.StreamPredictRequest\x1a .nhuman.v1.StreamPredictResponse(\x01\x30\x01\x12<\n\x08GetModel\x12\x1a.nhuman.v1.GetModelRequest\x1a\x14.nhuman.v1.ModelInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'nhuman.v1.predictor_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_OUTPUT']._serialized_start=1740
-  _globals['_OUTPUT']._serialized_end=1816
+  _globals['_OUTPUT']._serialized_start=2119
+  _globals['_OUTPUT']._serialized_end=2195
+  _globals['_STREAMMODE']._serialized_start=2197
+  _globals['_STREAMMODE']._serialized_end=2294
+  _globals['_CODE']._serialized_start=2297
+  _globals['_CODE']._serialized_end=2608
   _globals['_POINT']._serialized_start=40
   _globals['_POINT']._serialized_end=69
   _globals['_AGENT']._serialized_start=71
@@ -43,29 +47,33 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_CONDITIONING']._serialized_start=183
   _globals['_CONDITIONING']._serialized_end=247
   _globals['_PREDICTREQUEST']._serialized_start=250
-  _globals['_PREDICTREQUEST']._serialized_end=532
-  _globals['_EDGE']._serialized_start=534
-  _globals['_EDGE']._serialized_end=562
-  _globals['_AGENTPREDICTION']._serialized_start=565
-  _globals['_AGENTPREDICTION']._serialized_end=711
-  _globals['_TIMING']._serialized_start=713
-  _globals['_TIMING']._serialized_end=795
-  _globals['_MODELREF']._serialized_start=797
-  _globals['_MODELREF']._serialized_end=887
-  _globals['_PREDICTRESPONSE']._serialized_start=890
-  _globals['_PREDICTRESPONSE']._serialized_end=1073
-  _globals['_STREAMPREDICTREQUEST']._serialized_start=1075
-  _globals['_STREAMPREDICTREQUEST']._serialized_end=1161
-  _globals['_ERROR']._serialized_start=1163
-  _globals['_ERROR']._serialized_end=1201
-  _globals['_STREAMPREDICTRESPONSE']._serialized_start=1204
-  _globals['_STREAMPREDICTRESPONSE']._serialized_end=1342
-  _globals['_GETMODELREQUEST']._serialized_start=1344
-  _globals['_GETMODELREQUEST']._serialized_end=1361
-  _globals['_LIMITS']._serialized_start=1364
-  _globals['_LIMITS']._serialized_end=1508
-  _globals['_MODELINFO']._serialized_start=1511
-  _globals['_MODELINFO']._serialized_end=1738
-  _globals['_PREDICTOR']._serialized_start=1819
-  _globals['_PREDICTOR']._serialized_end=2046
+  _globals['_PREDICTREQUEST']._serialized_end=574
+  _globals['_EDGE']._serialized_start=576
+  _globals['_EDGE']._serialized_end=604
+  _globals['_AGENTPREDICTION']._serialized_start=607
+  _globals['_AGENTPREDICTION']._serialized_end=753
+  _globals['_TIMING']._serialized_start=755
+  _globals['_TIMING']._serialized_end=837
+  _globals['_MODELREF']._serialized_start=839
+  _globals['_MODELREF']._serialized_end=929
+  _globals['_PREDICTRESPONSE']._serialized_start=932
+  _globals['_PREDICTRESPONSE']._serialized_end=1115
+  _globals['_STREAMOPTIONS']._serialized_start=1117
+  _globals['_STREAMOPTIONS']._serialized_end=1215
+  _globals['_STREAMPREDICTREQUEST']._serialized_start=1218
+  _globals['_STREAMPREDICTREQUEST']._serialized_end=1364
+  _globals['_ERROR']._serialized_start=1367
+  _globals['_ERROR']._serialized_end=1498
+  _globals['_SUPERSEDED']._serialized_start=1500
+  _globals['_SUPERSEDED']._serialized_end=1535
+  _globals['_STREAMPREDICTRESPONSE']._serialized_start=1538
+  _globals['_STREAMPREDICTRESPONSE']._serialized_end=1721
+  _globals['_GETMODELREQUEST']._serialized_start=1723
+  _globals['_GETMODELREQUEST']._serialized_end=1740
+  _globals['_LIMITS']._serialized_start=1743
+  _globals['_LIMITS']._serialized_end=1887
+  _globals['_MODELINFO']._serialized_start=1890
+  _globals['_MODELINFO']._serialized_end=2117
+  _globals['_PREDICTOR']._serialized_start=2611
+  _globals['_PREDICTOR']._serialized_end=2838
 # @@protoc_insertion_point(module_scope)

@@ -13,9 +13,55 @@ class Output(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     OUTPUT_UNSPECIFIED: _ClassVar[Output]
     OUTPUT_SAMPLES: _ClassVar[Output]
     OUTPUT_MOST_LIKELY: _ClassVar[Output]
+
+class StreamMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    STREAM_MODE_UNSPECIFIED: _ClassVar[StreamMode]
+    STREAM_MODE_IN_ORDER: _ClassVar[StreamMode]
+    STREAM_MODE_NEWEST_FIRST: _ClassVar[StreamMode]
+
+class Code(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    OK: _ClassVar[Code]
+    CANCELLED: _ClassVar[Code]
+    UNKNOWN: _ClassVar[Code]
+    INVALID_ARGUMENT: _ClassVar[Code]
+    DEADLINE_EXCEEDED: _ClassVar[Code]
+    NOT_FOUND: _ClassVar[Code]
+    ALREADY_EXISTS: _ClassVar[Code]
+    PERMISSION_DENIED: _ClassVar[Code]
+    RESOURCE_EXHAUSTED: _ClassVar[Code]
+    FAILED_PRECONDITION: _ClassVar[Code]
+    ABORTED: _ClassVar[Code]
+    OUT_OF_RANGE: _ClassVar[Code]
+    UNIMPLEMENTED: _ClassVar[Code]
+    INTERNAL: _ClassVar[Code]
+    UNAVAILABLE: _ClassVar[Code]
+    DATA_LOSS: _ClassVar[Code]
+    UNAUTHENTICATED: _ClassVar[Code]
 OUTPUT_UNSPECIFIED: Output
 OUTPUT_SAMPLES: Output
 OUTPUT_MOST_LIKELY: Output
+STREAM_MODE_UNSPECIFIED: StreamMode
+STREAM_MODE_IN_ORDER: StreamMode
+STREAM_MODE_NEWEST_FIRST: StreamMode
+OK: Code
+CANCELLED: Code
+UNKNOWN: Code
+INVALID_ARGUMENT: Code
+DEADLINE_EXCEEDED: Code
+NOT_FOUND: Code
+ALREADY_EXISTS: Code
+PERMISSION_DENIED: Code
+RESOURCE_EXHAUSTED: Code
+FAILED_PRECONDITION: Code
+ABORTED: Code
+OUT_OF_RANGE: Code
+UNIMPLEMENTED: Code
+INTERNAL: Code
+UNAVAILABLE: Code
+DATA_LOSS: Code
+UNAUTHENTICATED: Code
 
 class Point(_message.Message):
     __slots__ = ("x", "y")
@@ -50,7 +96,7 @@ class Conditioning(_message.Message):
     def __init__(self, agent_id: _Optional[str] = ..., plans: _Optional[_Iterable[_Union[Plan, _Mapping]]] = ...) -> None: ...
 
 class PredictRequest(_message.Message):
-    __slots__ = ("dt", "agents", "conditioning", "horizon", "num_samples", "output", "seed")
+    __slots__ = ("dt", "agents", "conditioning", "horizon", "num_samples", "output", "seed", "deadline_ms")
     DT_FIELD_NUMBER: _ClassVar[int]
     AGENTS_FIELD_NUMBER: _ClassVar[int]
     CONDITIONING_FIELD_NUMBER: _ClassVar[int]
@@ -58,6 +104,7 @@ class PredictRequest(_message.Message):
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     OUTPUT_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
+    DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
     dt: float
     agents: _containers.RepeatedCompositeFieldContainer[Agent]
     conditioning: Conditioning
@@ -65,7 +112,8 @@ class PredictRequest(_message.Message):
     num_samples: int
     output: Output
     seed: int
-    def __init__(self, dt: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., conditioning: _Optional[_Union[Conditioning, _Mapping]] = ..., horizon: _Optional[int] = ..., num_samples: _Optional[int] = ..., output: _Optional[_Union[Output, str]] = ..., seed: _Optional[int] = ...) -> None: ...
+    deadline_ms: int
+    def __init__(self, dt: _Optional[float] = ..., agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., conditioning: _Optional[_Union[Conditioning, _Mapping]] = ..., horizon: _Optional[int] = ..., num_samples: _Optional[int] = ..., output: _Optional[_Union[Output, str]] = ..., seed: _Optional[int] = ..., deadline_ms: _Optional[int] = ...) -> None: ...
 
 class Edge(_message.Message):
     __slots__ = ("a", "b")
@@ -131,31 +179,57 @@ class PredictResponse(_message.Message):
     timing: Timing
     def __init__(self, model: _Optional[_Union[ModelRef, _Mapping]] = ..., edges: _Optional[_Iterable[_Union[Edge, _Mapping]]] = ..., predictions: _Optional[_Iterable[_Union[AgentPrediction, _Mapping]]] = ..., seed: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
 
+class StreamOptions(_message.Message):
+    __slots__ = ("mode", "max_in_flight")
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    MAX_IN_FLIGHT_FIELD_NUMBER: _ClassVar[int]
+    mode: StreamMode
+    max_in_flight: int
+    def __init__(self, mode: _Optional[_Union[StreamMode, str]] = ..., max_in_flight: _Optional[int] = ...) -> None: ...
+
 class StreamPredictRequest(_message.Message):
-    __slots__ = ("request_id", "request")
+    __slots__ = ("request_id", "request", "options")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_FIELD_NUMBER: _ClassVar[int]
+    OPTIONS_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     request: PredictRequest
-    def __init__(self, request_id: _Optional[str] = ..., request: _Optional[_Union[PredictRequest, _Mapping]] = ...) -> None: ...
+    options: StreamOptions
+    def __init__(self, request_id: _Optional[str] = ..., request: _Optional[_Union[PredictRequest, _Mapping]] = ..., options: _Optional[_Union[StreamOptions, _Mapping]] = ...) -> None: ...
 
 class Error(_message.Message):
-    __slots__ = ("code", "message")
+    __slots__ = ("code", "message", "status", "kind", "field", "reason")
     CODE_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    FIELD_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
     code: str
     message: str
-    def __init__(self, code: _Optional[str] = ..., message: _Optional[str] = ...) -> None: ...
+    status: Code
+    kind: str
+    field: str
+    reason: str
+    def __init__(self, code: _Optional[str] = ..., message: _Optional[str] = ..., status: _Optional[_Union[Code, str]] = ..., kind: _Optional[str] = ..., field: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class Superseded(_message.Message):
+    __slots__ = ("by_request_id",)
+    BY_REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    by_request_id: str
+    def __init__(self, by_request_id: _Optional[str] = ...) -> None: ...
 
 class StreamPredictResponse(_message.Message):
-    __slots__ = ("request_id", "prediction", "error")
+    __slots__ = ("request_id", "prediction", "error", "superseded")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PREDICTION_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    SUPERSEDED_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     prediction: PredictResponse
     error: Error
-    def __init__(self, request_id: _Optional[str] = ..., prediction: _Optional[_Union[PredictResponse, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+    superseded: Superseded
+    def __init__(self, request_id: _Optional[str] = ..., prediction: _Optional[_Union[PredictResponse, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., superseded: _Optional[_Union[Superseded, _Mapping]] = ...) -> None: ...
 
 class GetModelRequest(_message.Message):
     __slots__ = ()
