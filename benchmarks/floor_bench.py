@@ -10,7 +10,8 @@ of the samples (the service's default: one torch thread, the decoder's samples i
 threads). Scenes: the standard one (10 people + a robot with one plan, 20 samples, horizon
 12) and 75 people (20 samples). Each backend is timed through `ScenePredictor.predict` (the
 whole call: graph, noise, encoders, decoder, unpacking) on the shipped default model, in
-blocks that take turns. Goals (float32): the standard scene within 1.5x of its floor,
+blocks that take turns; the AOTInductor decoder from a .pt2 compiled from it in the run.
+Goals (float32, what serves by default): the standard scene within 1.5x of its floor,
 75 agents within 2x.
 
 Writes benchmarks/results/<cpu family>/floor.{json,md}.
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -35,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 import machine  # noqa: E402  (benchmarks/, the script's folder)
 
 from model import native  # noqa: E402
+from model.compiled import compile_artifact  # noqa: E402
 from model.export import load  # noqa: E402
 from model.inference import MAX_PART_ROWS, Request, ScenePredictor, cpu_has_bfloat16  # noqa: E402
 from model.synthetic import crowd  # noqa: E402
@@ -89,17 +92,23 @@ def products(rows: int, hidden: int, components: int, steps: int, threads: int, 
     return call
 
 
-def backends(artifact: Path) -> dict[str, ScenePredictor]:
-    """The decoders this CPU can run, each with the service's 2 decoder threads."""
-    kinds = [("TorchScript decoder, float32", "torchscript", "float32")]
+def backends(artifact: Path, pt2: Path | None) -> dict[str, ScenePredictor]:
+    """The decoders this CPU can run, each with the service's 2 decoder threads; the
+    AOTInductor one (a .pt2 of the same model) also on 1, as its calls hold the GIL."""
+    kinds = [("TorchScript decoder, float32", artifact, "torchscript", "float32", 2)]
     if native.available():
-        kinds.insert(0, ("C++ decoder, float32", "native", "float32"))
+        kinds.insert(0, ("C++ decoder, float32", artifact, "native", "float32", 2))
         if cpu_has_bfloat16() and native.bfloat16_available():
-            kinds.insert(1, ("C++ decoder, bfloat16", "native", "bfloat16"))
+            kinds.insert(1, ("C++ decoder, bfloat16", artifact, "native", "bfloat16", 2))
+    if pt2 is not None:
+        kinds += [
+            ("AOTInductor decoder, float32", pt2, "compiled", "float32", 2),
+            ("AOTInductor decoder, float32, 1 decoder thread", pt2, "compiled", "float32", 1),
+        ]
     out = {}
-    for name, decoder, precision in kinds:
-        out[name] = load(artifact, decoder=decoder, precision=precision)
-        out[name].set_decoder_threads(2)
+    for name, path, decoder, precision, threads in kinds:
+        out[name] = load(path, decoder=decoder, precision=precision)
+        out[name].set_decoder_threads(threads)
     return out
 
 
@@ -123,10 +132,16 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=200, help="timed calls per backend and scene")
     parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
     parser.add_argument("--quick", action="store_true", help="a few calls, nothing written (a smoke test)")
+    parser.add_argument("--no-compiled", action="store_true", help="skip the AOTInductor decoder (its compile)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     artifact = args.model or default_model_path()
-    predictors = backends(artifact)
+    with tempfile.TemporaryDirectory() as tmp:
+        pt2 = None
+        if not args.no_compiled:
+            pt2 = Path(tmp) / "model.pt2"
+            compile_artifact(artifact, pt2)
+        predictors = backends(artifact, pt2)
     config = next(iter(predictors.values())).config
     hidden, components, steps = config.decoder_hidden, config.mixture_components, config.horizon
     calls = 12 if args.quick else args.calls
@@ -166,7 +181,8 @@ def main() -> None:
                 f"{label:>22} {name:>30}: p50 {t['p50_ms']:7.2f} ms = {t['x_floor']:.2f} x floor "
                 f"({floor['p50_ms']:.2f} ms)"
             )
-    summary = {"machine": info, "calls": calls, "model": artifact.name, "scenes": scenes}
+    default = "C++ decoder, float32" if "C++ decoder, float32" in predictors else "TorchScript decoder, float32"
+    summary = {"machine": info, "calls": calls, "model": artifact.name, "default": default, "scenes": scenes}
     if not args.quick:
         (RESULTS / "floor.json").write_text(json.dumps(summary, indent=1) + "\n")
         write_markdown(summary)
@@ -189,7 +205,7 @@ def write_markdown(s: dict) -> None:
     for sc in s["scenes"]:
         for name, t in sc["backends"].items():
             met = "met" if t["x_floor"] <= sc["goal_x_floor"] else "missed"
-            goal = f"<= {sc['goal_x_floor']:g}x: {met}" if "float32" in name else "-"
+            goal = f"<= {sc['goal_x_floor']:g}x: {met}" if name == s["default"] else "-"
             lines.append(
                 f"| {sc['scene']} | {sc['decoder_mflop']:.0f} | {sc['gflops_one_thread']:.0f} | "
                 f"{sc['gflops_two_threads']:.0f} | {sc['floor_ms']:.2f} | {name} | {t['p50_ms']:.2f} | "

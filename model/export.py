@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from model import compiled
 from model.config import ModelConfig
 from model.inference import ScenePredictor
 from model.network import FORMAT_VERSION, NHumanModel, parameter_count
@@ -85,7 +86,9 @@ def export(
 
 
 def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto") -> ScenePredictor:
-    """Load an artifact written by `export`: a ready predictor with ``.metadata``.
+    """Load an artifact written by `export` (TorchScript, ``.pt``) or by
+    `model.compiled.compile_artifact` (``.pt2``: the same plus AOTInductor decoders): a
+    ready predictor with ``.metadata``.
 
     ``precision`` is the decoder's matmul precision (see `ScenePredictor.set_precision`),
     ``decoder`` the code that runs its loop (see `ScenePredictor.set_decoder`).
@@ -94,9 +97,11 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
     if not path.is_file():
         raise ArtifactError(f"model file {str(path)!r} does not exist")
     files = {METADATA_FILE: ""}
+    pt2 = compiled.is_compiled_artifact(path)
     try:
         with _torchscript_quietly():
-            network = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
+            source = compiled.read_network(path)[0] if pt2 else str(path)
+            network = torch.jit.load(source, map_location="cpu", _extra_files=files)
     except RuntimeError as exc:
         raise ArtifactError(f"model file {str(path)!r} is not a TorchScript archive: {exc}") from None
     if not files[METADATA_FILE]:
@@ -108,8 +113,17 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
             f"this code reads {FORMAT_VERSION}"
         )
     network.eval()
+    fast = None
+    if pt2:
+        metadata = compiled.read_network(path)[1]
+        fast = compiled.CompiledDecoder(path, network, metadata)
     return ScenePredictor(
-        network, ModelConfig.from_dict(metadata["config"]), metadata, precision=precision, decoder=decoder
+        network,
+        ModelConfig.from_dict(metadata["config"]),
+        metadata,
+        precision=precision,
+        decoder=decoder,
+        compiled=fast,
     )
 
 

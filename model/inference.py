@@ -29,7 +29,7 @@ from model.native import MIN_PART_ROWS as MIN_PART_ROWS
 from model.native import NativeDecoder, decoder_parts
 
 PRECISIONS = ("float32", "bfloat16")
-DECODERS = ("auto", "native", "torchscript")
+DECODERS = ("auto", "native", "torchscript", "compiled")
 
 
 def native_bfloat16() -> bool:
@@ -99,8 +99,11 @@ class ScenePredictor:
         precision: str = "float32",
         decoder_threads: int = 1,
         decoder: str = "auto",
+        compiled=None,
     ) -> None:
         self.network = network
+        self._compiled = compiled  # a model.compiled.CompiledDecoder (a .pt2 artifact's), or None
+        self._use_compiled = False
         self.config = config
         self.metadata = metadata or {}
         self._native: NativeDecoder | None = None
@@ -121,6 +124,9 @@ class ScenePredictor:
         precision. A wanted precision of "auto" is resolved anew for the decoder."""
         if decoder not in DECODERS:
             raise ValueError(f"decoder: {decoder!r} is not one of {DECODERS}")
+        if decoder == "compiled" or (decoder == "auto" and self._compiled is not None):
+            self._set_compiled(decoder)
+            return
         if decoder == "native" and not hasattr(self.network, "decode_samples"):
             raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
         can_native = decoder != "torchscript" and hasattr(self.network, "decode_samples")
@@ -140,11 +146,27 @@ class ScenePredictor:
         self.precision = precision
         for node_model in self.network.node_models.children():
             node_model.bfloat16_decoder = bfloat16
+        self._use_compiled = False
         self._native = fast  # last: a predict on another thread reads it once
+
+    def _set_compiled(self, decoder: str) -> None:
+        """The AOTInductor decoders of a .pt2 artifact, float32 only."""
+        if self._compiled is None:
+            raise ValueError("decoder: compiled needs a .pt2 artifact (python -m model.compiled)")
+        if self._precision_wanted == "bfloat16":
+            raise ValueError("precision: bfloat16 is not available with the compiled decoder: use float32 or auto")
+        self._decoder_wanted = decoder
+        self.precision = "float32"
+        for node_model in self.network.node_models.children():
+            node_model.bfloat16_decoder = False
+        self._native = None
+        self._use_compiled = True
 
     @property
     def decoder(self) -> str:
-        """The decoder in use: "native" or "torchscript"."""
+        """The decoder in use: "compiled", "native" or "torchscript"."""
+        if self._use_compiled:
+            return "compiled"
         return "native" if self._native is not None else "torchscript"
 
     def set_decoder_threads(self, threads: int) -> None:
@@ -234,9 +256,10 @@ class ScenePredictor:
             return positions, latent
         total = sample_row.shape[0]
         threads, parts = decoder_parts(total, threads if self._pool is not None else 1)
-        if not hasattr(self.network, "decode_samples") or parts <= 1:
+        use_compiled = self._use_compiled
+        if not use_compiled and (not hasattr(self.network, "decode_samples") or parts <= 1):
             return self.network(*inputs, *noise)  # one call (older artifacts have no other)
-        decode = self.network.decode_samples
+        decode = self._compiled.decode_samples if use_compiled else self.network.decode_samples
         x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
         if parts <= 1:
             return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent
