@@ -408,7 +408,7 @@ class Predictor:
         The model calls running at once share ``decoder_threads``: a call that starts while
         another runs splits its decoder samples between ``decoder_threads // calls`` threads
         (1 with the defaults), so that under load the decoders do not outnumber the threads
-        (a split costs 1-10% more CPU per scene, `decoder_share`); a call alone takes them all."""
+        (`decoder_share`); a call alone takes them all."""
         with self._calls_lock:
             self._calls += 1
             calls = self._calls

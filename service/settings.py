@@ -146,9 +146,10 @@ class Settings(BaseSettings):
 
     # Internal constants (not read from the environment; tests and benchmarks set them in code) ---
     # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),
-    # torchscript (the artifact's own), or auto (native where it can be built, else
-    # torchscript with a warning); the same answers in float32 to float rounding. GET /model says.
-    decoder: Literal["auto", "native", "torchscript"] = "auto"
+    # torchscript (the artifact's own), compiled (a .pt2 artifact's AOTInductor decoders), or
+    # auto (compiled for a .pt2, else native where it can be built, else torchscript with a
+    # warning); the same answers in float32 to float rounding. GET /model says.
+    decoder: Literal["auto", "native", "torchscript", "compiled"] = "auto"
     # torch intra-op threads for the model (0: torch's default): one leaves the other core to
     # the event loop and avoids OpenMP's spin-wait on a shared machine.
     torch_threads: int = Field(1, ge=0)
