@@ -88,7 +88,7 @@ class Unauthenticated(ServiceError):
 class PayloadTooLarge(ServiceError):
     kind = "payload_too_large"
     status = Code.RESOURCE_EXHAUSTED
-    when = "the body (or gRPC message) is over `max_body_bytes`"
+    when = "the HTTP body is over `max_body_bytes` (gRPC refuses such a message itself: this code, no details)"
     action = "send less (fewer agents, shorter histories); do not retry as is"
 
 
@@ -168,4 +168,6 @@ def markdown_table() -> str:
 
 
 if __name__ == "__main__":
-    print(markdown_table(), end="")
+    from service import errors  # the classes http_app maps, not this __main__ module's copies
+
+    print(errors.markdown_table(), end="")

@@ -229,7 +229,7 @@ _ERRORS = {
     413: {"model": schemas.ErrorBody, "description": "Body over the size limit."},
     422: {"model": schemas.ErrorBody, "description": "Bad input: the message names the field and the reason."},
     503: {"model": schemas.ErrorBody, "description": "Not ready, shutting down, or overloaded: retry later."},
-    504: {"model": schemas.ErrorBody, "description": "No answer within the request timeout."},
+    504: {"model": schemas.ErrorBody, "description": "No answer within the body's deadline_ms or the request timeout."},
     500: {"model": schemas.ErrorBody, "description": "The model call that held this request failed."},
 }
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 from collections.abc import AsyncIterator
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 
@@ -19,6 +21,8 @@ from clients import (
     Retry,
     Snapshot,
     StreamReply,
+    Superseded,
+    Timeout,
     Unavailable,
 )
 from clients.cli import main as cli_main
@@ -65,6 +69,49 @@ def test_a_bad_snapshot_raises_invalid_request_naming_the_field_on_both_transpor
         grpc_client.predict(bad)
     assert over_http.value.field == over_grpc.value.field == "dt"
     assert over_http.value.message == over_grpc.value.message
+    for attribute in ("grpc_code", "code", "reason"):
+        assert getattr(over_http.value, attribute) == getattr(over_grpc.value, attribute), attribute
+    assert over_grpc.value.grpc_code == grpc.StatusCode.INVALID_ARGUMENT and over_grpc.value.reason.startswith("must")
+
+
+def test_an_expired_deadline_raises_timeout_on_both_transports_and_on_a_stream(server: RunningServer) -> None:
+    with Client(server.http_url) as http, pytest.raises(Timeout) as over_http:
+        http.predict(small(), deadline_ms=0)
+    with GrpcClient(server.grpc_target) as grpc_client:
+        with pytest.raises(Timeout) as over_grpc:
+            grpc_client.predict(small(deadline_ms=0))
+        replies = list(grpc_client.stream([small(seed=1), small(seed=2)], deadline_ms=0))
+        assert grpc_client.predict(small(), deadline_ms=60_000).seed == 7
+    for error in (over_http.value, over_grpc.value, *(r.error for r in replies)):
+        assert (error.grpc_code, error.code) == (grpc.StatusCode.DEADLINE_EXCEEDED, "deadline_exceeded")
+    assert over_http.value.status == 504 and over_grpc.value.status == "DEADLINE_EXCEEDED"
+
+
+def test_a_newest_first_stream_answers_every_snapshot_in_order_predicted_or_superseded(server: RunningServer) -> None:
+    items = [(f"t{i}", small(seed=i)) for i in range(20)]
+    with GrpcClient(server.grpc_target) as client:
+        replies = list(client.stream(iter(items), newest_first=True))
+    assert [r.request_id for r in replies] == [rid for rid, _ in items]
+    assert all(r.ok or r.superseded for r in replies)
+    assert replies[-1].ok and replies[-1].result().seed == 19  # the newest is always predicted
+    for n, reply in enumerate(replies):
+        if reply.superseded:
+            assert isinstance(reply.error, Superseded)
+            assert int(reply.error.by_request_id[1:]) > n
+        else:
+            assert reply.result().seed == n
+
+
+def test_the_async_client_streams_newest_first_with_a_deadline(server: RunningServer) -> None:
+    async def run() -> list[StreamReply]:
+        async with AsyncGrpcClient(server.grpc_target) as client:
+            items = [small(seed=s) for s in range(5)] + [small(seed=9, dt=0.3)]
+            return [r async for r in client.stream(items, newest_first=True, max_in_flight=2, deadline_ms=60_000)]
+
+    replies = asyncio.run(run())
+    assert [r.request_id for r in replies] == [str(i) for i in range(6)]
+    assert replies[4].ok and all(r.ok or r.superseded for r in replies[:5])
+    assert isinstance(replies[5].error, InvalidRequest) and replies[5].error.field == "dt"
 
 
 def test_grpc_stream_answers_every_snapshot_in_order_and_survives_a_bad_one(server: RunningServer) -> None:
@@ -131,3 +178,18 @@ def test_cli_reports_a_rejected_scene_and_exits_1(
     scene.write_text(json.dumps(scene_body(agents=2, plans=0) | {"dt": 0.2}))
     assert cli_main(["predict", str(scene), "--url", server.http_url]) == 1
     assert "dt: must equal the model's dt" in capsys.readouterr().err
+
+
+def test_cli_streams_a_scene_newest_first_and_reports_what_came_back(
+    server: RunningServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scene = tmp_path / "small.json"
+    scene.write_text(json.dumps(scene_body(agents=3, plans=1, horizon=4, num_samples=5)))
+    args = ["predict", str(scene), "--target", server.grpc_target, "--stream", "6", "--newest-first"]
+    assert cli_main(args) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("6 snapshots over one stream (newest first, no wait)")
+    answered, superseded = map(int, re.search(r"answered (\d+) .*superseded (\d+), errors 0", out).groups())
+    assert answered + superseded == 6 and answered >= 1
+    assert cli_main(["predict", str(scene), "--url", server.http_url, "--deadline-ms", "0"]) == 1
+    assert "deadline exceeded" in capsys.readouterr().err

@@ -348,3 +348,117 @@ def test_model_info_reads_what_it_knows_of_a_newer_or_older_server() -> None:
     assert older.decoder == "" and older.limits.max_agents == 256
     newer = ModelInfo.from_json({**body, "decoder": "native", "field_of_tomorrow": 1})
     assert newer.decoder == "native" and newer.node_types == ("PEDESTRIAN",)
+
+
+# The error model, deadlines and stream options ------------------------------------------
+
+
+def test_http_errors_carry_the_servers_status_kind_field_and_reason() -> None:
+    import grpc
+
+    body = {
+        "code": "invalid_argument",
+        "message": "dt: must be 0.4",
+        "status": "INVALID_ARGUMENT",
+        "kind": "invalid_argument",
+        "field": "dt",
+        "reason": "must be 0.4",
+    }
+    with mock(lambda r: httpx.Response(422, json=body)) as client, pytest.raises(InvalidRequest) as info:
+        client.predict(snapshot())
+    e = info.value
+    assert (e.grpc_code, e.code, e.field, e.reason, e.status) == (
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "invalid_argument",
+        "dt",
+        "must be 0.4",
+        422,
+    )
+    busy = {"code": "overloaded", "message": "full", "status": "RESOURCE_EXHAUSTED", "kind": "overloaded"}
+    with mock(lambda r: httpx.Response(503, json=busy)) as client, pytest.raises(Unavailable) as info:
+        client.predict(snapshot())
+    assert (info.value.grpc_code, info.value.code) == (grpc.StatusCode.RESOURCE_EXHAUSTED, "overloaded")
+    older = {"code": "deadline_exceeded", "message": "late"}  # a server without `status`: from the HTTP status
+    with mock(lambda r: httpx.Response(504, json=older)) as client, pytest.raises(Timeout) as info:
+        client.predict(snapshot())
+    assert info.value.grpc_code == grpc.StatusCode.DEADLINE_EXCEEDED and info.value.reason == "late"
+
+
+def test_grpc_error_replies_map_onto_the_same_tree_with_their_fields() -> None:
+    import grpc
+
+    from clients._proto.nhuman.v1 import predictor_pb2 as pb
+    from clients.grpc import from_error
+
+    error = pb.Error(
+        code="INVALID_ARGUMENT",
+        message="agents[0].type: unknown",
+        status=pb.INVALID_ARGUMENT,
+        kind="invalid_argument",
+        field="agents[0].type",
+        reason="unknown",
+    )
+    e = from_error(error)
+    assert isinstance(e, InvalidRequest)
+    assert (e.grpc_code, e.code, e.field, e.reason) == (
+        grpc.StatusCode.INVALID_ARGUMENT,
+        "invalid_argument",
+        *("agents[0].type", "unknown"),
+    )
+    busy = from_error(pb.Error(status=pb.RESOURCE_EXHAUSTED, kind="overloaded", message="full", reason="full"))
+    assert isinstance(busy, Unavailable) and busy.code == "overloaded" and busy.field is None
+    older = from_error(pb.Error(code="DEADLINE_EXCEEDED", message="late"))  # code text alone
+    assert isinstance(older, Timeout) and older.grpc_code == grpc.StatusCode.DEADLINE_EXCEEDED
+    newer = from_error(pb.Error(code="INTERNAL", status=99, message="?"))  # a code this client does not know
+    assert isinstance(newer, ServerError) and newer.status == "INTERNAL"
+
+
+def test_a_message_too_large_is_not_retried_but_an_overloaded_server_is() -> None:
+    from clients.grpc import _retryable
+
+    assert _retryable(error_for("RESOURCE_EXHAUSTED", "server overloaded", kind="overloaded"))
+    assert not _retryable(error_for("RESOURCE_EXHAUSTED", "too big", kind="payload_too_large"))
+    assert not _retryable(error_for("RESOURCE_EXHAUSTED", "Received message larger than max (5 vs. 4)"))
+
+
+def test_deadline_ms_goes_into_the_body_and_the_request_unless_the_snapshot_sets_one() -> None:
+    seen: list[dict] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(json.loads(request.content))
+        return httpx.Response(200, json=answer())
+
+    with mock(handler) as client:
+        client.predict(snapshot(), deadline_ms=80)
+        client.predict(snapshot(deadline_ms=20), deadline_ms=80)
+        client.predict(snapshot())
+    assert [b.get("deadline_ms") for b in seen] == [80, 20, None]
+    assert to_request(snapshot(), deadline_ms=80).deadline_ms == 80
+    assert to_request(snapshot(deadline_ms=20), deadline_ms=80).deadline_ms == 20
+    assert not to_request(snapshot()).HasField("deadline_ms")
+    assert Snapshot.from_json(snapshot(deadline_ms=5).to_json()).deadline_ms == 5
+
+
+def test_stream_options_ride_on_every_message_and_only_when_asked() -> None:
+    from clients._proto.nhuman.v1 import predictor_pb2 as pb
+    from clients.grpc import _stream_messages, stream_options
+
+    newest = list(_stream_messages([snapshot(), ("x", snapshot())], stream_options(True, None), 50))
+    assert [m.request_id for m in newest] == ["0", "x"]
+    assert all(m.options.mode == pb.STREAM_MODE_NEWEST_FIRST and m.request.deadline_ms == 50 for m in newest)
+    assert not newest[0].options.HasField("max_in_flight")
+    assert stream_options(False, 2).max_in_flight == 2 and stream_options(False, 2).mode == pb.STREAM_MODE_IN_ORDER
+    plain = list(_stream_messages([snapshot()], stream_options(False, None), None))
+    assert not plain[0].HasField("options") and not plain[0].request.HasField("deadline_ms")
+
+
+def test_a_superseded_reply_names_the_newer_snapshot_and_result_raises() -> None:
+    from clients import Superseded
+    from clients._proto.nhuman.v1 import predictor_pb2 as pb
+    from clients.grpc import _reply
+
+    reply = _reply(pb.StreamPredictResponse(request_id="a", superseded=pb.Superseded(by_request_id="b")))
+    assert reply.request_id == "a" and reply.superseded and not reply.ok and reply.prediction is None
+    with pytest.raises(Superseded) as info:
+        reply.result()
+    assert (info.value.request_id, info.value.by_request_id, info.value.code) == ("a", "b", "superseded")

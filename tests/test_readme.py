@@ -1,4 +1,5 @@
-"""The README and the configuration doc tell the truth about the set-up commands and the settings."""
+"""The README and the configuration and errors docs tell the truth about the set-up commands, the
+settings and the errors."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from service.settings import Settings
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 CONFIGURATION = (ROOT / "docs" / "configuration.md").read_text()
+ERRORS = (ROOT / "docs" / "errors.md").read_text()
 
 
 def test_readme_opens_with_the_two_set_up_commands():
@@ -61,3 +63,18 @@ def test_an_internal_constant_in_the_environment_stops_the_start_with_the_reason
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     assert [line for line in ci.splitlines() if line and not line.startswith(("#", "set ", "cd "))] == ["make test"]
+
+
+def test_errors_doc_holds_the_generated_table_of_every_error():
+    from service import errors
+
+    block = ERRORS.split("<!-- generated: python -m service.errors -->\n", 1)[1].split("<!-- end generated -->", 1)[0]
+    assert block.strip() == errors.markdown_table().strip(), "docs/errors.md: run `python -m service.errors`"
+    tree = {errors.ServiceError, *_subclasses(errors.ServiceError)}
+    assert tree - set(errors.ERRORS) == {errors.Unavailable, errors.RouteError}  # a base, and HTTP's own (by hand)
+    assert "`http_error`" in ERRORS.split("<!-- end generated -->", 1)[1]
+    assert "docs/errors.md" in README
+
+
+def _subclasses(cls: type) -> set[type]:
+    return {c for sub in cls.__subclasses__() for c in (sub, *_subclasses(sub))}
