@@ -11,7 +11,8 @@
     │   ├── NotReady                  not_ready
     │   └── ShuttingDown              shutting_down
     ├── DeadlineExceeded              deadline_exceeded   504  DEADLINE_EXCEEDED
-    └── ModelFailure                  model_failure       500  INTERNAL
+    ├── ModelFailure                  model_failure       500  INTERNAL
+    └── RouteError                    http_error          404  NOT_FOUND, 405 UNIMPLEMENTED (HTTP only)
     (ServiceError itself)             internal            500  INTERNAL
 
 Every error carries the same fields on both transports: ``status`` (the canonical gRPC

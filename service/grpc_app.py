@@ -43,7 +43,7 @@ from service.errors import (
 )
 from service.gen.nhuman.v1 import predictor_pb2 as pb
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
-from service.predictor import LARGE_ANSWER, Job, Prediction, Predictor, Query
+from service.predictor import LARGE_ANSWER, Prediction, Predictor, Query
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -342,7 +342,7 @@ class Window:
         self._freed.set()
 
 
-class StreamMode:
+class StreamState:
     """One stream's options, fixed by its first decodable message, and what they make: the
     `Window` of its replies and, newest first, its `NewestFirst` turns."""
 
@@ -395,21 +395,14 @@ class PredictorServicer(pb_grpc.PredictorServicer):
         return timeout
 
     async def _predict(
-        self,
-        request: pb.PredictRequest,
-        context: grpc.aio.ServicerContext,
-        received: float,
-        *,
-        query: Query | None = None,
-        job: Job | None = None,
-        timeout: float | None = None,
+        self, request: pb.PredictRequest, context: grpc.aio.ServicerContext, received: float
     ) -> pb.PredictResponse:
-        """Raises ServiceError; the callers map it. ``query``, ``job`` and ``timeout``: what the
-        caller worked out already (a newest-first stream validates before its turn)."""
-        if query is None:
-            timeout = self._timeout(request, context, received)
-            query = to_query(request)
-        prediction = await self.predictor.predict(query, timeout=timeout, received=received, job=job)
+        """Raises ServiceError; the callers map it."""
+        timeout = self._timeout(request, context, received)
+        prediction = await self.predictor.predict(to_query(request), timeout=timeout, received=received)
+        return await self._response(prediction)
+
+    async def _response(self, prediction: Prediction) -> pb.PredictResponse:
         if prediction.values > LARGE_ANSWER:
             return await asyncio.to_thread(from_prediction, prediction, self.predictor.model_ref())
         return from_prediction(prediction, self.predictor.model_ref())
@@ -446,9 +439,10 @@ class PredictorServicer(pb_grpc.PredictorServicer):
             superseded = pb.Superseded(by_request_id=newer)
             return pb.StreamPredictResponse(request_id=message.request_id, superseded=superseded)
         try:
-            response = await self._predict(request, context, received, query=query, job=job, timeout=timeout)
+            prediction = await self.predictor.predict(query, timeout=timeout, received=received, job=job)
         finally:
-            turns.done()
+            turns.done()  # the next snapshot's turn: its model call overlaps this one's encoding
+        response = await self._response(prediction)
         return pb.StreamPredictResponse(request_id=message.request_id, prediction=response)
 
     async def _answer(
@@ -509,20 +503,21 @@ class PredictorServicer(pb_grpc.PredictorServicer):
     async def _stream(
         self, request_iterator: AsyncIterator[pb.StreamPredictRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamPredictResponse]:
-        mode = StreamMode(self.settings)
-        window = mode.window
+        stream = StreamState(self.settings)
+        window = stream.window
         answers: asyncio.Queue[asyncio.Future | None] = asyncio.Queue()
 
         async def read() -> None:
             try:
                 async for message in request_iterator:
                     received = time.monotonic()
-                    refusal = mode.admit(message)
+                    refusal = stream.admit(message)
                     await window.take()
                     if refusal is not None:
-                        answers.put_nowait(self._refused(message, refusal))
+                        reply = self._refused(message, refusal)
                     else:
-                        answers.put_nowait(asyncio.ensure_future(self._answer(message, context, received, mode.turns)))
+                        reply = asyncio.ensure_future(self._answer(message, context, received, stream.turns))
+                    answers.put_nowait(reply)
             finally:
                 answers.put_nowait(None)
 
