@@ -30,11 +30,15 @@ test: lint
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
+	$(PY) benchmarks/floor_bench.py
 	$(PY) benchmarks/model_bench.py
 	$(PY) benchmarks/decoder_bench.py
-	$(PY) benchmarks/service_bench.py
 	$(PY) benchmarks/concurrency_bench.py
+	$(PY) benchmarks/service_bench.py
+	$(PY) benchmarks/serving_bench.py
 	$(PY) benchmarks/load_bench.py
+	$(PY) benchmarks/stream_bench.py
+	$(PY) benchmarks/soak_bench.py
 	$(PY) benchmarks/train_bench.py
 
 # Thousands of fuzz cases (schemathesis on the HTTP API, hypothesis on gRPC decoding); the

@@ -70,13 +70,13 @@ def test_the_compiled_artifact_gives_the_torchscript_answers_to_float_rounding(a
 def test_the_compiled_decoder_is_chosen_or_refused_clearly(artifacts, monkeypatch):
     source, target = artifacts
     assert load(target, decoder="torchscript").decoder == "torchscript"
-    with pytest.raises(ValueError, match="decoder: compiled needs a .pt2 artifact"):
+    with pytest.raises(ValueError, match=r"decoder: compiled needs a \.pt2 artifact"):
         load(source, decoder="compiled")
     with pytest.raises(ValueError, match="precision: bfloat16 is not available with the compiled decoder"):
         load(target, precision="bfloat16")
     monkeypatch.setattr(compiled, "cpu_flags", lambda: [])
     if compiled.read_network(target)[1]["compiled"]["cpu_flags"]:
-        with pytest.raises(ValueError, match="was compiled for a CPU with .*compile it here"):
+        with pytest.raises(ValueError, match=r"was compiled for a CPU with .*compile it here"):
             load(target)
 
 
