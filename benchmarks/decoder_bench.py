@@ -236,7 +236,7 @@ def write_markdown(s: dict) -> None:
         f"The decoder runs {f['decoder_rows']} rows (10 agents x 20 samples) through 12 steps; per step a "
         "512x130 recurrent product and a 96x128 mixture head per row: "
         f"{f['flops_per_scene'] / 1e6:.0f} MFLOP per scene. At these shapes this CPU's float32 matmul "
-        f"runs at {f['matmul_gflops_one_core']:.0f} GFLOP/s on one core (about its FMA peak).",
+        f"runs at {f['matmul_gflops_one_core']:.0f} GFLOP/s on one core.",
         "",
         "| | TorchScript code, ms | C++ (model/native/), float32, ms | C++, bfloat16 kernel, ms |",
         "|---|---:|---:|---:|",
@@ -252,15 +252,20 @@ def write_markdown(s: dict) -> None:
         "In the TorchScript loop the rest of the decoder is the LSTM gates and the mixture sampling, "
         "about 30 small elementwise operations per step, each a separate pass over memory with its "
         "own dispatch. The C++ loop (the service's default, `NHUMAN_DECODER=auto`) does them in a few "
-        "passes per step, all along the rows (vectorized, AVX-512 here): one over the gates that also "
-        "adds the constant input and the previous action's part, so the recurrent product's depth is "
+        f"passes per step, all along the rows (vectorized: {', '.join(m['isa']) or 'SSE'} here): one over "
+        "the gates that also adds the constant input and the previous action's part, so the recurrent "
+        "product's depth is "
         "128 rather than 130, and a handful (`sample_step`) that pick the component, draw the Gaussian "
         "and cap the speed. The "
         "two products per step stay MKL's in float32; with `NHUMAN_PRECISION=bfloat16` (the service's "
         "`auto` on CPUs with AVX-512 BF16) they run in the library's own kernel on the BF16 dot-product "
-        "instruction, bfloat16 weights and state with float32 sums (about 2.5x MKL's float32 rate on one "
-        "core here). The encoders' masked LSTMs run row by row in C++ too. A/B timed interleaved "
-        "(the bfloat16 column against the float32 one).",
+        "instruction, bfloat16 weights and state with float32 sums "
+        + (
+            "(the bfloat16 column, A/B timed interleaved against the float32 one)."
+            if f["native_bf16_decoder_ms_one_core"] is not None
+            else "(not measured: this CPU has no bfloat16 arithmetic)."
+        )
+        + " The encoders' masked LSTMs run row by row in C++ too.",
         "",
         "## Narrow calls padded to 16 rows (`most_likely`)",
         "",
@@ -305,10 +310,9 @@ def write_markdown(s: dict) -> None:
         "## Idle gaps (standard scene)",
         "",
         "Each call follows a sleep of the given length (a planner asking at 10 Hz leaves the "
-        "machine idle between its requests); the sleep is not counted. After 20 ms or more of "
-        "idleness this VM runs the two decoder threads at about half speed each, as if both vCPUs "
-        "shared one core, so the split gains nothing for sporadic requests here "
-        "(`NHUMAN_DECODER_THREADS=1` then serves them as fast).",
+        "machine idle between its requests); the sleep is not counted. Where the two columns meet "
+        "after a long sleep, this VM gives the two decoder threads less than two cores' speed "
+        "after idleness, and the split gains little for sporadic requests.",
         "",
         "| idle before each call | one core, ms | decoder in 2 threads, ms |",
         "|---:|---:|---:|",

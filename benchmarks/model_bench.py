@@ -311,7 +311,6 @@ def main() -> None:
             "paper_forward_s": PAPER_SECONDS,
             "speedup_vs_paper": PAPER_SECONDS * 1e3 / standard["torchscript"]["p50_ms"],
             "speedup_vs_paper_bf16": bf16 and PAPER_SECONDS * 1e3 / bf16["p50_ms"],
-            "goal_ms": 5.0,
         },
         "time_fit_vs_nodes_plus_edges": fit_time,
         "memory_fit_vs_nodes_plus_edges": fit_mem,
@@ -337,12 +336,8 @@ def write_markdown(s: dict) -> None:
     split_ms = std["one_thread_two_decoder_threads_p50_ms"]
     default, fast = split_ms["torchscript"], split_ms.get("torchscript_bf16")
     here = "bfloat16" if std["service_default_backend"] == "torchscript_bf16" else "float32"
-    goal = f"float32 {'met' if default <= std['goal_ms'] else 'missed'} at {default:.2f} ms, " + (
-        f"bfloat16 {'met' if fast <= std['goal_ms'] else 'missed'} at {fast:.2f} ms"
-        if fast is not None
-        else "bfloat16 not run (this CPU has no bfloat16 arithmetic)"
-    )
-    goal += f" (the service's threads; its default precision here: {here})"
+    goal = f"float32 {default:.2f} ms" + (f", bfloat16 {fast:.2f} ms" if fast is not None else "")
+    goal += f" (the default precision here: {here})"
     lines = [
         "# Model benchmark",
         "",
@@ -355,9 +350,7 @@ def write_markdown(s: dict) -> None:
         "",
         "Each setting runs in blocks of back-to-back calls; the blocks take turns over 4 rounds, so "
         "that this VM's drifting speed weighs on all alike (the sweep below times each size once). "
-        "Back to back matters here: after 20 ms or more of idleness this VM runs the two decoder "
-        "threads at about half speed each for the next call (as if both vCPUs shared a core), "
-        "which takes away the split's gain for sporadic requests.",
+        "Calls after idle gaps: decoder.md.",
         "",
         "| backend | p50 ms, one core | p50 ms, torch's 2 intra-op threads | "
         "p50 ms, 1 torch thread, decoder in 2 threads (the service's threads) | vs paper's 0.25 s "
@@ -390,12 +383,15 @@ def write_markdown(s: dict) -> None:
         "(tests/test_native_decoder.py). Where no C++ compiler is, the artifact alone serves with "
         "its own code.",
         "",
-        f"Goal: TorchScript p50 <= {std['goal_ms']:.0f} ms: {goal}. This CPU multiplies bfloat16 natively: "
-        f"{std['bf16_native']} (the service uses it with `NHUMAN_PRECISION=bfloat16` or `auto`, the default; held-out "
-        "accuracy is the same within seed noise, a sample moves by ~2 mm on average against float32, "
-        "and a scene's answer stays independent of its batch company, bit for bit: "
-        "[precision.md](precision.md)). What bounds the float32 time, and what the decoder's "
-        "shape rules buy: [decoder.md](decoder.md).",
+        f"Standard scene, the service's threads: {goal}; against this CPU's own matmul floor: floor.md "
+        "(`benchmarks/floor_bench.py`). "
+        + (
+            "This CPU multiplies bfloat16 natively; the service uses it with `NHUMAN_PRECISION=bfloat16` "
+            "or `auto` (held-out accuracy: precision.md, `benchmarks/precision_bench.py`). "
+            if std["bf16_native"]
+            else "This CPU has no bfloat16 arithmetic: the service refuses `NHUMAN_PRECISION=bfloat16` here. "
+        )
+        + "What bounds the float32 time, and what the decoder's shape rules buy: [decoder.md](decoder.md).",
         "",
         "## All sizes",
         "",

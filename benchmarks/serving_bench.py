@@ -4,7 +4,7 @@
 
 The standard scene (10 people + a robot with one plan, 20 samples, horizon 12). In process:
 scenes per second of one model call handed ``--clients`` such scenes (validated, batched,
-predicted and unpacked, no transport), measured before and after the load and averaged.
+predicted and unpacked, no transport), measured before, between and after the served runs.
 Served: ``nhuman serve`` with its default settings, loaded by generators that take almost
 no CPU from the server on a 2-core machine: `wrk` (HTTP/1.1, ``--clients`` keep-alive
 connections) and `h2load` from nghttp2 (gRPC unary calls: HTTP/2 POSTs of the
@@ -48,10 +48,8 @@ RESULTS = machine.results_dir()
 GOAL = 0.90
 
 
-def in_process(model: Path, clients: int, seconds: float) -> float:
+def in_process(predictor: Predictor, clients: int, seconds: float) -> float:
     """Scenes per second of model calls of ``clients`` standard scenes, back to back."""
-    predictor = Predictor(Settings(model=model))
-    predictor.load()
     queries = [to_query(orjson.dumps(standard_scene(seed=i))) for i in range(clients)]
     rates = []
     until = time.perf_counter() + seconds
@@ -139,6 +137,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds per load run")
     parser.add_argument("--clients", type=int, default=32)
     parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an internal setting")
     args = parser.parse_args()
     for tool in ("wrk", "h2load"):
         if shutil.which(tool) is None:
@@ -146,8 +145,12 @@ def main() -> None:
     model = args.model or default_model_path()
     body = orjson.dumps(standard_scene())
     message = grpc_request(standard_scene()).SerializeToString()
-    before = in_process(model, args.clients, args.seconds / 2)
-    server = ServerProcess(model, batching=True)
+    predictor = Predictor(Settings(model=model))
+    predictor.load()
+    # In process before, between and after the served runs (the server idle meanwhile): each
+    # served run is set against the mean of the two around it, as this VM's speed drifts.
+    reference = [in_process(predictor, args.clients, args.seconds / 2)]
+    server = ServerProcess(model, batching=True, internal=dict(kv.split("=", 1) for kv in args.set))
     try:
         with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
             reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
@@ -159,19 +162,18 @@ def main() -> None:
         ):
             run()  # warm: the first seconds fill the batcher's and the allocator's pools
             served[name] = run()
-            print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s", flush=True)
+            reference.append(in_process(predictor, args.clients, args.seconds / 2))
+            served[name]["in_process_scenes_per_s"] = (reference[-2] + reference[-1]) / 2
+            served[name]["ratio"] = served[name]["scenes_per_s"] / served[name]["in_process_scenes_per_s"]
+            print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s, {served[name]['ratio']:.0%}", flush=True)
     finally:
         server.stop()
-    after = in_process(model, args.clients, args.seconds / 2)
-    reference = (before + after) / 2
-    for row in served.values():
-        row["ratio"] = row["scenes_per_s"] / reference
     summary = {
         "machine": machine.describe(),
         "model": model.name,
         "clients": args.clients,
         "seconds": args.seconds,
-        "in_process_scenes_per_s": {"before": before, "after": after, "mean": reference},
+        "in_process_scenes_per_s": reference,
         "served": served,
         "goal_ratio": GOAL,
     }
@@ -181,25 +183,26 @@ def main() -> None:
 
 
 def write_markdown(s: dict) -> None:
-    ref = s["in_process_scenes_per_s"]
+    ref = ", ".join(f"{r:.0f}" for r in s["in_process_scenes_per_s"])
     lines = [
         "# Served against in process (`benchmarks/serving_bench.py`)",
         "",
         f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings; "
         f"standard scene (10 people + robot, 20 samples, horizon 12); {s['clients']} clients, "
         f"{s['seconds']:g} s per run after a warm-up run. In process: one model call of {s['clients']} scenes, "
-        f"back to back: {ref['before']:.0f} scenes/s before the load and {ref['after']:.0f} after "
-        f"(mean {ref['mean']:.0f}).",
+        f"back to back, before, between and after the served runs ({ref} scenes/s); each served run "
+        "against the mean of the two around it.",
         "",
-        "| transport (generator) | served scenes/s | served / in process | errors | generator CPU (cores) | goal |",
-        "|---|---:|---:|---:|---:|---|",
+        "| transport (generator) | served scenes/s | in process scenes/s | served / in process | errors | "
+        "generator CPU (cores) | goal |",
+        "|---|---:|---:|---:|---:|---:|---|",
     ]
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0)
         met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
         lines.append(
-            f"| {name} | {r['scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | {r['generator_cpu_cores']:.2f} | "
-            f">= {s['goal_ratio']:.0%}: {met} |"
+            f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
+            f"{r['generator_cpu_cores']:.2f} | >= {s['goal_ratio']:.0%}: {met} |"
         )
     lines.append("")
     (RESULTS / "serving.md").write_text("\n".join(lines))
