@@ -15,6 +15,8 @@ from service.predictor import Predictor
 from service.settings import Settings
 from tests.scenes import crowd
 
+pytestmark = pytest.mark.slow  # AOTInductor compiles two decoders: about a minute
+
 # Small, two node types, a short horizon: each type's decoder compiles in seconds.
 CONFIG = ModelConfig(node_types=("PEDESTRIAN", "BICYCLE"), horizon=4, decoder_hidden=16, mixture_components=4)
 

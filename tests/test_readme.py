@@ -62,7 +62,10 @@ def test_an_internal_constant_in_the_environment_stops_the_start_with_the_reason
 
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
-    assert [line for line in ci.splitlines() if line and not line.startswith(("#", "set ", "cd "))] == ["make test"]
+    assert [line for line in ci.splitlines() if line and not line.startswith(("#", "set ", "cd "))] == ["make test-all"]
+    makefile = (ROOT / "Makefile").read_text()
+    assert "\ntest-all: test\n" in makefile, "make test-all must run make test first"
+    assert "make test-all" in README, "the README names what CI runs"
 
 
 def test_errors_doc_holds_the_generated_table_of_every_error():

@@ -172,7 +172,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.slow
 def test_torchrun_two_processes_on_loopback(tmp_path):
     out = tmp_path / "ddp"
     overrides = ",".join(f"{k}={v}" for k, v in TINY.items())
