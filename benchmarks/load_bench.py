@@ -30,6 +30,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
@@ -51,8 +52,8 @@ _LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 
 class Server:
     """``python -m service serve`` on free ports of 127.0.0.1, until `stop`."""
 
-    def __init__(self, model: Path, env: dict[str, str]) -> None:
-        env = {**os.environ, **GLIBC_MALLOC_ENV, "NHUMAN_HOST": "127.0.0.1", **env}
+    def __init__(self, model: Path, env: dict[str, str] | None = None) -> None:
+        env = {**os.environ, **GLIBC_MALLOC_ENV, "NHUMAN_HOST": "127.0.0.1", **(env or {})}
         command = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0"]
         self.proc = subprocess.Popen(
             [*command, "--model", str(model)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True
@@ -84,18 +85,25 @@ class Server:
 
 
 class RssSampler:
-    """Samples (requests answered so far, server RSS in MB) every ``interval`` seconds."""
+    """Samples (seconds since start, requests answered so far, server RSS in MB) every
+    ``interval`` seconds; ``count`` says how many are answered (default: the ``answered``
+    attribute, which the caller sets)."""
 
-    def __init__(self, server: Server, interval: float = 0.1) -> None:
+    def __init__(self, server: Server, interval: float = 0.1, count: Callable[[], int] | None = None) -> None:
         self.server, self.interval = server, interval
         self.answered = 0
-        self.samples: list[tuple[int, float]] = []
+        self._count = count or (lambda: self.answered)
+        self.samples: list[tuple[float, int, float]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
+        self._start = time.monotonic()
+
+    def _sample(self) -> None:
+        self.samples.append((time.monotonic() - self._start, self._count(), self.server.rss_mb()))
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.samples.append((self.answered, self.server.rss_mb()))
+            self._sample()
             self._stop.wait(self.interval)
 
     def __enter__(self) -> RssSampler:
@@ -105,11 +113,11 @@ class RssSampler:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self.samples.append((self.answered, self.server.rss_mb()))
+        self._sample()
 
     def summary(self, total: int) -> dict:
-        done = np.array([s[0] for s in self.samples], dtype=float)
-        rss = np.array([s[1] for s in self.samples])
+        done = np.array([s[1] for s in self.samples], dtype=float)
+        rss = np.array([s[2] for s in self.samples])
         first, last = rss[done <= 1000], rss[done >= total - 1000]
         after = done >= 1000
 

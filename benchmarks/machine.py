@@ -51,13 +51,10 @@ def describe() -> dict:
 
 def family(name: str, flags: set[str]) -> str:
     """A folder name for the CPU family: the product line and its widest vector unit."""
-    line = next((w.lower() for w in ("EPYC", "Xeon", "Ryzen", "Core") if w.lower() in name.lower()), None)
-    line = line or re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")[:24] or platform.machine()
-    isa = next(
-        (tag for flag, tag in (("amx_bf16", "avx512-amx"), ("avx512f", "avx512"), ("avx2", "avx2")) if flag in flags),
-        "base",
-    )
-    return f"{line}-{isa}"
+    product = next((w.lower() for w in ("EPYC", "Xeon", "Ryzen", "Core") if w.lower() in name.lower()), None)
+    product = product or re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")[:24] or platform.machine()
+    isa = next((tag for flag, tag in _WIDEST if flag in flags), "base")
+    return f"{product}-{isa}"
 
 
 def line(info: dict | None = None) -> str:

@@ -61,9 +61,12 @@ def in_process(predictor: Predictor, clients: int, seconds: float) -> float:
     return float(np.median(rates))
 
 
-def _children_cpu() -> float:
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
+def _generate(command: list[str]) -> tuple[str, float]:
+    """Run a load generator to its end: its stdout, and the CPU seconds it used."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return out, (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
 
 
 def run_wrk(url: str, body: bytes, clients: int, seconds: float) -> dict:
@@ -75,14 +78,7 @@ def run_wrk(url: str, body: bytes, clients: int, seconds: float) -> dict:
             'wrk.headers["Content-Type"] = "application/json"\n'
             f'local f = io.open("{tmp}/body.json", "rb")\nwrk.body = f:read("*a")\nf:close()\n'
         )
-        cpu = _children_cpu()
-        out = subprocess.run(
-            ["wrk", "-t1", f"-c{clients}", f"-d{seconds:g}s", "-s", str(script), f"{url}/predict"],
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
-        cpu = _children_cpu() - cpu
+        out, cpu = _generate(["wrk", "-t1", f"-c{clients}", f"-d{seconds:g}s", "-s", str(script), f"{url}/predict"])
     rate = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))
     bad = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
     errors = re.search(r"Socket errors:.*", out)
@@ -98,29 +94,11 @@ def run_h2load(target: str, message: bytes, clients: int, seconds: float) -> dic
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "call.bin"
         data.write_bytes(b"\x00" + len(message).to_bytes(4, "big") + message)  # gRPC's message frame
-        cpu = _children_cpu()
-        out = subprocess.run(
-            [
-                "h2load",
-                "-c",
-                str(clients),
-                "-m",
-                "1",
-                "-D",
-                f"{seconds:g}",
-                "-d",
-                str(data),
-                "-H",
-                "content-type: application/grpc",
-                "-H",
-                "te: trailers",
-                f"http://{target}/nhuman.v1.Predictor/Predict",
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
-        cpu = _children_cpu() - cpu
+        headers = ["-H", "content-type: application/grpc", "-H", "te: trailers"]
+        url = f"http://{target}/nhuman.v1.Predictor/Predict"
+        out, cpu = _generate(
+            ["h2load", "-c", str(clients), "-m", "1", "-D", f"{seconds:g}", "-d", str(data), *headers, url]
+        )
     rate = float(re.search(r"finished in [\d.]+\w*, ([\d.]+) req/s", out).group(1))
     codes = re.search(r"status codes: (\d+) 2xx, (\d+) 3xx, (\d+) 4xx, (\d+) 5xx", out)
     done = re.search(r"requests: \d+ total, \d+ started, (\d+) done, (\d+) succeeded, (\d+) failed, (\d+) errored", out)

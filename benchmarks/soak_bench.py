@@ -29,7 +29,6 @@ import argparse
 import asyncio
 import json
 import sys
-import threading
 import time
 from collections import Counter
 from collections.abc import AsyncIterator
@@ -41,7 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import machine  # noqa: E402  (benchmarks/, the script's folder)
-from stream_bench import Server  # noqa: E402
+from load_bench import RssSampler, Server  # noqa: E402
 
 from clients import AsyncClient, AsyncGrpcClient, Prediction, Snapshot, StreamReply  # noqa: E402
 from clients.errors import NhumanError  # noqa: E402
@@ -154,29 +153,11 @@ class Soak:
                     self.failed("newest_first", exc)
 
 
-class RssSampler:
-    """(seconds since start, requests done, server RSS in MB) every ``interval`` seconds."""
+class SoakSampler(RssSampler):
+    """The server's RSS against time, with the soak's requests done so far."""
 
     def __init__(self, server: Server, soak: Soak, interval: float) -> None:
-        self.server, self.soak, self.interval = server, soak, interval
-        self.samples: list[tuple[float, int, float]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._start = time.monotonic()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.samples.append((time.monotonic() - self._start, self.soak.done, self.server.rss_mb()))
-            self._stop.wait(self.interval)
-
-    def __enter__(self) -> RssSampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.samples.append((time.monotonic() - self._start, self.soak.done, self.server.rss_mb()))
+        super().__init__(server, interval, count=lambda: soak.done)
 
     def summary(self) -> dict:
         t = np.array([s[0] for s in self.samples])
@@ -207,7 +188,7 @@ async def soak(server: Server, args: argparse.Namespace, sampler_box: list) -> S
         https = [AsyncClient(server.http, retry=NO_RETRY, timeout=60) for _ in range(args.clients)]
         in_order = [Stream(grpc_client, newest_first=False) for _ in range(args.clients)]
         newest = [Stream(grpc_client, newest_first=True) for _ in range(args.clients)]
-        sampler = RssSampler(server, state, args.interval)
+        sampler = SoakSampler(server, state, args.interval)
         sampler_box.append(sampler)
         started = time.monotonic()
         try:
@@ -274,7 +255,7 @@ def main() -> None:
     args = parser.parse_args()
     info = machine.describe()
     server = Server(args.model, {"NHUMAN_PRECISION": args.precision})
-    box: list[RssSampler] = []
+    box: list[SoakSampler] = []
     try:
         state = asyncio.run(soak(server, args, box))
         memory = box[0].summary()  # VmHWM: while the server still runs

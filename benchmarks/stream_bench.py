@@ -27,68 +27,28 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import re
-import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
 import grpc.aio
-import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import machine  # noqa: E402  (benchmarks/, the script's folder)
+from load_bench import Server  # noqa: E402
 
 from service.gen.nhuman.v1 import predictor_pb2 as pb  # noqa: E402
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
 from service.grpc_app import _varint  # noqa: E402
-from service.settings import GLIBC_MALLOC_ENV, default_model_path  # noqa: E402
+from service.settings import default_model_path  # noqa: E402
 from service.testing import grpc_request, scene_body  # noqa: E402
 
 STREAM = "/nhuman.v1.Predictor/StreamPredict"
-_LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
-
-
-class Server:
-    """``python -m service serve`` on free ports of 127.0.0.1 until `stop` (``env``: NHUMAN_* settings)."""
-
-    def __init__(self, model: Path, env: dict[str, str] | None = None) -> None:
-        env = {**os.environ, **GLIBC_MALLOC_ENV, "NHUMAN_HOST": "127.0.0.1", **(env or {})}
-        command = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0"]
-        self.proc = subprocess.Popen(
-            [*command, "--model", str(model)], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True
-        )
-        seen = ""
-        while (match := _LISTENING.search(seen)) is None:
-            line = self.proc.stderr.readline()
-            if not line:
-                raise RuntimeError(f"server exited before listening:\n{seen}")
-            seen += line
-        self._drain = threading.Thread(target=self.proc.stderr.read, daemon=True)
-        self._drain.start()
-        self.http, self.grpc = f"http://127.0.0.1:{match.group(1)}", f"127.0.0.1:{match.group(2)}"
-        deadline = time.monotonic() + 120
-        while httpx.get(f"{self.http}/readyz").status_code != 200:
-            if time.monotonic() > deadline or self.proc.poll() is not None:
-                raise RuntimeError("server never became ready")
-            time.sleep(0.1)
-
-    def rss_mb(self, name: str = "VmRSS") -> float:
-        status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        return int(re.search(rf"^{name}:\s+(\d+) kB", status, re.M).group(1)) / 1024
-
-    def stop(self) -> int:
-        self.proc.terminate()
-        code = self.proc.wait(60)
-        self._drain.join(5)
-        return code
 
 
 def standard_request(seed: int = 11) -> pb.PredictRequest:

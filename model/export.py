@@ -97,11 +97,10 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
     if not path.is_file():
         raise ArtifactError(f"model file {str(path)!r} does not exist")
     files = {METADATA_FILE: ""}
-    pt2 = compiled.is_compiled_artifact(path)
+    pt2 = compiled.read_network(path) if compiled.is_compiled_artifact(path) else None  # (network, metadata)
     try:
         with _torchscript_quietly():
-            source = compiled.read_network(path)[0] if pt2 else str(path)
-            network = torch.jit.load(source, map_location="cpu", _extra_files=files)
+            network = torch.jit.load(pt2[0] if pt2 else str(path), map_location="cpu", _extra_files=files)
     except RuntimeError as exc:
         raise ArtifactError(f"model file {str(path)!r} is not a TorchScript archive: {exc}") from None
     if not files[METADATA_FILE]:
@@ -115,7 +114,7 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
     network.eval()
     fast = None
     if pt2:
-        metadata = compiled.read_network(path)[1]
+        metadata = pt2[1]  # the TorchScript artifact's, plus what it was compiled for
         fast = compiled.CompiledDecoder(path, network, metadata)
     return ScenePredictor(
         network,
