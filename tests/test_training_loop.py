@@ -205,6 +205,19 @@ def test_train_all_trains_a_split_once_and_skips_it_when_finished(tmp_path):
     runs = tmp_path / "runs"
     first = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.02, workers=1)
     assert first[0]["run"] == "eth" and first[0]["stop_reason"] in ("max_minutes", "early_stopping", "max_epochs")
-    assert finished(runs / "eth") and (runs / "eth" / "best.pt").is_file()
+    assert finished(runs / "eth", 0.02) and (runs / "eth" / "best.pt").is_file()
     again = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.02, workers=1)
     assert again == [{"run": "eth", "skipped": "finished"}]
+
+
+def test_train_all_continues_a_run_its_clock_cut_when_the_budget_is_raised(tmp_path):
+    from training.train_all import finished, train_all
+
+    runs = tmp_path / "runs"
+    first = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.01, workers=1, patience=1000)[0]
+    assert first["stop_reason"] == "max_minutes"
+    assert not finished(runs / "eth", 0.15)
+    more = train_all(str(ETH), None, str(runs), only=["eth"], minutes=0.15, workers=1, patience=1000)[0]
+    assert more["stop_reason"] == "max_minutes"
+    assert more["steps"] > first["steps"] and more["wall_s"] >= 0.15 * 60
+    assert finished(runs / "eth", 0.15)

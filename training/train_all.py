@@ -4,8 +4,9 @@
 
 Each run trains on one thread until its validation NLL stops improving (``--patience``
 epochs) or its budget (``--minutes``) is spent; ``--workers`` runs go at once. A finished
-run (its log ends with an "end" record) is skipped; an interrupted one resumes from its
-``last.pt``. Settings beyond the defaults are the ones below, the same for every run.
+run is skipped: its log ends with an "end" record that early stopping wrote, or that a
+budget at least ``--minutes`` wrote. An interrupted run, or one stopped by a smaller budget,
+resumes from its ``last.pt`` within what is left of ``--minutes``. Settings beyond the defaults are the ones below, the same for every run.
 """
 
 from __future__ import annotations
@@ -27,14 +28,19 @@ def run_config(name: str, patience: int, minutes: float, seed: int) -> TrainConf
     return base.replace(split=name)
 
 
-def finished(run_dir: Path) -> bool:
+def finished(run_dir: Path, minutes: float) -> bool:
     log = run_dir / "metrics.jsonl"
-    return log.is_file() and any(r.get("kind") == "end" for r in read_log(log))
+    ends = [r for r in read_log(log) if r.get("kind") == "end"] if log.is_file() else []
+    if not ends:
+        return False
+    last = ends[-1]
+    # A run cut by its clock goes on when the budget is raised; any other stop is final.
+    return last.get("stop_reason") != "max_minutes" or float(last.get("wall_s", 0.0)) >= minutes * 60 - 1
 
 
 def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed: int) -> dict:
     out = Path(runs) / name
-    if finished(out):
+    if finished(out, minutes):
         return {"run": name, "skipped": "finished"}
     cfg = run_config(name, patience, minutes, seed)
     last = out / "last.pt"
