@@ -14,9 +14,11 @@ from typing import Any, Literal
 
 EdgeCombine = Literal["sum", "mean"]
 EdgeInfluence = Literal["bilstm", "sum", "max"]
+MostLikelyLatent = Literal["expected", "argmax"]
 
 _EDGE_COMBINE = ("sum", "mean")
 _EDGE_INFLUENCE = ("bilstm", "sum", "max")
+_MOST_LIKELY_LATENT = ("expected", "argmax")
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,11 @@ class ModelConfig:
     log_sigma_min: float = -5.0
     # Upper bound of the mixture's log standard deviations (in log m/s).
     log_sigma_max: float = 3.0
+    # The deterministic `most_likely` future: each latent value's mode future (the most
+    # probable component's mean at each step) averaged with the weights p(z|x)
+    # ("expected"), or the mode future of the single most probable value ("argmax", the
+    # paper's). With the modes carried by z, p(z|x) is flat and argmax z an arbitrary pick.
+    most_likely_latent: MostLikelyLatent = "expected"
 
     def __post_init__(self) -> None:
         if not self.node_types:
@@ -75,6 +82,10 @@ class ModelConfig:
             raise ValueError(f"edge_combine: {self.edge_combine!r} is not one of {_EDGE_COMBINE}")
         if self.edge_influence not in _EDGE_INFLUENCE:
             raise ValueError(f"edge_influence: {self.edge_influence!r} is not one of {_EDGE_INFLUENCE}")
+        if self.most_likely_latent not in _MOST_LIKELY_LATENT:
+            raise ValueError(
+                f"most_likely_latent: {self.most_likely_latent!r} is not one of {_MOST_LIKELY_LATENT}"
+            )
         for name in (
             "history_length",
             "horizon",

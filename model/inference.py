@@ -228,8 +228,11 @@ class ScenePredictor:
             if mode:
                 inputs = batch.network_inputs()
                 fast = self._native  # read once: set_decoder may run on another thread
+                threads = self.decoder_threads if decoder_threads is None else max(1, decoder_threads)
                 if fast is not None:
-                    positions, latent = fast.most_likely(*inputs, horizon=horizon)
+                    positions, latent = fast.most_likely(
+                        *inputs, horizon=horizon, threads=min(threads, self.decoder_threads)
+                    )
                 else:
                     positions, latent = self.network.most_likely(*inputs, horizon)
                 per_row = np.ones(batch.num_rows, dtype=np.int64)

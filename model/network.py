@@ -377,6 +377,22 @@ class NodeModel(nn.Module):
         return step.sum(dim=1)
 
 
+def mode_rows(batch: int, values: int, latent: Tensor, expected: bool) -> tuple[Tensor, Tensor]:
+    """Decoder rows of a `most_likely` call: every row once per latent value (row-major), or
+    once with its most probable value -> (row index, latent value) per decoder row."""
+    if not expected:
+        return torch.arange(batch, device=latent.device), latent
+    rows = torch.arange(batch, device=latent.device).repeat_interleave(values)
+    return rows, torch.arange(values, device=latent.device).repeat(batch)
+
+
+def expected_future(positions: Tensor, log_prior: Tensor) -> Tensor:
+    """(B*Z, S, 2) mode futures, row-major, and (B, Z) log p(z|x) -> their p-weighted mean (B, S, 2)."""
+    batch, values = log_prior.shape
+    futures = positions.reshape(batch, values, positions.shape[1], positions.shape[2])
+    return (log_prior.exp()[:, :, None, None] * futures).sum(dim=1)
+
+
 class NHumanModel(nn.Module):
     """All node types' replicas and the shared plan encoder; one call for all rows."""
 
@@ -392,6 +408,7 @@ class NHumanModel(nn.Module):
         self.plan_hidden = config.plan_hidden
         self.dt = config.dt
         self.min_decoder_rows = MIN_DECODER_ROWS
+        self.expected_most_likely = config.most_likely_latent == "expected"
         self.node_models = nn.ModuleDict({name: NodeModel(config) for name in config.node_types})
         self.plan_encoder = nn.LSTM(config.state_dim, config.plan_hidden, batch_first=True, bidirectional=True)
         # Feature scaling (position, velocity[, acceleration]); set by training from data.
@@ -615,18 +632,25 @@ class NHumanModel(nn.Module):
         plan_mask: Tensor,
         horizon: int,
     ) -> tuple[Tensor, Tensor]:
-        """Deterministic future: argmax z, then the most probable component's mean.
+        """Deterministic future: each latent value's mode future (the most probable
+        component's mean at each step), averaged with the weights p(z|x), or (config
+        ``most_likely_latent="argmax"``) the mode future of the most probable value alone.
 
-        Returns positions (B, S, 2) relative to each row's present, and latent (B,).
+        Returns positions (B, S, 2) relative to each row's present, and latent (B,): the
+        most probable value either way.
         """
         x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
-        digits = self.prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
+        logits = self.prior_logits(x, row_type)
+        digits = logits.argmax(dim=-1)  # (B, N_K)
         latent = (digits * self.latent_digits).sum(dim=-1)
-        rows = torch.arange(x.shape[0], device=x.device)
-        empty = x.new_zeros(x.shape[0], horizon)
-        noise = x.new_zeros(x.shape[0], horizon, 2)
-        actions = self._decode_all(x, row_type, rows, latent, history[:, -1, 2:4], empty, noise, True)
-        return self._to_positions(actions), latent
+        rows, values = mode_rows(x.shape[0], self.latent_onehots.shape[0], latent, self.expected_most_likely)
+        empty = x.new_zeros(rows.shape[0], horizon)
+        noise = x.new_zeros(rows.shape[0], horizon, 2)
+        actions = self._decode_all(x, row_type, rows, values, history[:, -1, 2:4][rows], empty, noise, True)
+        positions = self._to_positions(actions)
+        if self.expected_most_likely:
+            positions = expected_future(positions, self.joint_log_prior(logits))
+        return positions, latent
 
     # Training (eager only) -----------------------------------------------------------
 

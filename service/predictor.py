@@ -71,7 +71,7 @@ class Job:
 
     request: Request  # seed always set
     horizon: int
-    cost: int  # rows x samples: its share of a batch
+    cost: int  # decoder rows (people x plans x samples): its share of a batch
 
     @property
     def key(self) -> tuple[int, bool]:
@@ -397,7 +397,9 @@ class Predictor:
             )
         seed = secrets.randbits(_SERVER_SEED_BITS) if query.seed is None else query.seed
         request = Request(scene, num_samples=num_samples, horizon=horizon, most_likely=query.most_likely, seed=seed)
-        return Job(request, horizon, modeled * n_plans * per_row)
+        # Batching counts decoder rows: an expected most-likely future decodes every latent value.
+        decoder_rows = config.num_latents if query.most_likely and config.most_likely_latent == "expected" else per_row
+        return Job(request, horizon, modeled * n_plans * decoder_rows)
 
     # Prediction ----------------------------------------------------------------------
 

@@ -45,7 +45,7 @@ def test_split_decoding_gives_the_one_thread_answer_and_replays_exactly(artifact
 
 
 @pytest.mark.parametrize("decoder", DECODERS)
-def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder, monkeypatch) -> None:
+def test_small_calls_stay_on_one_thread_and_most_likely_splits_like_samples(artifact, decoder, monkeypatch) -> None:
     split = load(artifact, decoder=decoder)
     split.set_decoder_threads(2)
     calls: list[str] = []
@@ -54,11 +54,11 @@ def test_small_calls_and_most_likely_stay_on_one_thread(artifact, decoder, monke
     choose = native.decoder_parts
     monkeypatch.setattr(native, "decoder_parts", lambda n, t: splits.append(choose(n, t)) or splits[-1])
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
-    split.predict([Request(crowd(10), most_likely=True)])
-    # TorchScript: one network call, no part; native: one call, on the calling thread, and its
-    # C++ loop given one thread and one part for each (the samples, then most_likely's rows).
+    split.predict([Request(crowd(10), most_likely=True)])  # 9 people x 25 latent values
+    # TorchScript: one network call, no part; native: one call, on the calling thread. Its C++
+    # loop gets one thread for the small call, and two for most_likely's 225 decoder rows.
     assert calls == ([] if decoder == "torchscript" else [threading.current_thread().name])
-    assert splits == ([] if decoder == "torchscript" else [(1, 1), (1, 1)])
+    assert splits == ([] if decoder == "torchscript" else [(1, 1), (2, 2)])
 
 
 @pytest.mark.skipif(not native.available(), reason="no C++ compiler here")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from model import native
 from model.config import ModelConfig
 from model.export import script
 from model.graph import Agent, Conditioning, Scene, build_batch
@@ -198,16 +199,17 @@ def test_scripted_a_scene_predicts_the_same_alone_or_batched_to_float_rounding()
 def test_narrow_decoder_calls_are_padded_and_give_the_unpadded_answer(agents):
     """2 to 15 decoder rows are padded to 16 (MKL's narrow-matrix path is ~3x slower); the
     copies are dropped, and the answer is the unpadded one to float rounding."""
-    model = make_model()
+    config = CFG.replace(most_likely_latent="argmax")  # one most-likely decoder row per person
+    model = make_model(config)
     scene = crowd(agents, seed=agents)
     requests = (Request(scene, most_likely=True), Request(scene, num_samples=1, seed=3))
     widths: list[int] = []
     for node_model in model.node_models.values():
         decode = node_model.decode
         node_model.decode = lambda *a, decode=decode: widths.append(a[2].shape[0]) or decode(*a)
-    padded = [ScenePredictor(model, CFG, decoder="torchscript").predict([r]) for r in requests]
+    padded = [ScenePredictor(model, config, decoder="torchscript").predict([r]) for r in requests]
     model.min_decoder_rows = 1  # no padding
-    plain = [ScenePredictor(model, CFG, decoder="torchscript").predict([r]) for r in requests]
+    plain = [ScenePredictor(model, config, decoder="torchscript").predict([r]) for r in requests]
     assert widths == [16, 16, agents, agents]
     for [a], [b] in zip(padded, plain, strict=True):
         assert len(a.predictions) == agents
@@ -343,3 +345,45 @@ def test_typed_lstm_is_the_standard_lstm():
     _, (h_ref, c_ref) = ref(x)
     torch.testing.assert_close(h_ours[0], h_ref[0], atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(c_ours[0], c_ref[0], atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("decoder", ["torchscript", "native"])
+def test_most_likely_is_the_prior_weighted_mean_of_each_latent_values_mode_future(decoder):
+    """Default most_likely: every latent value's mode future, weighted by p(z|x); "argmax"
+    (the paper's) is the most probable value's alone; both report the most probable value."""
+    if decoder == "native" and not native.available():
+        pytest.skip("no C++ compiler here")
+    model = make_model(seed=3)
+    paper = make_model(CFG.replace(most_likely_latent="argmax"), seed=3)
+    scene = crowd(6, seed=8)
+    [expected] = ScenePredictor(model, CFG, decoder=decoder).predict([Request(scene, most_likely=True)])
+    [argmax] = ScenePredictor(paper, paper.config, decoder=decoder).predict([Request(scene, most_likely=True)])
+    batch = build_batch([scene], CFG)
+    inputs = batch.network_inputs()
+    with torch.no_grad():
+        x = model.encode(*inputs)
+        logits = model.prior_logits(x, inputs[5])
+        weights = model.joint_log_prior(logits).exp()  # (B, Z)
+        z_count = weights.shape[1]
+        futures = []
+        for z in range(z_count):
+            rows = torch.arange(x.shape[0])
+            latent = torch.full((x.shape[0],), z, dtype=torch.long)
+            zeros = x.new_zeros(x.shape[0], CFG.horizon)
+            actions = model._decode_all(
+                x, inputs[5], rows, latent, inputs[0][:, -1, 2:4], zeros, zeros[..., None].expand(-1, -1, 2), True
+            )
+            futures.append(model._to_positions(actions))
+        futures = torch.stack(futures, dim=1)  # (B, Z, S, 2)
+        mean = (weights[:, :, None, None] * futures).sum(dim=1)
+        best = weights.argmax(dim=1)
+    origin = {a.id: np.asarray(a.history)[-1, :2] for a in scene.agents}
+    by_row = {scene.agents[i].id: r for r, i in enumerate(batch.row_agent)}
+    for e, a in zip(expected.predictions, argmax.predictions, strict=True):
+        r = by_row[e.agent_id]
+        assert e.samples.shape == a.samples.shape == (1, CFG.horizon, 2)
+        np.testing.assert_allclose(e.samples[0] - origin[e.agent_id], mean[r].numpy(), rtol=0, atol=1e-4)
+        np.testing.assert_allclose(a.samples[0] - origin[a.agent_id], futures[r, best[r]].numpy(), rtol=0, atol=1e-4)
+        assert e.latent[0] == a.latent[0] == int(best[r])
+    # the mean of the 25 committed futures is not any one of them
+    assert max(np.abs(e.samples - a.samples).max() for e, a in zip(expected.predictions, argmax.predictions)) > 1e-3

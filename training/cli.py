@@ -137,7 +137,7 @@ def _add_train_all(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runs", default="runs", help="folder of the runs (<runs>/<split>/, <runs>/nba/)")
     p.add_argument("--only", default="", help="comma-separated runs (eth,hotel,univ,zara1,zara2,nba)")
     p.add_argument("--patience", type=int, default=10, help="epochs without a better validation NLL")
-    p.add_argument("--minutes", type=float, default=25.0, help="budget per run")
+    p.add_argument("--minutes", type=float, default=60.0, help="budget per run")
     p.add_argument("--workers", type=int, default=2, help="runs at once (one thread each)")
     p.add_argument("--seed", type=int, default=0)
 

@@ -85,30 +85,47 @@ def displacement_metrics(
 ) -> dict[str, Any]:
     """Best-of-N and most-likely ADE/FDE (metres) of a predictor on snapshots, and the agent count.
     Snapshot ``i`` draws with seed ``seed + i``."""
-    best_ade, best_fde, ml_ade, ml_fde = [], [], [], []
+    best_ade, best_fde = [], []
     for start in range(0, len(snaps), chunk):
         part = snaps[start : start + chunk]
         reqs = [Request(s.scene, num_samples=samples, seed=seed + start + i) for i, s in enumerate(part)]
-        sampled = predictor.predict(reqs)
-        likely = predictor.predict([Request(s.scene, most_likely=True) for s in part])
-        for snap, pred_s, pred_m in zip(part, sampled, likely, strict=True):
+        for snap, pred_s in zip(part, predictor.predict(reqs), strict=True):
             by_id_s = {p.agent_id: p for p in pred_s.predictions}
-            by_id_m = {p.agent_id: p for p in pred_m.predictions}
             for a in _targets(snap):
-                agent_id = snap.scene.agents[a].id
-                b_ade, b_fde = M.best_of_n(by_id_s[agent_id].samples, snap.future[a])
-                m_ade, m_fde = M.displacement_errors(by_id_m[agent_id].samples, snap.future[a])
+                b_ade, b_fde = M.best_of_n(by_id_s[snap.scene.agents[a].id].samples, snap.future[a])
                 best_ade.append(b_ade)
                 best_fde.append(b_fde)
-                ml_ade.append(float(m_ade[0]))
-                ml_fde.append(float(m_fde[0]))
+    ml_ade, ml_fde = most_likely_errors(predictor, snaps, chunk=chunk)
     return {
         "ade_best_of_20" if samples == 20 else f"ade_best_of_{samples}": float(np.mean(best_ade)),
         "fde_best_of_20" if samples == 20 else f"fde_best_of_{samples}": float(np.mean(best_fde)),
-        "ade_most_likely": float(np.mean(ml_ade)),
-        "fde_most_likely": float(np.mean(ml_fde)),
+        "ade_most_likely": ml_ade,
+        "fde_most_likely": ml_fde,
         "count": len(best_ade),
     }
+
+
+def most_likely_errors(
+    predictor: ScenePredictor, snaps: Sequence[D.Snapshot], *, chunk: int = 64
+) -> tuple[float, float]:
+    """Mean ADE and FDE (metres) of the predictor's `most_likely` future over the evaluated agents."""
+    ade, fde = [], []
+    for start in range(0, len(snaps), chunk):
+        part = snaps[start : start + chunk]
+        for snap, pred in zip(part, predictor.predict([Request(s.scene, most_likely=True) for s in part]), strict=True):
+            by_id = {p.agent_id: p for p in pred.predictions}
+            for a in _targets(snap):
+                e_ade, e_fde = M.displacement_errors(by_id[snap.scene.agents[a].id].samples, snap.future[a])
+                ade.append(float(e_ade[0]))
+                fde.append(float(e_fde[0]))
+    return float(np.mean(ade)), float(np.mean(fde))
+
+
+def with_most_likely_latent(network: NHumanModel, choice: str) -> NHumanModel:
+    """The same weights under another `ModelConfig.most_likely_latent` (evaluation rows)."""
+    other = NHumanModel(replace(network.config, most_likely_latent=choice))
+    other.load_state_dict(network.state_dict())
+    return other.eval()
 
 
 def latent_r2(
@@ -147,6 +164,11 @@ def model_errors(
     network.eval()
     predictor = ScenePredictor(network, config)
     result = displacement_metrics(predictor, snaps, samples=samples, seed=seed, chunk=chunk)
+    if network.config.most_likely_latent != "argmax":  # the paper's most-likely row, beside the default
+        paper = ScenePredictor(with_most_likely_latent(network, "argmax"), config)
+        result["ade_most_likely_argmax"], result["fde_most_likely_argmax"] = most_likely_errors(
+            paper, snaps, chunk=chunk
+        )
     result.update(latent_r2(predictor, snaps, seed=seed))
     nll = []
     for start in range(0, len(snaps), chunk):
@@ -272,7 +294,17 @@ def markdown_table(results: dict[str, Any]) -> str:
         "\n## Deterministic (most likely; baselines)\n\n",
         header,
         rule,
-        "| **nhuman most likely (ours)** | " + " | ".join(ours("ade_most_likely", "fde_most_likely")) + " |\n",
+        "| **nhuman most likely (ours: p(z\\|x)-weighted mean of the latent values' mode futures)** | "
+        + " | ".join(ours("ade_most_likely", "fde_most_likely"))
+        + " |\n",
+    ]
+    if with_model and all("ade_most_likely_argmax" in results[s]["model"] for s in with_model):
+        lines.append(
+            "| nhuman most likely, argmax z (the paper's) | "
+            + " | ".join(ours("ade_most_likely_argmax", "fde_most_likely_argmax"))
+            + " |\n"
+        )
+    lines += [
         "| constant velocity (ours) | " + " | ".join(baseline("constant_velocity")) + " |\n",
         "| linear least squares (ours) | " + " | ".join(baseline("linear")) + " |\n",
     ]
@@ -355,6 +387,10 @@ def evaluate_nba(
         if samples == 20
         else "",
         f"| nhuman most likely | {_fmt((m['ade_most_likely'], m['fde_most_likely']))} | | {m['count']} |\n",
+        f"| nhuman most likely, argmax z (the paper's) | "
+        f"{_fmt((m['ade_most_likely_argmax'], m['fde_most_likely_argmax']))} | | {m['count']} |\n"
+        if "ade_most_likely_argmax" in m
+        else "",
         *_forwards_rows(result, samples),
         f"| constant velocity | {_fmt((b['constant_velocity']['ade'], b['constant_velocity']['fde']))} | | "
         f"{b['constant_velocity']['count']} |\n",

@@ -6,7 +6,8 @@ Each run trains on one thread until its validation NLL stops improving (``--pati
 epochs) or its budget (``--minutes``) is spent; ``--workers`` runs go at once. A finished
 run is skipped: its log ends with an "end" record that early stopping wrote, or that a
 budget at least ``--minutes`` wrote. An interrupted run, or one stopped by a smaller budget,
-resumes from its ``last.pt`` within what is left of ``--minutes``. Settings beyond the defaults are the ones below, the same for every run.
+resumes from its ``last.pt`` within what is left of ``--minutes``. Settings beyond the
+defaults are the ones below, the same for every run.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def train_all(
     *,
     only: list[str] | None = None,
     patience: int = 10,
-    minutes: float = 25.0,
+    minutes: float = 60.0,
     workers: int = 2,
     seed: int = 0,
 ) -> list[dict]:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import torch
 
-from model.network import decoder_start_parts, edge_inputs, pool_edges
+from model.network import decoder_start_parts, edge_inputs, expected_future, mode_rows, pool_edges
 
 log = logging.getLogger(__name__)
 
@@ -184,20 +184,33 @@ class NativeDecoder:
         return torch.cumsum(actions * self.network.dt, dim=1)
 
     @torch.inference_mode()
-    def most_likely(self, *inputs: torch.Tensor, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def most_likely(self, *inputs: torch.Tensor, horizon: int, threads: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's `most_likely` (the encoders, then this decoder with the most probable
-        component's mean at each step) -> positions (B, S, 2), latent (B,)."""
+        component's mean at each step, for every latent value or the most probable one)
+        on up to ``threads`` threads -> positions (B, S, 2), latent (B,)."""
         net = self.network
         x = self.encode(*inputs)
         row_type = inputs[5]
-        digits = self._prior_logits(x, row_type).argmax(dim=-1)  # (B, N_K)
-        latent = (digits * net.latent_digits).sum(dim=-1)
-        rows = torch.arange(x.shape[0])
-        unused = x.new_zeros(x.shape[0], horizon)  # the mode takes no noise
+        logits = self._prior_logits(x, row_type)
+        latent = (logits.argmax(dim=-1) * net.latent_digits).sum(dim=-1)
+        expected = net.expected_most_likely
+        rows, values = mode_rows(x.shape[0], net.latent_onehots.shape[0], latent, expected)
+        unused = x.new_zeros(rows.shape[0], horizon)  # the mode takes no noise
         actions = self._decode(
-            x, row_type, rows, latent, inputs[0][:, -1, 2:4], unused, unused.unsqueeze(-1).expand(-1, -1, 2), True
+            x,
+            row_type,
+            rows,
+            values,
+            inputs[0][:, -1, 2:4][rows],
+            unused,
+            unused.unsqueeze(-1).expand(-1, -1, 2),
+            True,
+            threads,
         )
-        return torch.cumsum(actions * net.dt, dim=1), latent
+        positions = torch.cumsum(actions * net.dt, dim=1)
+        if expected:
+            positions = expected_future(positions, net.joint_log_prior(logits))
+        return positions, latent
 
     @torch.inference_mode()
     def sample_latent(
