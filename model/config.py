@@ -83,9 +83,7 @@ class ModelConfig:
         if self.edge_influence not in _EDGE_INFLUENCE:
             raise ValueError(f"edge_influence: {self.edge_influence!r} is not one of {_EDGE_INFLUENCE}")
         if self.most_likely_latent not in _MOST_LIKELY_LATENT:
-            raise ValueError(
-                f"most_likely_latent: {self.most_likely_latent!r} is not one of {_MOST_LIKELY_LATENT}"
-            )
+            raise ValueError(f"most_likely_latent: {self.most_likely_latent!r} is not one of {_MOST_LIKELY_LATENT}")
         for name in (
             "history_length",
             "horizon",
