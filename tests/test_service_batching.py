@@ -317,3 +317,17 @@ def test_a_scene_is_validated_once_on_its_way_through_the_service(artifact: Path
     )
     with pytest.raises(model.graph.SceneError, match="unknown node type"):
         predictor.model.predict([broken])
+
+
+def test_a_jobs_batch_share_counts_its_decoder_rows(artifact):
+    """Samples: people x samples; an expected most-likely future decodes every latent value."""
+    predictor = Predictor(settings(artifact, warmup=False))
+    predictor.load()
+    body = scene_body(agents=3, seed=1)  # 3 people and the robot with one plan (not modeled)
+    people = 3
+    sampled = predictor.prepare(to_query(orjson.dumps({**body, "num_samples": 7})))
+    likely = predictor.prepare(to_query(orjson.dumps({**body, "output": "most_likely"})))
+    config = predictor.model.config
+    assert config.most_likely_latent == "expected"
+    assert sampled.cost == people * 7
+    assert likely.cost == people * config.num_latents

@@ -11,7 +11,13 @@ import torch
 from model.config import ModelConfig
 from training import data as D
 from training import metrics as M
-from training.evaluate import evaluate_split, evaluation_snapshots, markdown_table, model_errors
+from training.evaluate import (
+    evaluate_split,
+    evaluation_snapshots,
+    markdown_table,
+    model_errors,
+    with_most_likely_latent,
+)
 
 ETH = Path(__file__).parent / "data" / "eth_ucy"
 DATA_NBA = Path(__file__).parent / "data" / "nba"
@@ -92,6 +98,13 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     assert errors["count"] == sum(int(np.isfinite(s.future).all(axis=(1, 2)).sum()) for s in snaps)
     assert errors["ade_best_of_20"] <= errors["ade_most_likely"] + 10.0
     assert np.isfinite(errors["nll"])
+    # the paper's most-likely row beside the default one: the same weights, argmax z
+    paper = model_errors(with_most_likely_latent(net, "argmax"), snaps, samples=20, seed=0)
+    assert "ade_most_likely_argmax" not in paper
+    assert errors["ade_most_likely_argmax"] == pytest.approx(paper["ade_most_likely"], abs=1e-9)
+    assert errors["fde_most_likely_argmax"] == pytest.approx(paper["fde_most_likely"], abs=1e-9)
+    assert errors["ade_best_of_20"] == pytest.approx(paper["ade_best_of_20"], abs=1e-9)  # samples unchanged
+    assert errors["ade_most_likely"] != pytest.approx(paper["ade_most_likely"], abs=1e-6)
     # best of 20 is never worse than best of 1 with the same first sample seed
     one = model_errors(net, snaps, samples=1, seed=0)
     assert errors["ade_best_of_20"] <= one["ade_best_of_1"] + 1e-9
@@ -101,6 +114,7 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     assert result["model"]["count"] == result["baselines"]["linear"]["count"] > 0
     table = markdown_table({"eth": result})
     assert "| **nhuman (ours)** |" in table and "Trajectron++ (leak fixed) | 0.67 / 1.18" in table
+    assert "| nhuman most likely, argmax z (the paper's) |" in table
     assert checkpoint_dict  # the checkpoint helper is the model's
 
 
