@@ -225,3 +225,15 @@ def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):
     # A second invocation with the same budget keeps the finished runs instead of training them again.
     assert main(args) == 0
     assert json.loads((tmp_path / "ablations.json").read_text()) == results
+    # Another group (as a second process would run it) joins the same file; the first group stays.
+    other = [a if a != "edge combination" else "edge influence sum" for a in args]
+    assert main(other) == 0
+    joined = json.loads((tmp_path / "ablations.json").read_text())
+    assert (
+        set(joined) == set(results) | {"edge influence sum"}
+        and joined["edge combine mean"] == results["edge combine mean"]
+    )
+    # A new budget replaces the table's runs: no row mixes two budgets.
+    assert main([a if a != "1" else "2" for a in other]) == 0
+    rebudgeted = json.loads((tmp_path / "ablations.json").read_text())
+    assert set(rebudgeted) == {"edge influence sum"} and rebudgeted["edge influence sum"]["runs"]["0"]["steps"] == 2

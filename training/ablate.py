@@ -7,7 +7,7 @@ edge radius 1-5 m (Table II), sum vs mean edge combination, and bi-LSTM / sum / 
 influence. Each is trained on the NBA training games for the same number of optimiser steps
 (a wall-clock cap guards the total) and scored by its best validation NLL (exact, nats
 per row, on the same fixed subset of the validation games). Results are written after every variant, so a cut run keeps
-what it finished.
+what it finished, and two invocations with different ``--only`` (one per core) share one results file.
 """
 
 from __future__ import annotations
@@ -103,12 +103,23 @@ def ablate(
     args = [(str(data_dir), str(runs_dir), key, seed, base, minutes, steps) for key, seed in tasks]
 
     def record(key: str, seed: int, summary: dict[str, Any]) -> None:
+        # Re-read first: another invocation (other variants, the other core) may have written since.
+        if results_path.is_file():
+            for name, entry in json.loads(results_path.read_text()).items():
+                mine = results.setdefault(name, entry)
+                for other_seed, run in entry["runs"].items():
+                    mine["runs"].setdefault(other_seed, run)
         for name, (group, changes, paper) in chosen.items():
             if _key(changes) == key:
                 entry = results.setdefault(
                     name, {"group": group, "changes": changes, "paper_val_nll": paper, "runs": {}}
                 )
                 entry["runs"][str(seed)] = summary
+        # One budget per table: runs under another budget (an earlier invocation's) are dropped.
+        for name in list(results):
+            results[name]["runs"] = {k: r for k, r in results[name]["runs"].items() if r.get("budget") == budget}
+            if not results[name]["runs"]:
+                del results[name]
         results_path.write_text(json.dumps(results, indent=1) + "\n")
         (out_dir / "ablations.md").write_text(markdown(results, minutes, base.replace(max_steps=steps)))
 
