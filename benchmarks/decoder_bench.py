@@ -6,7 +6,7 @@
    conditioning agent, 20 samples, horizon 12) in FLOPs, this CPU's float32 matmul
    throughput at those shapes, and so the time the products alone need on one and two
    cores, next to the measured decoder time.
-2. Narrow calls: `most_likely` with 2-15 rows, padded to 16 rows (the default) or not.
+2. Narrow calls: one sample per person, 2-15 rows, padded to 16 rows (the default) or not.
 3. Parts: one call over 1-10 standard scenes, in parts of at most 256 samples (the
    default) or in one part per thread.
 4. Idle gaps: the standard scene on one core and with the decoder in 2 threads, each call
@@ -145,8 +145,8 @@ def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
 
 
 def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
-    """`most_likely` padded to 16 rows or not, with the TorchScript loop (the network's
-    min_decoder_rows, which the C++ loop follows too)."""
+    """One sample per person (one decoder row each) padded to 16 rows or not, with the
+    TorchScript loop (the network's min_decoder_rows, which the C++ loop follows too)."""
     padded = ScenePredictor(script(model), config, decoder="torchscript")
     plain_net = script(model)
     plain_net.min_decoder_rows = 1  # no padding
@@ -156,7 +156,7 @@ def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
 
     out = []
     for agents in (1, 2, 5, 10, 15, 20):
-        req = Request(crowd(agents, seed=agents), most_likely=True)
+        req = Request(crowd(agents, seed=agents), num_samples=1, seed=agents)
         a, b = interleaved(lambda r=req: padded.predict([r]), lambda r=req: plain.predict([r]), runs)
         c, d = interleaved(lambda r=req: fast.predict([r]), lambda r=req: fast_plain.predict([r]), runs)
         out.append(
@@ -171,7 +171,7 @@ def narrow(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
             }
         )
         print(
-            f"most_likely, {agents:2d} agents: TorchScript loop padded {a:6.2f} ms, unpadded {b:6.2f} ms, "
+            f"1 sample, {agents:2d} agents: TorchScript loop padded {a:6.2f} ms, unpadded {b:6.2f} ms, "
             f"x{b / a:.2f}; C++ loop padded {c:6.2f} ms, unpadded {d:6.2f} ms, x{d / c:.2f}"
         )
     return out
@@ -267,7 +267,7 @@ def write_markdown(s: dict) -> None:
         )
         + " The encoders' masked LSTMs run row by row in C++ too.",
         "",
-        "## Narrow calls padded to 16 rows (`most_likely`)",
+        "## Narrow calls padded to 16 rows (one sample per person)",
         "",
         "MKL's float32 matmul takes a slow path for 2 to 15 columns (a 512x130 by 130x10 product "
         "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16. "
