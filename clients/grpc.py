@@ -131,6 +131,7 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
         parameters=info.parameters,
         precision=info.precision,
         decoder=info.decoder,
+        most_likely=info.most_likely,
         limits=Limits(
             lim.max_agents,
             lim.max_plans,

@@ -150,6 +150,7 @@ class ModelInfo:
     precision: str  # the decoder's matmul precision: "float32" or "bfloat16"
     limits: Limits
     decoder: str = ""  # the code running the decoder's loop: "native" or "torchscript" ("": an older server)
+    most_likely: str = ""  # what output "most_likely" returns: "expected" or "argmax" ("": an older server)
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any]) -> ModelInfo:

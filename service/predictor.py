@@ -191,6 +191,7 @@ class Predictor:
             "parameters": int(meta.get("parameters", 0)),
             "precision": self.model.precision,
             "decoder": self.model.decoder,
+            "most_likely": self.model.config.most_likely_latent,
             "limits": self.limits(),
         }
 

@@ -123,6 +123,10 @@ class ModelInfo(BaseModel):
     parameters: int
     precision: str = Field(description='The decoder\'s matmul precision: "float32" or "bfloat16".')
     decoder: str = Field(description='The code running the decoder\'s loop: "native" (C++) or "torchscript".')
+    most_likely: str = Field(
+        description='What output most_likely returns: "expected" (the latent values\' mode futures weighted by '
+        'p(z|x)) or "argmax" (the most probable value\'s mode future).'
+    )
     limits: Limits
 
 

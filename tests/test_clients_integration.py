@@ -58,6 +58,7 @@ def test_model_info_is_the_same_over_http_and_grpc(server: RunningServer) -> Non
     with Client(server.http_url) as http, GrpcClient(server.grpc_target) as grpc_client:
         assert http.model() == grpc_client.model()
         assert http.model().decoder in ("native", "torchscript")
+        assert http.model().most_likely == "expected"
         assert http.ready() and http.healthy()
 
 

@@ -346,8 +346,9 @@ def test_model_info_reads_what_it_knows_of_a_newer_or_older_server() -> None:
     }
     older = ModelInfo.from_json(body)  # before servers said which decoder serves
     assert older.decoder == "" and older.limits.max_agents == 256
-    newer = ModelInfo.from_json({**body, "decoder": "native", "field_of_tomorrow": 1})
-    assert newer.decoder == "native" and newer.node_types == ("PEDESTRIAN",)
+    assert older.most_likely == ""
+    newer = ModelInfo.from_json({**body, "decoder": "native", "most_likely": "expected", "field_of_tomorrow": 1})
+    assert newer.decoder == "native" and newer.node_types == ("PEDESTRIAN",) and newer.most_likely == "expected"
 
 
 # The error model, deadlines and stream options ------------------------------------------

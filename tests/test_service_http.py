@@ -114,6 +114,7 @@ def test_probes_model_metrics_and_docs_answer(client: httpx.Client) -> None:
     assert info["dt"] == 0.4 and info["horizon"] == 12 and info["node_types"] == ["PEDESTRIAN"]
     assert info["limits"]["max_agents"] == 32 and info["parameters"] > 0
     assert info["decoder"] == ("native" if native.available() else "torchscript")  # NHUMAN_DECODER=auto
+    assert info["most_likely"] == "expected"
     client.post("/predict", json=small_body())
     text = client.get("/metrics").text
     for name in ("nhuman_requests_total", "nhuman_request_seconds_bucket", "nhuman_batch_size_bucket"):

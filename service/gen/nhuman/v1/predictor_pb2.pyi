@@ -252,7 +252,7 @@ class Limits(_message.Message):
     def __init__(self, max_agents: _Optional[int] = ..., max_plans: _Optional[int] = ..., max_samples: _Optional[int] = ..., max_horizon: _Optional[int] = ..., max_history_points: _Optional[int] = ..., max_output_points: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "dt", "horizon", "history_length", "node_types", "edge_radius", "parameters", "limits", "precision", "decoder")
+    __slots__ = ("name", "version", "dt", "horizon", "history_length", "node_types", "edge_radius", "parameters", "limits", "precision", "decoder", "most_likely")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     DT_FIELD_NUMBER: _ClassVar[int]
@@ -264,6 +264,7 @@ class ModelInfo(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     DECODER_FIELD_NUMBER: _ClassVar[int]
+    MOST_LIKELY_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     dt: float
@@ -275,4 +276,5 @@ class ModelInfo(_message.Message):
     limits: Limits
     precision: str
     decoder: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., dt: _Optional[float] = ..., horizon: _Optional[int] = ..., history_length: _Optional[int] = ..., node_types: _Optional[_Iterable[str]] = ..., edge_radius: _Optional[float] = ..., parameters: _Optional[int] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., precision: _Optional[str] = ..., decoder: _Optional[str] = ...) -> None: ...
+    most_likely: str
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., dt: _Optional[float] = ..., horizon: _Optional[int] = ..., history_length: _Optional[int] = ..., node_types: _Optional[_Iterable[str]] = ..., edge_radius: _Optional[float] = ..., parameters: _Optional[int] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., precision: _Optional[str] = ..., decoder: _Optional[str] = ..., most_likely: _Optional[str] = ...) -> None: ...
