@@ -175,7 +175,8 @@ def markdown(results: dict[str, Any], minutes: float, base: TrainConfig) -> str:
         values = np.array([r["best_val_nll"] for r in entry["runs"].values()])
         stats[name] = (float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0)
     defaults = {e["group"]: n for n, e in results.items() if "(default)" in n}
-    for name, entry in results.items():
+    order = list(VARIANTS)
+    for name, entry in sorted(results.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
         runs = list(entry["runs"].values())
         mean, std = stats[name]
         default = defaults.get(entry["group"])
