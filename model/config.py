@@ -126,6 +126,11 @@ class ModelConfig:
         return self.latent_values**self.latent_variables
 
     @property
+    def most_likely_rows(self) -> int:
+        """Decoder rows a `most_likely` future takes per person and plan."""
+        return self.num_latents if self.most_likely_latent == "expected" else 1
+
+    @property
     def edge_influence_dim(self) -> int:
         if self.edge_influence == "bilstm":
             return 4 * self.edge_influence_hidden  # forward and backward h and c

@@ -224,23 +224,22 @@ class ScenePredictor:
             if self._horizon(r) != horizon or r.most_likely != mode:
                 raise ValueError("predict: requests of one call must share horizon and output mode")
         batch = build_batch([r.scene for r in requests], self.config, horizon=horizon, validate=not validated)
+        threads = (
+            self.decoder_threads if decoder_threads is None else min(max(1, decoder_threads), self.decoder_threads)
+        )
         with torch.inference_mode():
             if mode:
                 inputs = batch.network_inputs()
                 fast = self._native  # read once: set_decoder may run on another thread
-                threads = self.decoder_threads if decoder_threads is None else max(1, decoder_threads)
                 if fast is not None:
-                    positions, latent = fast.most_likely(
-                        *inputs, horizon=horizon, threads=min(threads, self.decoder_threads)
-                    )
+                    positions, latent = fast.most_likely(*inputs, horizon=horizon, threads=threads)
                 else:
                     positions, latent = self.network.most_likely(*inputs, horizon)
                 per_row = np.ones(batch.num_rows, dtype=np.int64)
             else:
                 per_row = np.array([requests[s].num_samples for s in batch.row_scene], dtype=np.int64)
                 noise = self._noise(requests, batch, per_row, horizon)
-                threads = self.decoder_threads if decoder_threads is None else max(1, decoder_threads)
-                positions, latent = self._sample(batch.network_inputs(), noise, min(threads, self.decoder_threads))
+                positions, latent = self._sample(batch.network_inputs(), noise, threads)
         positions = positions.numpy()
         latent = latent.numpy()
         return self._split(requests, batch, positions, latent, per_row)

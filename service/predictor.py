@@ -398,8 +398,7 @@ class Predictor:
             )
         seed = secrets.randbits(_SERVER_SEED_BITS) if query.seed is None else query.seed
         request = Request(scene, num_samples=num_samples, horizon=horizon, most_likely=query.most_likely, seed=seed)
-        # Batching counts decoder rows: an expected most-likely future decodes every latent value.
-        decoder_rows = config.num_latents if query.most_likely and config.most_likely_latent == "expected" else per_row
+        decoder_rows = config.most_likely_rows if query.most_likely else num_samples
         return Job(request, horizon, modeled * n_plans * decoder_rows)
 
     # Prediction ----------------------------------------------------------------------

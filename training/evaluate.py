@@ -164,7 +164,7 @@ def model_errors(
     network.eval()
     predictor = ScenePredictor(network, config)
     result = displacement_metrics(predictor, snaps, samples=samples, seed=seed, chunk=chunk)
-    if network.config.most_likely_latent != "argmax":  # the paper's most-likely row, beside the default
+    if config.most_likely_latent != "argmax":  # the paper's most-likely row, beside the default
         paper = ScenePredictor(with_most_likely_latent(network, "argmax"), config)
         result["ade_most_likely_argmax"], result["fde_most_likely_argmax"] = most_likely_errors(
             paper, snaps, chunk=chunk
