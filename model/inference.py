@@ -56,7 +56,8 @@ def resolve_precision(precision: str, decoder: str = "auto") -> str:
     answers stay independent of the batch company, unlike the TorchScript loop's bfloat16)
     and the decoder is not pinned to "torchscript", else "float32"; others as given."""
     if precision == "auto":
-        return "bfloat16" if decoder != "torchscript" and native.bfloat16_available() else "float32"
+        fast = decoder != "torchscript" and cpu_has_bfloat16() and native.bfloat16_available()
+        return "bfloat16" if fast else "float32"
     if precision not in PRECISIONS:
         raise ValueError(f"precision: {precision!r} is not one of {('auto', *PRECISIONS)}")
     return precision

@@ -5,8 +5,10 @@ The TorchScript artifact stays self-contained and is always enough to serve. Whe
 compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
 install` and the Docker image do it ahead of time; otherwise the first load does, in about
 10 s) and `NativeDecoder` then runs the masked history, edge and edge-influence LSTMs row by
-row in one call each, and the decoder's loop with its ~30 small operations per step fused
-into two passes (its two products in MKL's float32, or in the library's own bfloat16 kernel).
+row in one call each, and the decoder's loop: in float32 one fused loop per few dozen rows
+that keeps their state in cache and computes only what sampling reads from the mixture head
+(the logits and the chosen component's parameters); in bfloat16, the library's own
+bfloat16 products with the cell and the sampling fused around them.
 It reads the weights of the network it is given, eager or TorchScript, and in float32 gives
 the TorchScript code's answer to float rounding (its exp differs in the last bits;
 tests/test_native_decoder.py). Every row is computed alone, so a scene's answer does not
@@ -149,9 +151,9 @@ class NativeDecoder:
     (`model.network.NHumanModel` or its TorchScript export), with the encoders' masked
     LSTMs (`encode`) and each node type's decoder loop in C++. Inference only (no gradients).
 
-    ``bfloat16``: the loop's two matmuls take bfloat16 weights and hidden state (float32
-    sums) in the library's own kernel, about 2.5x MKL's float32 matmul; everything else
-    stays float32. Needs AVX-512 BF16 (`bfloat16_available`)."""
+    ``bfloat16``: the loop's two products take bfloat16 weights and hidden state (float32
+    sums) in the library's own kernel; everything else stays float32. Needs AVX-512 BF16
+    (`bfloat16_available`)."""
 
     def __init__(self, network: torch.nn.Module, *, bfloat16: bool = False) -> None:
         reason = unavailable_reason()
@@ -285,12 +287,12 @@ class NativeDecoder:
         `_start`), once per call; the per-row gather of `_start` in C++. The weights are read
         on every call: an eager network being trained is read as it is now.
 
-        A scene's answer does not depend on its batch company, bit for bit: every product
-        is at least 16 columns wide (the C++ loop pads its state; the nodes and the prior
-        are padded here by repeating their last row), where MKL computes each column the
-        same way whatever the width (its paths for 1 and for 2 to 15 columns round
-        differently); the C++ loop computes each row alone; and the encoders and prior
-        before it (`encode`, `_prior_logits`) work row by row or on 16 rows or more too.
+        A scene's answer does not depend on its batch company, bit for bit: every matrix
+        product before the loop is at least 16 columns wide (the nodes and the prior are padded
+        here by repeating their last row), where MKL computes each column the same way
+        whatever the width (its paths for 1 and for 2 to 15 columns round differently);
+        the C++ loop computes each row alone; and the encoders and prior before it
+        (`encode`, `_prior_logits`) work row by row or on 16 rows or more too.
         tests/test_service_load.py and tests/test_native_decoder.py pin it for both precisions.
         """
         net = self.network
@@ -345,9 +347,8 @@ class NativeDecoder:
 # A decoder call's rows are cut into parts, taken one at a time by the decoder's threads
 # (the C++ loop's own here; the TorchScript loop's in model.inference).
 MIN_PART_ROWS = 64  # decoder samples per thread below which splitting costs more than it saves
-# Most decoder samples per part: a call over more is cut into parts, so that a step's state
-# stays in a core's L2 cache and the decoder's working memory is bounded
-# (benchmarks/results/*/decoder.md).
+# Most decoder samples per part: a call over more is cut into parts, so that the threads
+# share the work evenly and bfloat16's step state stays in a core's L2 cache.
 MAX_PART_ROWS = 256
 
 

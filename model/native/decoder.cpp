@@ -3,23 +3,21 @@
 // the GIL (`decode` runs one part as given); and the encoders' masked LSTMs (`masked_lstm`,
 // at the end).
 //
-// Per step: the recurrent matmul (MKL, through ATen), ONE fused pass for the LSTM cell,
-// the mixture head's matmul, and the sampling (`sample_step`: a few passes along the rows
-// that pick a component, draw the correlated Gaussian and cap the speed). The TorchScript
-// decoder spends ~45% of its time in ~30 separate small operations per step
-// (benchmarks/results/decoder.md); here they are a handful of loops. Everything is
-// feature-major (features, rows), like the TorchScript code, so every pass runs along
-// contiguous rows and vectorizes (exp is `exp_gate`, inlined, for that reason).
+// float32 (`Decoder::run_fused`): a few dozen rows at a time run the whole horizon, their
+// state in L1/L2; per step each hidden unit's four gates are dot products accumulated in
+// registers and go straight through the cell, then the mixture head's M logits, the
+// component's pick (`choose`), and only the chosen component's parameters (`chosen_params`:
+// 5 of the head's 6M outputs, 2 for the mode) before the Gaussian draw and the speed cap
+// (`draw`). Less work than the full head product, and no pass over a product in memory.
 //
-// Rows never interact: each is computed by the same operations wherever it sits (the
-// loops' vector bodies and their remainders do the same arithmetic per element), so a
-// row's answer does not depend on how many rows share the call (tests pin this).
+// Rows never interact: each output is one fixed sequence of FMAs along the hidden state
+// and every other operation is per row, so a row's answer does not depend on how many
+// rows share the call or where it sits (tests pin this).
 //
-// bfloat16 (an inference option): the two matmuls take bfloat16 weights and hidden state
-// and accumulate in float32, in this file's own kernel on the CPU's AVX-512 BF16
-// dot-product instruction (2.5x MKL's float32 matmul on one Zen 4 core); everything else
-// stays float32. Each output is one fixed sequence of dot products over its row, so here
-// too a row's answer does not depend on the call's width.
+// bfloat16 (an inference option, `run_products`): the recurrent and head products take
+// bfloat16 weights and hidden state and accumulate in float32, in this file's own kernel
+// on the CPU's AVX-512 BF16 dot-product instruction; everything else stays float32. Here
+// too each output is one fixed sequence of dot products over its row.
 
 #include <ATen/ATen.h>
 #include <ATen/Parallel.h>
@@ -34,12 +32,16 @@
 #include <cstring>
 #include <exception>
 #include <mutex>
+#include <span>
 #include <memory>
 #include <tuple>
 #include <vector>
 
-#if defined(__x86_64__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 11))
+#if defined(__x86_64__)
 #include <immintrin.h>
+#endif
+
+#if defined(__x86_64__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 11))
 #define NHUMAN_BF16 1
 #define NHUMAN_BF16_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx512bf16")))
 #else
@@ -176,35 +178,32 @@ __attribute__((noinline)) void lstm_cell(const float* __restrict product, const 
   }
 }
 
-// One step's sampling, rows [0, rows) of a part `width` wide, along the rows (vectorized,
-// like the cell): raw (6M, width) is the head's product without its bias, laid out
-// (logits, mean x, mean y, log sigma x, log sigma y, correlation) x M. Per row: the
-// component (mode: the first of the largest logits; else the first whose CDF reaches
-// u x the sum of exp(logit - max)), its mean plus its correlated Gaussian of the noise e,
-// the speed capped at `limit`; written to the action (2, width) and out (2 rows `total`
-// apart). The chosen component's parameters are picked by selection over the M
-// components, not gathered, and every operation is one IEEE operation or exp_gate, so a
+// One step's sampling in two halves, rows [0, rows) of a part `width` wide, along the rows
+// (vectorized, like the cell). `choose`: from the M logits (M, width) of the mixture head
+// (its product without the bias), the component (mode: the first of the largest logits;
+// else the first whose CDF reaches u x the sum of exp(logit - max)), as a float index in
+// `pick`. `draw`: from the chosen component's parameters (mean x, mean y, log sigma x,
+// log sigma y, correlation; 5 x width, bias included) and the noise e, its mean plus its
+// correlated Gaussian, the speed capped at `limit`; written to the action (2, width) and
+// out (2 rows `total` apart). Every operation is one IEEE operation or exp_gate, so a
 // row's answer does not depend on where in the part it sits.
-// sample_step's scratch: these rows of the part's width (max or CDF, pick, sum, the chosen
-// component's 5 parameters), then the M components' weights.
-constexpr int64_t kSampleScratchRows = 8;
+// choose's scratch: these rows of the part's width (max or CDF, pick, sum), then the M
+// components' weights.
+constexpr int64_t kChooseScratchRows = 3;
 
-__attribute__((noinline)) void sample_step(const float* __restrict raw, const float* __restrict bias, int64_t m,
-                                           int64_t width, int64_t rows, bool mode, const float* __restrict u,
-                                           const float* __restrict e, int64_t total, float lo, float hi,
-                                           float limit, float* __restrict scratch, float* __restrict action,
-                                           float* __restrict out) {
+__attribute__((noinline)) void choose(const float* __restrict logits, const float* __restrict bias, int64_t m,
+                                      int64_t width, int64_t rows, bool mode, const float* __restrict u,
+                                      float* __restrict scratch) {
   float* __restrict top = scratch;
   float* __restrict pick = scratch + width;  // the component's index, as a float (exact)
   float* __restrict sum = scratch + 2 * width;
-  float* __restrict param = scratch + 3 * width;  // 5 x width: the chosen component's
-  float* __restrict weight = scratch + kSampleScratchRows * width;  // M x width: exp(logit - max)
+  float* __restrict weight = scratch + kChooseScratchRows * width;  // M x width: exp(logit - max)
   for (int64_t r = 0; r < rows; ++r) {
-    top[r] = raw[r] + bias[0];
+    top[r] = logits[r] + bias[0];
     pick[r] = 0.0f;
   }
   for (int64_t k = 1; k < m; ++k) {
-    const float* __restrict logit = raw + k * width;
+    const float* __restrict logit = logits + k * width;
     const float b = bias[k], index = static_cast<float>(k);
     for (int64_t r = 0; r < rows; ++r) {
       const float v = logit[r] + b;
@@ -213,45 +212,39 @@ __attribute__((noinline)) void sample_step(const float* __restrict raw, const fl
       pick[r] = larger ? index : pick[r];
     }
   }
-  if (!mode) {
-    for (int64_t r = 0; r < rows; ++r) sum[r] = 0.0f;
-    for (int64_t k = 0; k < m; ++k) {
-      const float* __restrict logit = raw + k * width;
-      float* __restrict w = weight + k * width;
-      const float b = bias[k];
-      for (int64_t r = 0; r < rows; ++r) {
-        w[r] = exp_gate(logit[r] + b - top[r]);
-        sum[r] += w[r];
-      }
-    }
-    // The first component whose CDF reaches u x sum (the last if rounding leaves none).
-    float* __restrict cdf = top;  // the maxima are no longer needed
+  if (mode) return;
+  for (int64_t r = 0; r < rows; ++r) sum[r] = 0.0f;
+  for (int64_t k = 0; k < m; ++k) {
+    const float* __restrict logit = logits + k * width;
+    float* __restrict w = weight + k * width;
+    const float b = bias[k];
     for (int64_t r = 0; r < rows; ++r) {
-      sum[r] *= u[r];  // now the target
-      cdf[r] = 0.0f;
-      pick[r] = -1.0f;
-    }
-    for (int64_t k = 0; k < m; ++k) {
-      const float* __restrict w = weight + k * width;
-      const float index = static_cast<float>(k);
-      for (int64_t r = 0; r < rows; ++r) {
-        cdf[r] += w[r];
-        pick[r] = (pick[r] < 0.0f && !(cdf[r] < sum[r])) ? index : pick[r];
-      }
-    }
-    const float last = static_cast<float>(m - 1);
-    for (int64_t r = 0; r < rows; ++r) pick[r] = pick[r] < 0.0f ? last : pick[r];
-  }
-  const int64_t used = mode ? 2 : 5;  // the means; and the scales and the correlation
-  for (int64_t p = 0; p < used; ++p) {
-    float* __restrict chosen = param + p * width;
-    for (int64_t r = 0; r < rows; ++r) chosen[r] = 0.0f;
-    for (int64_t k = 0; k < m; ++k) {
-      const float* __restrict v = raw + ((p + 1) * m + k) * width;
-      const float b = bias[(p + 1) * m + k], index = static_cast<float>(k);
-      for (int64_t r = 0; r < rows; ++r) chosen[r] = pick[r] == index ? v[r] + b : chosen[r];
+      w[r] = exp_gate(logit[r] + b - top[r]);
+      sum[r] += w[r];
     }
   }
+  // The first component whose CDF reaches u x sum (the last if rounding leaves none).
+  float* __restrict cdf = top;  // the maxima are no longer needed
+  for (int64_t r = 0; r < rows; ++r) {
+    sum[r] *= u[r];  // now the target
+    cdf[r] = 0.0f;
+    pick[r] = -1.0f;
+  }
+  for (int64_t k = 0; k < m; ++k) {
+    const float* __restrict w = weight + k * width;
+    const float index = static_cast<float>(k);
+    for (int64_t r = 0; r < rows; ++r) {
+      cdf[r] += w[r];
+      pick[r] = (pick[r] < 0.0f && !(cdf[r] < sum[r])) ? index : pick[r];
+    }
+  }
+  const float last = static_cast<float>(m - 1);
+  for (int64_t r = 0; r < rows; ++r) pick[r] = pick[r] < 0.0f ? last : pick[r];
+}
+
+__attribute__((noinline)) void draw(const float* __restrict param, int64_t width, int64_t rows, bool mode,
+                                    const float* __restrict e, int64_t total, float lo, float hi, float limit,
+                                    float* __restrict action, float* __restrict out) {
   const float* __restrict mx = param;
   const float* __restrict my = param + width;
   const float* __restrict sx = param + 2 * width;
@@ -280,6 +273,177 @@ __attribute__((noinline)) void sample_step(const float* __restrict raw, const fl
   }
 }
 
+// float32: the fused decoder. Rows go in groups of up to kGroup vectors of kLanes rows
+// (the vector type below: AVX2 or AVX-512 on x86, whatever the compiler targets
+// elsewhere), and a group runs the whole horizon before the next starts: per step, each
+// hidden unit's four gates are dot products over the group's hidden state, accumulated
+// in registers (8 or 12 of them) and put through the cell there, so the gates never go
+// to memory; then the head's M logits the same way; then `choose`; then only the chosen
+// component's parameters, as dot products per row (`chosen_params`: 5 of the head's 6M
+// outputs per row instead of all of them, the means alone for the mode). The group's
+// state stays in L1 and L2. Each output is one fixed sequence of FMAs along the hidden
+// state, whatever the group's width, so a row's answer does not depend on its company.
+#if defined(__AVX512F__)
+constexpr int64_t kLanes = 16;
+#else
+constexpr int64_t kLanes = 8;
+#endif
+constexpr int64_t kGroup = 3;  // vectors per group: 12 accumulators, 3 state vectors, 1 weight
+typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
+typedef float vf_u __attribute__((vector_size(kLanes * sizeof(float)), aligned(alignof(float))));
+typedef uint32_t vu __attribute__((vector_size(kLanes * sizeof(float))));
+
+__attribute__((always_inline)) inline vf vload(const float* p) { return *reinterpret_cast<const vf_u*>(p); }
+__attribute__((always_inline)) inline void vstore(float* p, vf v) { *reinterpret_cast<vf_u*>(p) = v; }
+__attribute__((always_inline)) inline vf vset(float x) {  // a broadcast (vf{} + x would add 0.0 first)
+#if defined(__AVX512F__)
+  return (vf)_mm512_set1_ps(x);
+#elif defined(__AVX__)
+  return (vf)_mm256_set1_ps(x);
+#else
+  vf v;
+  for (int64_t i = 0; i < kLanes; ++i) v[i] = x;
+  return v;
+#endif
+}
+__attribute__((always_inline)) inline vf vfma(vf a, vf b, vf c) {
+#if defined(__AVX512F__)
+  return (vf)_mm512_fmadd_ps((__m512)a, (__m512)b, (__m512)c);
+#elif defined(__FMA__)
+  return (vf)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
+#else
+  vf out;
+  for (int64_t i = 0; i < kLanes; ++i) out[i] = std::fma(a[i], b[i], c[i]);
+  return out;
+#endif
+}
+// std::min and std::max lane by lane (a NaN in x stays).
+__attribute__((always_inline)) inline vf vmax(vf x, vf lo) { return x < lo ? lo : x; }
+__attribute__((always_inline)) inline vf vmin(vf x, vf hi) { return hi < x ? hi : x; }
+
+// exp_gate, lane by lane (the same steps, every multiply-add fused).
+__attribute__((always_inline)) inline vf vexp(vf x) {
+  constexpr float kRound = 12582912.0f;  // 1.5 x 2^23
+  x = vmin(vmax(x, vset(-87.0f)), vset(88.0f));
+  const vf shifted = vfma(x, vset(1.44269504088896341f), vset(kRound));
+  const vf n = shifted - kRound;
+  const vf r = vfma(n, vset(-1.42860677e-6f), vfma(n, vset(-6.93145752e-1f), x));
+  vf p = vset(1.0f / 720.0f);
+  p = vfma(p, r, vset(1.0f / 120.0f));
+  p = vfma(p, r, vset(1.0f / 24.0f));
+  p = vfma(p, r, vset(1.0f / 6.0f));
+  p = vfma(p, r, vset(0.5f));
+  p = vfma(p, r, vset(1.0f));
+  p = vfma(p, r, vset(1.0f));
+  const vu bits = ((vu)shifted - 0x4B400000u + 127u) << 23;  // 2^n
+  return p * (vf)bits;
+}
+__attribute__((always_inline)) inline vf vsigmoid(vf x) { return 1.0f / (1.0f + vexp(-x)); }
+
+// One hidden unit's four gates over RV vectors of rows: w (H, 4) the unit's recurrent
+// weights, k-major; k (4, width) its constant gates; h (H, width) the state -> g (4, width)
+// (all at the group's first row).
+template <int RV>
+__attribute__((always_inline)) inline void gates4(const float* __restrict w, const float* __restrict k,
+                                                  const float* __restrict h, float* __restrict g, int64_t hidden,
+                                                  int64_t width) {
+  vf acc[4][RV];
+  for (int q = 0; q < 4; ++q)
+    for (int v = 0; v < RV; ++v) acc[q][v] = vload(k + q * width + v * kLanes);
+  for (int64_t j = 0; j < hidden; ++j) {
+    vf x[RV];
+    for (int v = 0; v < RV; ++v) x[v] = vload(h + j * width + v * kLanes);
+    for (int q = 0; q < 4; ++q) {
+      const vf b = vset(w[4 * j + q]);
+      for (int v = 0; v < RV; ++v) acc[q][v] = vfma(b, x[v], acc[q][v]);
+    }
+  }
+  for (int q = 0; q < 4; ++q)
+    for (int v = 0; v < RV; ++v) vstore(g + q * width + v * kLanes, acc[q][v]);
+}
+
+// The cell of n units on their gates g (n, 4, width) plus the action's part (wa (n, 4, 2),
+// a (2, width)): updates c (n, width), writes hn (n, width). Not inlined: its constants
+// would take registers from the products' loop.
+__attribute__((noinline)) void cells(const float* __restrict g, const float* __restrict wa,
+                                     const float* __restrict a, float* __restrict c, float* __restrict hn, int64_t n,
+                                     int64_t width) {
+  for (int64_t u = 0; u < n; ++u) {
+    const float* __restrict gu = g + u * 4 * width;
+    const float* __restrict wu = wa + u * 8;
+    for (int64_t r = 0; r < width; r += kLanes) {
+      const vf a0 = vload(a + r), a1 = vload(a + width + r);
+      vf pre[4];
+      for (int q = 0; q < 4; ++q)
+        pre[q] = vfma(vset(wu[2 * q + 1]), a1, vfma(vset(wu[2 * q]), a0, vload(gu + q * width + r)));
+      const vf i = vsigmoid(pre[0]), f = vsigmoid(pre[1]), o = vsigmoid(pre[2]), cand = vsigmoid(pre[3]);
+      const vf cn = vfma(i + i, cand, f * vload(c + u * width + r)) - i;
+      vstore(c + u * width + r, cn);
+      vstore(hn + u * width + r, vfma(o + o, vsigmoid(cn + cn), -o));
+    }
+  }
+}
+
+// Four outputs (w (H, 4), k-major) over RV vectors of rows of h (H, width) -> out (4, width).
+template <int RV>
+__attribute__((always_inline)) inline void dot4(const float* __restrict w, const float* __restrict h,
+                                                float* __restrict out, int64_t hidden, int64_t width) {
+  vf acc[4][RV] = {};
+  for (int64_t j = 0; j < hidden; ++j) {
+    vf x[RV];
+    for (int v = 0; v < RV; ++v) x[v] = vload(h + j * width + v * kLanes);
+    for (int q = 0; q < 4; ++q) {
+      const vf b = vset(w[4 * j + q]);
+      for (int v = 0; v < RV; ++v) acc[q][v] = vfma(b, x[v], acc[q][v]);
+    }
+  }
+  for (int q = 0; q < 4; ++q)
+    for (int v = 0; v < RV; ++v) vstore(out + q * width + v * kLanes, acc[q][v]);
+}
+
+// A step of a group of RV vectors: the hidden units' gates, kChunk units at a time into
+// an L1-sized buffer, and their cells (h -> hn); then the head's logits (rounded up to a
+// multiple of 4) from hn.
+constexpr int64_t kChunk = 16;
+
+template <int RV>
+__attribute__((noinline)) void group_step(const float* w_gates, const float* w_action, const float* constant,
+                                          const float* h, const float* action, float* c, float* hn,
+                                          const float* w_logits, float* logits, int64_t hidden, int64_t quads,
+                                          int64_t width) {
+  alignas(64) float g[kChunk * 4 * RV * kLanes];
+  for (int64_t u0 = 0; u0 < hidden; u0 += kChunk) {
+    const int64_t n = std::min(kChunk, hidden - u0);
+    for (int64_t u = u0; u < u0 + n; ++u)
+      gates4<RV>(w_gates + u * hidden * 4, constant + u * 4 * width, h, g + (u - u0) * 4 * width, hidden, width);
+    cells(g, w_action + u0 * 8, action, c + u0 * width, hn + u0 * width, n, width);
+  }
+  for (int64_t q = 0; q < quads; ++q) dot4<RV>(w_logits + q * hidden * 4, hn, logits + q * 4 * width, hidden, width);
+}
+
+// The chosen component's `used` parameters per row, bias included: dot products of the
+// row's hidden state (taken out of h (H, width) into a contiguous row) with that
+// component's weights, w (M, 5, H), b (M, 5) -> param (5, width).
+__attribute__((noinline)) void chosen_params(const float* __restrict h, const float* __restrict pick,
+                                             const float* __restrict w, const float* __restrict b, int64_t hidden,
+                                             int64_t width, int64_t rows, int64_t used, float* __restrict row,
+                                             float* __restrict param) {
+  const int64_t full = hidden / kLanes * kLanes;
+  for (int64_t r = 0; r < rows; ++r) {
+    for (int64_t j = 0; j < hidden; ++j) row[j] = h[j * width + r];
+    const int64_t k = static_cast<int64_t>(pick[r]);
+    for (int64_t p = 0; p < used; ++p) {
+      const float* __restrict wp = w + (k * 5 + p) * hidden;
+      vf acc = {};
+      for (int64_t j = 0; j < full; j += kLanes) acc = vfma(vload(wp + j), vload(row + j), acc);
+      float sum = b[k * 5 + p];
+      for (int64_t i = 0; i < kLanes; ++i) sum += acc[i];
+      for (int64_t j = full; j < hidden; ++j) sum = std::fma(wp[j], row[j], sum);
+      param[p * width + r] = sum;
+    }
+  }
+}
+
 // One node type's decoder: its weights, and the inputs of all its rows (R), which `run`
 // decodes a part at a time. Each part's constant gates and initial state are gathered
 // from per-node and per-latent parts (x and z projected once per call, not per row):
@@ -289,51 +453,110 @@ struct Decoder {
   bool mode, bfloat16;
   float lo, hi, limit;
   at::Tensor gx, gz, hx, hz, node, latent, action0, uniform, normal;  // contiguous
-  at::Tensor w_hidden, w_action, w_head, bias, w_hidden_pairs, w_head_pairs;
+  at::Tensor w_hidden, w_action, w_head, bias, w_hidden_pairs, w_head_pairs;  // bfloat16's
+  at::Tensor w_gates, w_gate_action, w_logits, w_chosen, b_chosen;  // float32's, packed
   at::Tensor out;  // (S, 2, R)
 
-  // Rows [begin, end) into `out`. The state is at least `min_width` wide (MKL's products
-  // of fewer columns round otherwise) and, in bfloat16, a multiple of 16 wide (the
-  // kernel's vectors); the extra columns start at zero and are never read out.
-  void run(int64_t begin, int64_t end) const {
+  void run(int64_t begin, int64_t end) const { bfloat16 ? run_products(begin, end) : run_fused(begin, end); }
+
+  // The rows' constant gates (4H, width), unit-major (unit, gate) for the fused loop or
+  // gate-major for bfloat16's, and initial state (H, width), from their node's and latent
+  // value's parts; columns past the rows stay zero.
+  void start(int64_t first, int64_t rows, int64_t width, bool unit_major, float* constant, float* h0) const {
+    const int64_t* nodes = node.data_ptr<int64_t>() + first;
+    const int64_t* lat = latent.data_ptr<int64_t>() + first;
+    const int64_t nx = gx.size(1), nz = gz.size(1);
+    const float *gxp = gx.data_ptr<float>(), *gzp = gz.data_ptr<float>();
+    const float *hxp = hx.data_ptr<float>(), *hzp = hz.data_ptr<float>();
+    // Along the rows, feature by feature: contiguous writes, reads from one feature's few
+    // node and latent columns.
+    for (int64_t g = 0; g < 4 * hidden; ++g) {
+      const float *x = gxp + g * nx, *z = gzp + g * nz;
+      const int64_t at_row = unit_major ? (g % hidden) * 4 + g / hidden : g;
+      float* out = constant + at_row * width;
+      for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
+    }
+    for (int64_t g = 0; g < hidden; ++g) {
+      const float *x = hxp + g * nx, *z = hzp + g * nz;
+      float* out = h0 + g * width;
+      for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
+    }
+  }
+
+  void start_action(int64_t first, int64_t rows, int64_t width, float* action) const {
+    const float* act = action0.data_ptr<float>();
+    for (int64_t r = 0; r < rows; ++r) {
+      action[r] = act[first + r];
+      action[width + r] = act[total + first + r];
+    }
+  }
+
+  // float32: rows [begin, end) in groups of up to kGroup vectors (4 vectors left go as
+  // 2 + 2, not 3 + 1: a group of one keeps too few sums in flight), each over the whole
+  // horizon (see `group_step`).
+  void run_fused(int64_t begin, int64_t end) const {
+    const int64_t vectors = (end - begin + kLanes - 1) / kLanes, quads = (m + 3) / 4;
+    const int64_t most = kGroup * kLanes;
+    // One 64-byte aligned workspace (torch's allocator), each buffer at a multiple of 64
+    // bytes in it: an unaligned vector load that crosses a cache line costs two.
+    const int64_t sizes[9] = {4 * hidden * most, hidden * most,      hidden * most, hidden * most, 2 * most,
+                              4 * quads * most,  (kChooseScratchRows + m) * most, 5 * most,      hidden};
+    int64_t offsets[9], used_floats = 0;
+    for (int i = 0; i < 9; ++i) offsets[i] = used_floats, used_floats += (sizes[i] + 15) / 16 * 16;
+    at::Tensor workspace = at::empty({used_floats}, gx.options());
+    float* base = workspace.data_ptr<float>();
+    const auto buffer = [&](int i) { return std::span<float>(base + offsets[i], sizes[i]); };
+    const auto constant = buffer(0), h = buffer(1), hn = buffer(2), c = buffer(3), action = buffer(4);
+    const auto logits = buffer(5), scratch = buffer(6), param = buffer(7), row = buffer(8);
+    const float *wg = w_gates.data_ptr<float>(), *wa = w_gate_action.data_ptr<float>();
+    const float *wl = w_logits.data_ptr<float>(), *wc = w_chosen.data_ptr<float>();
+    const float *bc = b_chosen.data_ptr<float>(), *bp = bias.data_ptr<float>();
+    const float* up = uniform.data_ptr<float>();
+    const float* np_ = normal.data_ptr<float>();
+    float* op = out.data_ptr<float>();
+    const int64_t used = mode ? 2 : 5;  // the means; and the scales and the correlation
+    for (int64_t v0 = 0; v0 < vectors;) {
+      const int64_t left = vectors - v0;
+      const int64_t rv = left == kGroup + 1 ? 2 : std::min(left, kGroup);
+      const int64_t first = begin + v0 * kLanes, rows = std::min(end - first, rv * kLanes), width = rv * kLanes;
+      std::fill(constant.begin(), constant.end(), 0.0f);
+      std::fill(h.begin(), h.end(), 0.0f);
+      std::fill(c.begin(), c.end(), 0.0f);
+      std::fill(action.begin(), action.end(), 0.0f);
+      start(first, rows, width, true, constant.data(), h.data());
+      start_action(first, rows, width, action.data());
+      float *hp = h.data(), *hnp = hn.data();
+      for (int64_t s = 0; s < steps; ++s) {
+        const auto step = rv == 3 ? group_step<3> : rv == 2 ? group_step<2> : group_step<1>;
+        step(wg, wa, constant.data(), hp, action.data(), c.data(), hnp, wl, logits.data(), hidden, quads, width);
+        choose(logits.data(), bp, m, width, rows, mode, up + s * total + first, scratch.data());
+        chosen_params(hnp, scratch.data() + width, wc, bc, hidden, width, rows, used, row.data(), param.data());
+        draw(param.data(), width, rows, mode, np_ + s * 2 * total + first, total, lo, hi, limit, action.data(),
+             op + s * 2 * total + first);
+        std::swap(hp, hnp);
+      }
+      v0 += rv;
+    }
+  }
+
+  // bfloat16: rows [begin, end) as one part, step by step: both products in this file's
+  // kernel, the cell (`lstm_cell`), then the chosen component's parameters picked from
+  // the head's full product. The state is at least `min_width` wide and a multiple of 16
+  // (the kernel's vectors); the extra columns start at zero and are never read out.
+  void run_products(int64_t begin, int64_t end) const {
+#if NHUMAN_BF16
     const int64_t rows = end - begin;
-    int64_t width = std::max(rows, min_width);
-    if (bfloat16) width = (width + 15) / 16 * 16;
+    const int64_t width = (std::max(rows, min_width) + 15) / 16 * 16;
     const auto options = gx.options();
     at::Tensor gc = at::zeros({4 * hidden, width}, options);
     at::Tensor h = at::zeros({hidden, width}, options);
     at::Tensor action = at::zeros({2, width}, options);
-    {
-      const int64_t* nodes = node.data_ptr<int64_t>() + begin;
-      const int64_t* lat = latent.data_ptr<int64_t>() + begin;
-      const int64_t nx = gx.size(1), nz = gz.size(1);
-      const float *gxp = gx.data_ptr<float>(), *gzp = gz.data_ptr<float>();
-      const float *hxp = hx.data_ptr<float>(), *hzp = hz.data_ptr<float>();
-      float *gcp = gc.data_ptr<float>(), *h0p = h.data_ptr<float>(), *a0p = action.data_ptr<float>();
-      const float* act = action0.data_ptr<float>();
-      // Along the rows, feature by feature: contiguous writes, reads from one feature's
-      // few node and latent columns.
-      for (int64_t g = 0; g < 4 * hidden; ++g) {
-        const float *x = gxp + g * nx, *z = gzp + g * nz;
-        float* out = gcp + g * width;
-        for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
-      }
-      for (int64_t g = 0; g < hidden; ++g) {
-        const float *x = hxp + g * nx, *z = hzp + g * nz;
-        float* out = h0p + g * width;
-        for (int64_t r = 0; r < rows; ++r) out[r] = x[nodes[r]] + z[lat[r]];
-      }
-      for (int64_t r = 0; r < rows; ++r) {
-        a0p[r] = act[begin + r];
-        a0p[width + r] = act[total + begin + r];
-      }
-    }
+    start(begin, rows, width, false, gc.data_ptr<float>(), h.data_ptr<float>());
+    start_action(begin, rows, width, action.data_ptr<float>());
     at::Tensor c = at::zeros({hidden, width}, options);
     at::Tensor gates = at::empty({4 * hidden, width}, options);
     at::Tensor raw = at::empty({6 * m, width}, options);
-    at::Tensor h_pairs;
-    if (bfloat16) h_pairs = at::empty({hidden / 2, width}, options.dtype(at::kInt));
-
+    at::Tensor h_pairs = at::empty({hidden / 2, width}, options.dtype(at::kInt));
     float* hp = h.data_ptr<float>();
     float* ap = action.data_ptr<float>();
     float* cp = c.data_ptr<float>();
@@ -345,27 +568,36 @@ struct Decoder {
     const float* up = uniform.data_ptr<float>() + begin;
     const float* np_ = normal.data_ptr<float>() + begin;
     float* op = out.data_ptr<float>() + begin;
-    std::vector<float> scratch(static_cast<size_t>((kSampleScratchRows + m) * width));
-
-#if NHUMAN_BF16
+    std::vector<float> scratch(static_cast<size_t>((kChooseScratchRows + m) * width)), param(5 * width);
+    const int64_t used = mode ? 2 : 5;
     const auto pairs = [&] { bf16_pairs(hp, h_pairs.data_ptr<int32_t>(), hidden, width); };
-    const auto bf16_product = [&](const at::Tensor& w, at::Tensor& result) {
+    const auto product = [&](const at::Tensor& w, at::Tensor& result) {
       bf16_mm(w.data_ptr<int32_t>(), h_pairs.data_ptr<int32_t>(), result.data_ptr<float>(), w.size(0), hidden / 2,
               width);
     };
-#else
-    const auto pairs = [] {};
-    const auto bf16_product = [](const at::Tensor&, at::Tensor&) {};
-#endif
-    if (bfloat16) pairs();
+    pairs();
     for (int64_t s = 0; s < steps; ++s) {
-      bfloat16 ? bf16_product(w_hidden_pairs, gates) : (void)at::mm_out(gates, w_hidden, h);
+      product(w_hidden_pairs, gates);
       lstm_cell(gp, kp, wap, ap, cp, hp, hidden, width);
-      if (bfloat16) pairs();
-      bfloat16 ? bf16_product(w_head_pairs, raw) : (void)at::mm_out(raw, w_head, h);
-      sample_step(rp, bp, m, width, rows, mode, up + s * total, np_ + s * 2 * total, total, lo, hi, limit, scratch.data(),
-                  ap, op + s * 2 * total);
+      pairs();
+      product(w_head_pairs, raw);
+      choose(rp, bp, m, width, rows, mode, up + s * total, scratch.data());
+      const float* pick = scratch.data() + width;
+      for (int64_t p = 0; p < used; ++p) {  // the chosen component's, by selection over the M
+        float* __restrict chosen = param.data() + p * width;
+        for (int64_t r = 0; r < rows; ++r) chosen[r] = 0.0f;
+        for (int64_t k = 0; k < m; ++k) {
+          const float* __restrict v = rp + ((p + 1) * m + k) * width;
+          const float b = bp[(p + 1) * m + k], index = static_cast<float>(k);
+          for (int64_t r = 0; r < rows; ++r) chosen[r] = pick[r] == index ? v[r] + b : chosen[r];
+        }
+      }
+      draw(param.data(), width, rows, mode, np_ + s * 2 * total, total, lo, hi, limit, ap, op + s * 2 * total);
     }
+#else
+    (void)begin, (void)end;
+    TORCH_CHECK(false, "decode: bfloat16 needs a CPU with AVX-512 BF16");
+#endif
   }
 };
 
@@ -422,6 +654,17 @@ Decoder make_decoder(const char* op, const at::Tensor& gx, const at::Tensor& gz,
   if (bfloat16) {  // both weights as pairs along their hidden dimension (round to nearest even)
     d.w_hidden_pairs = d.w_hidden.to(at::kBFloat16).contiguous().view(at::kInt);
     d.w_head_pairs = d.w_head.to(at::kBFloat16).contiguous().view(at::kInt);
+  } else {  // the fused loop's layouts (see `group_step` and `chosen_params`)
+    // (4, H units, H) -> (units, H, 4): a unit's four gates' weights side by side along k.
+    d.w_gates = d.w_hidden.view({4, hidden, hidden}).permute({1, 2, 0}).contiguous();
+    d.w_gate_action = d.w_action.view({4, hidden, 2}).permute({1, 0, 2}).contiguous();  // (units, 4, 2)
+    const int64_t quads = (m + 3) / 4;
+    at::Tensor logits = at::zeros({4 * quads, hidden}, d.w_head.options());  // rows past M stay zero
+    logits.narrow(0, 0, m).copy_(d.w_head.narrow(0, 0, m));
+    d.w_logits = logits.view({quads, 4, hidden}).permute({0, 2, 1}).contiguous();  // (quads, H, 4)
+    // The parameters (mean x, mean y, log sigma x, log sigma y, correlation) x M -> (M, 5, H).
+    d.w_chosen = d.w_head.narrow(0, m, 5 * m).view({5, m, hidden}).permute({1, 0, 2}).contiguous();
+    d.b_chosen = d.bias.narrow(0, m, 5 * m).view({5, m}).t().contiguous();  // (M, 5)
   }
   d.out = at::empty({steps, 2, total}, gx.options());
   return d;
