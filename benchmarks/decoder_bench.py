@@ -251,15 +251,15 @@ def write_markdown(s: dict) -> None:
         "",
         "In the TorchScript loop the rest of the decoder is the LSTM gates and the mixture sampling, "
         "about 30 small elementwise operations per step, each a separate pass over memory with its "
-        "own dispatch. The C++ loop (the service's default, `NHUMAN_DECODER=auto`) does them in a few "
-        f"passes per step, all along the rows (vectorized: {', '.join(m['isa']) or 'SSE'} here): one over "
-        "the gates that also adds the constant input and the previous action's part, so the recurrent "
-        "product's depth is "
-        "128 rather than 130, and a handful (`sample_step`) that pick the component, draw the Gaussian "
-        "and cap the speed. The "
-        "two products per step stay MKL's in float32; with `NHUMAN_PRECISION=bfloat16` (the service's "
-        "`auto` on CPUs with AVX-512 BF16) they run in the library's own kernel on the BF16 dot-product "
-        "instruction, bfloat16 weights and state with float32 sums "
+        "own dispatch. The C++ loop (the service's default, `NHUMAN_DECODER=auto`) takes, in float32, a "
+        "few dozen rows at a time through the whole horizon with their state in cache: each step's gates "
+        f"are dot products accumulated in vector registers ({', '.join(m['isa']) or 'SSE'} here) and put "
+        "straight through the cell, which also adds the constant input and the previous action's part "
+        "(so the recurrent product's depth is 128 rather than 130), and of the mixture head it computes "
+        "only the 16 logits and the chosen component's 5 parameters (2 for `most_likely`), not all 96 "
+        "outputs: fewer FLOPs than the products above. With `NHUMAN_PRECISION=bfloat16` (the service's "
+        "`auto` on CPUs with AVX-512 BF16) the two products per step run in the library's own kernel on "
+        "the BF16 dot-product instruction, bfloat16 weights and state with float32 sums "
         + (
             "(the bfloat16 column, A/B timed interleaved against the float32 one)."
             if f["native_bf16_decoder_ms_one_core"] is not None
@@ -270,10 +270,11 @@ def write_markdown(s: dict) -> None:
         "## Narrow calls padded to 16 rows (one sample per person)",
         "",
         "MKL's float32 matmul takes a slow path for 2 to 15 columns (a 512x130 by 130x10 product "
-        "takes about 3x as long as by 130x16). Decoder calls of 2 to 15 rows are therefore padded to 16. "
-        "The C++ loop pads one-row calls too, at a cost (the 1-agent row): MKL's one-column path rounds "
-        "otherwise than the wide one, and the padding keeps a lone agent's answer bit-identical alone or "
-        "batched.",
+        "takes about 3x as long as by 130x16). The TorchScript loop's calls of 2 to 15 rows are therefore "
+        "padded to 16. The C++ code pads one-row calls too, but only for the products before its loop "
+        "(the decoder's start and the prior), where MKL's one-column path rounds otherwise than the wide "
+        "one: the padding keeps a lone agent's answer bit-identical alone or batched. Its own loop "
+        "computes each row alone at any width.",
         "",
         "| agents | TorchScript loop: padded ms | unpadded ms | speed-up | C++ loop: padded ms | unpadded ms "
         "| speed-up |",
@@ -291,10 +292,10 @@ def write_markdown(s: dict) -> None:
         "A call's samples are decoded in parts of at most 256, taken by the 2 threads from a shared "
         "counter (the C++ loop, measured here, does it in one call per node type, on its own threads "
         "without the GIL; the TorchScript loop's parts are split in Python threads). One part per "
-        "thread works on over 1 MB per step for large calls, more than the L2 cache. The parts made "
-        "the TorchScript loop 10-45% faster on batches of 5-10 scenes (its ~30 operations per step "
-        "each make a temporary the size of the part); the speed-up column says what they buy the C++ "
-        "loop. They also bound the decoder's working memory, whatever the call's size.",
+        "thread works on over 1 MB per step for large calls in the TorchScript loop, more than the L2 "
+        "cache (the C++ float32 loop works on a few dozen rows at a time in any part); the speed-up "
+        "column says what the parts buy the C++ loop. They also share the work evenly between the "
+        "threads and bound the TorchScript loop's working memory, whatever the call's size.",
         "",
         "| scenes | samples | ms per scene, parts of <= 256 | ms per scene, one part per thread | speed-up |",
         "|---:|---:|---:|---:|---:|",

@@ -10,9 +10,9 @@ of the samples (the service's default: one torch thread, the decoder's samples i
 threads). Scenes: the standard one (10 people + a robot with one plan, 20 samples, horizon
 12) and 75 people (20 samples). Each backend is timed through `ScenePredictor.predict` (the
 whole call: graph, noise, encoders, decoder, unpacking) on the shipped default model, in
-blocks that take turns; the AOTInductor decoder from a .pt2 compiled from it in the run.
-Goals (float32, what serves by default): the standard scene within 1.5x of its floor,
-75 agents within 2x.
+blocks that take turns; the AOTInductor decoder from a .pt2 compiled from it in the run,
+timed the same way in a process of its own (with its own floor). Goals (float32, the C++
+decoder): the standard scene within 1.5x of its floor, 75 agents within 2x.
 
 Writes benchmarks/results/<cpu family>/floor.{json,md}.
 """
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -93,18 +94,20 @@ def products(rows: int, hidden: int, components: int, steps: int, threads: int, 
 
 
 def backends(artifact: Path, pt2: Path | None) -> dict[str, ScenePredictor]:
-    """The decoders this CPU can run, each with the service's 2 decoder threads; the
-    AOTInductor one (a .pt2 of the same model) also on 1, as its calls hold the GIL."""
-    kinds = [("TorchScript decoder, float32", artifact, "torchscript", "float32", 2)]
-    if native.available():
-        kinds.insert(0, ("C++ decoder, float32", artifact, "native", "float32", 2))
-        if cpu_has_bfloat16() and native.bfloat16_available():
-            kinds.insert(1, ("C++ decoder, bfloat16", artifact, "native", "bfloat16", 2))
+    """The decoders this CPU can run, each with the service's 2 decoder threads; with a
+    .pt2 (of the same model), only its AOTInductor decoder, also on 1 thread, as its calls
+    hold the GIL."""
     if pt2 is not None:
-        kinds += [
+        kinds = [
             ("AOTInductor decoder, float32", pt2, "compiled", "float32", 2),
             ("AOTInductor decoder, float32, 1 decoder thread", pt2, "compiled", "float32", 1),
         ]
+    else:
+        kinds = [("TorchScript decoder, float32", artifact, "torchscript", "float32", 2)]
+        if native.available():
+            kinds.insert(0, ("C++ decoder, float32", artifact, "native", "float32", 2))
+            if cpu_has_bfloat16() and native.bfloat16_available():
+                kinds.insert(1, ("C++ decoder, bfloat16", artifact, "native", "bfloat16", 2))
     out = {}
     for name, path, decoder, precision, threads in kinds:
         out[name] = load(path, decoder=decoder, precision=precision)
@@ -127,26 +130,10 @@ def time_blocks(calls_of: dict[str, Callable[[], object]], calls: int, rounds: i
     return {n: {"p50_ms": float(np.median(v)), "p90_ms": float(np.percentile(v, 90))} for n, v in ms.items()}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--calls", type=int, default=200, help="timed calls per backend and scene")
-    parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
-    parser.add_argument("--quick", action="store_true", help="a few calls, nothing written (a smoke test)")
-    parser.add_argument("--no-compiled", action="store_true", help="skip the AOTInductor decoder (its compile)")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    artifact = args.model or default_model_path()
-    with tempfile.TemporaryDirectory() as tmp:
-        pt2 = None
-        if not args.no_compiled:
-            pt2 = Path(tmp) / "model.pt2"
-            compile_artifact(artifact, pt2)
-        predictors = backends(artifact, pt2)
+def measure(predictors: dict[str, ScenePredictor], calls: int) -> list[dict]:
+    """Per scene: the floor, and each predictor's p50 and p90 against it."""
     config = next(iter(predictors.values())).config
     hidden, components, steps = config.decoder_hidden, config.mixture_components, config.horizon
-    calls = 12 if args.quick else args.calls
-    info = machine.describe()
-    print(machine.line(info))
     scenes = []
     pool = ThreadPoolExecutor(1)
     for label, agents in SCENES.items():
@@ -161,6 +148,7 @@ def main() -> None:
         timed = time_blocks(calls_of, calls)
         one, floor = timed.pop(FLOOR_ONE), timed.pop(FLOOR)
         for t in timed.values():
+            t["floor_ms"] = floor["p50_ms"]
             t["x_floor"] = t["p50_ms"] / floor["p50_ms"]
         scenes.append(
             {
@@ -176,12 +164,46 @@ def main() -> None:
                 "backends": timed,
             }
         )
-        for name, t in timed.items():
+    return scenes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=200, help="timed calls per backend and scene")
+    parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
+    parser.add_argument("--quick", action="store_true", help="a few calls, nothing written (a smoke test)")
+    parser.add_argument("--no-compiled", action="store_true", help="skip the AOTInductor decoder (its compile)")
+    parser.add_argument("--compiled-only", nargs=2, type=Path, metavar=("PT2", "OUT"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    artifact = args.model or default_model_path()
+    calls = 12 if args.quick else args.calls
+    if args.compiled_only:  # the child process below
+        pt2, out = args.compiled_only
+        out.write_text(json.dumps(measure(backends(artifact, pt2), calls)))
+        return
+    info = machine.describe()
+    print(machine.line(info))
+    scenes = measure(backends(artifact, None), calls)
+    if not args.no_compiled:
+        # The AOTInductor code runs in a process of its own, against its own floor: its
+        # OpenMP runtime, once started, slows everything else in its process.
+        with tempfile.TemporaryDirectory() as tmp:
+            pt2, out = Path(tmp) / "model.pt2", Path(tmp) / "compiled.json"
+            compile_artifact(artifact, pt2)
+            command = [sys.executable, __file__, "--calls", str(calls), "--compiled-only", str(pt2), str(out)]
+            if args.model:
+                command += ["--model", str(args.model)]
+            subprocess.run(command, check=True)
+            for scene, compiled in zip(scenes, json.loads(out.read_text()), strict=True):
+                scene["backends"].update(compiled["backends"])
+    for sc in scenes:
+        for name, t in sc["backends"].items():
             print(
-                f"{label:>22} {name:>30}: p50 {t['p50_ms']:7.2f} ms = {t['x_floor']:.2f} x floor "
-                f"({floor['p50_ms']:.2f} ms)"
+                f"{sc['scene']:>22} {name:>30}: p50 {t['p50_ms']:7.2f} ms = {t['x_floor']:.2f} x floor "
+                f"({t['floor_ms']:.2f} ms)"
             )
-    default = "C++ decoder, float32" if "C++ decoder, float32" in predictors else "TorchScript decoder, float32"
+    default = "C++ decoder, float32" if native.available() else "TorchScript decoder, float32"
     summary = {"machine": info, "calls": calls, "model": artifact.name, "default": default, "scenes": scenes}
     if not args.quick:
         (RESULTS / "floor.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -196,7 +218,8 @@ def write_markdown(s: dict) -> None:
         "(the service's default). Floor = the FLOPs of the decoder's matrix products (recurrent and "
         "mixture-head product, every step and sample) divided by this CPU's float32 rate at those "
         "shapes on two threads, measured in the same run. p50 of the whole "
-        f"`ScenePredictor.predict` call, {s['calls']} calls per backend and scene in blocks that take turns.",
+        f"`ScenePredictor.predict` call, {s['calls']} calls per backend and scene in blocks that take turns; "
+        "the AOTInductor decoder in a process of its own, against the floor measured there.",
         "",
         "| scene | decoder MFLOP | GFLOP/s, 1 thread | GFLOP/s, 2 threads | floor ms | backend | p50 ms | "
         "p90 ms | x floor | goal |",
@@ -208,7 +231,7 @@ def write_markdown(s: dict) -> None:
             goal = f"<= {sc['goal_x_floor']:g}x: {met}" if name == s["default"] else "-"
             lines.append(
                 f"| {sc['scene']} | {sc['decoder_mflop']:.0f} | {sc['gflops_one_thread']:.0f} | "
-                f"{sc['gflops_two_threads']:.0f} | {sc['floor_ms']:.2f} | {name} | {t['p50_ms']:.2f} | "
+                f"{sc['gflops_two_threads']:.0f} | {t['floor_ms']:.2f} | {name} | {t['p50_ms']:.2f} | "
                 f"{t['p90_ms']:.2f} | {t['x_floor']:.2f} | {goal} |"
             )
     lines.append("")

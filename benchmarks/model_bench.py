@@ -378,8 +378,10 @@ def write_markdown(s: dict) -> None:
         "",
         "The C++ code (model/native/, `NHUMAN_DECODER`) reads the TorchScript network's weights. It "
         "runs the encoders' masked LSTMs (history, edges, edge influence) row by row in one call "
-        "each instead of ~15 small operations per step, and fuses the ~30 small operations of each "
-        "decoder step into two passes; its answers are the TorchScript code's to float rounding "
+        "each instead of ~15 small operations per step, and the decoder's loop in one fused loop per "
+        "few dozen samples (in float32: the gates in vector registers through the cell, and only the "
+        "mixture head's logits and the chosen component's parameters); its answers are the TorchScript "
+        "code's to float rounding "
         "(tests/test_native_decoder.py). Where no C++ compiler is, the artifact alone serves with "
         "its own code.",
         "",
