@@ -186,8 +186,8 @@ def main() -> None:
     print(machine.line(info))
     scenes = measure(backends(artifact, None), calls)
     if not args.no_compiled:
-        # The AOTInductor code runs in a process of its own, against its own floor: its
-        # OpenMP runtime, once started, slows everything else in its process.
+        # The AOTInductor code runs in a process of its own, against its own floor: in the
+        # same process the other backends ran slower once it had run (cause not pinned down).
         with tempfile.TemporaryDirectory() as tmp:
             pt2, out = Path(tmp) / "model.pt2", Path(tmp) / "compiled.json"
             compile_artifact(artifact, pt2)
