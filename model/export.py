@@ -123,6 +123,7 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
         precision=precision,
         decoder=decoder,
         compiled=fast,
+        frozen_weights=True,
     )
 
 

@@ -101,8 +101,12 @@ class ScenePredictor:
         decoder_threads: int = 1,
         decoder: str = "auto",
         compiled=None,
+        frozen_weights: bool = False,
     ) -> None:
+        """``frozen_weights``: the network's weights never change (a loaded artifact), so the
+        C++ code reads them once, not on every call (an eager network in training: False)."""
         self.network = network
+        self._frozen_weights = frozen_weights
         self._compiled = compiled  # a model.compiled.CompiledDecoder (a .pt2 artifact's), or None
         self._use_compiled = False
         self.config = config
@@ -142,7 +146,7 @@ class ScenePredictor:
             decoder == "auto" and can_native and (native.bfloat16_available() if bfloat16 else native.available())
         )
         # May raise: nothing is set yet.
-        fast = NativeDecoder(self.network, bfloat16=bfloat16) if wanted else None
+        fast = NativeDecoder(self.network, bfloat16=bfloat16, frozen=self._frozen_weights) if wanted else None
         self._decoder_wanted = decoder
         self.precision = precision
         for node_model in self.network.node_models.children():

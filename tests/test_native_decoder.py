@@ -74,8 +74,8 @@ def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
     reference, fast = both_decoders(scripted)
     calls = counted(fast)
     encodes: list[int] = []
-    encode = fast._native.encode
-    fast._native.encode = lambda *a: encodes.append(a[0].shape[0]) or encode(*a)
+    encode = fast._native._encode  # (weights, *inputs)
+    fast._native._encode = lambda w, *a: encodes.append(a[0].shape[0]) or encode(w, *a)
     kinds = ("PEDESTRIAN", "BIKE")
     requests = [
         Request(crowd(9, kinds=kinds, plans=2), num_samples=23, seed=5),

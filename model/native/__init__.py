@@ -33,11 +33,13 @@ import os
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
-from model.network import decoder_start_parts, edge_inputs, expected_future, mode_rows, pool_edges
+from model.network import edge_inputs, expected_future, mode_rows, pool_edges
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +157,7 @@ class NativeDecoder:
     sums) in the library's own kernel; everything else stays float32. Needs AVX-512 BF16
     (`bfloat16_available`)."""
 
-    def __init__(self, network: torch.nn.Module, *, bfloat16: bool = False) -> None:
+    def __init__(self, network: torch.nn.Module, *, bfloat16: bool = False, frozen: bool = False) -> None:
         reason = unavailable_reason()
         if reason is not None:
             raise RuntimeError(f"native decoder: {reason}")
@@ -164,6 +166,15 @@ class NativeDecoder:
         self.network = network
         self.node_models = list(network.node_models.children())
         self.bfloat16 = bfloat16
+        # frozen: the weights never change (a loaded artifact), so what the calls read of
+        # them is read once; else on every call, as they are then (a network in training).
+        self._frozen = _read_weights(network, self.node_models) if frozen else None
+
+    def _weights(self, decoder: bool = False) -> _Weights:
+        """The weights (frozen, or read now; the decoder's products only if asked for)."""
+        if self._frozen is not None:
+            return self._frozen
+        return _read_weights(self.network, self.node_models, decoder=decoder)
 
     @torch.inference_mode()
     def decode_samples(
@@ -191,9 +202,10 @@ class NativeDecoder:
         component's mean at each step, for every latent value or the most probable one)
         on up to ``threads`` threads -> positions (B, S, 2), latent (B,)."""
         net = self.network
-        x = self.encode(*inputs)
+        w = self._weights()
+        x = self._encode(w, *inputs)
         row_type = inputs[5]
-        logits = self._prior_logits(x, row_type)
+        logits = self._prior_logits(x, row_type, w)
         latent = (logits.argmax(dim=-1) * net.latent_digits).sum(dim=-1)
         expected = net.expected_most_likely
         rows, values = mode_rows(x.shape[0], net.latent_onehots.shape[0], latent, expected)
@@ -220,20 +232,21 @@ class NativeDecoder:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The network's `sample_latent`: the encoders, then z ~ p(z|x) by Gumbel-max ->
         x (B, X), latent (R,), start action (R, 2)."""
-        net = self.network
-        x = self.encode(*inputs)
-        log_p = torch.log_softmax(self._prior_logits(x, inputs[5]), dim=-1)  # (B, N_K, K_z)
+        w = self._weights()
+        x = self._encode(w, *inputs)
+        log_p = torch.log_softmax(self._prior_logits(x, inputs[5], w), dim=-1)  # (B, N_K, K_z)
         digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
-        return x, (digits * net.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
+        return x, (digits * w.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
 
-    def _prior_logits(self, x: torch.Tensor, row_type: torch.Tensor) -> torch.Tensor:
+    def _prior_logits(self, x: torch.Tensor, row_type: torch.Tensor, w: _Weights | None = None) -> torch.Tensor:
         """The network's `prior_logits`, each type's rows padded to 16 or more (the last one
         repeated) so that MKL's narrow path, which rounds otherwise, is never taken."""
+        w = w or self._weights()
         parts: list[torch.Tensor] = []
-        for node_model, (start, n) in zip(self.node_models, self.network._spans(row_type), strict=True):
+        for node, (start, n) in zip(w.nodes, w.spans(row_type), strict=True):
             if n > 0:
-                (rows,) = _widened(x[start : start + n], width=self.network.min_decoder_rows)
-                parts.append(node_model.prior_logits(rows)[:n])
+                (rows,) = _widened(x[start : start + n], width=w.min_decoder_rows)
+                parts.append(node.prior_logits(rows)[:n])
         return torch.cat(parts, dim=0)
 
     @torch.inference_mode()
@@ -251,20 +264,33 @@ class NativeDecoder:
         """The network's `encode` with its masked LSTMs (`model.network.TypedLSTM`: history,
         edge and edge-influence encoders) in C++ -> x (B, X). The network's own code for the
         plan encoder (one oneDNN call) and everything else."""
-        net = self.network
-        scale = net.state_scale
+        return self._encode(
+            self._weights(), history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask
+        )
+
+    def _encode(
+        self,
+        w: _Weights,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        neighbors: torch.Tensor,
+        neighbor_count: torch.Tensor,
+        edge_mask: torch.Tensor,
+        row_type: torch.Tensor,
+        plan: torch.Tensor,
+        plan_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        scale = w.state_scale
         history_s, neighbors_s = history / scale, neighbors / scale
         parts: list[torch.Tensor] = []
-        for node_model, (start, n) in zip(self.node_models, net._spans(row_type), strict=True):
+        for node, (start, n) in zip(w.nodes, w.spans(row_type), strict=True):
             if n == 0:
                 continue
             sl = slice(start, start + n)
-            own, _ = _lstm(node_model.history_encoder, history_s[sl].unsqueeze(0), history_mask[sl].unsqueeze(0))
-            edges = _edges(
-                node_model, history_s[sl], history_mask[sl], neighbors_s[sl], neighbor_count[sl], edge_mask[sl]
-            )
+            own, _ = _lstm(node.history, history_s[sl].unsqueeze(0), history_mask[sl].unsqueeze(0))
+            edges = _edges(node, history_s[sl], history_mask[sl], neighbors_s[sl], neighbor_count[sl], edge_mask[sl])
             parts.append(torch.cat([own[0], edges], dim=-1))
-        plan_code = net.encode_plan(plan / scale, plan_mask)
+        plan_code = w.encode_plan(plan / scale, plan_mask)
         return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
 
     def _decode(
@@ -283,9 +309,10 @@ class NativeDecoder:
 
         One call per node type (`nhuman::decode_rows`), which decodes the type's rows in parts
         of at most `MAX_PART_ROWS` on up to ``threads`` threads of its own, without the GIL.
-        The network's own spans, and its `decoder_start_parts` (the products of each type's
-        `_start`), once per call; the per-row gather of `_start` in C++. The weights are read
-        on every call: an eager network being trained is read as it is now.
+        The network's own spans, and the products of `model.network.decoder_start_parts`
+        (each type's `_start`), once per call; the per-row gather of `_start` in C++. The
+        weights are read on every call unless frozen: an eager network being trained is
+        read as it is now.
 
         A scene's answer does not depend on its batch company, bit for bit: every matrix
         product before the loop is at least 16 columns wide (the nodes and the prior are padded
@@ -295,46 +322,39 @@ class NativeDecoder:
         (`encode`, `_prior_logits`) work row by row or on 16 rows or more too.
         tests/test_service_load.py and tests/test_native_decoder.py pin it for both precisions.
         """
-        net = self.network
-        velocity_scale = net._velocity_scale()
+        w = self._weights(decoder=True)
+        velocity_scale = w.velocity_scale
         parts: list[torch.Tensor] = []
-        spans = zip(net._spans(row_type), net._spans(row_type[rows_of]), strict=True)
-        for node_model, ((start, _), (dstart, m)) in zip(self.node_models, spans, strict=True):
+        spans = zip(w.spans(row_type), w.spans(row_type[rows_of]), strict=True)
+        for node, ((start, _), (dstart, m)) in zip(w.nodes, spans, strict=True):
             if m == 0:
                 continue
+            d = node.decoder
             part = slice(dstart, dstart + m)
             rows = rows_of[part] - start
             # Only the nodes these rows come from (at least 16, see above).
             first, last = int(rows.min()), int(rows.max())
-            (nodes,) = _widened(x[start + first : start + last + 1], width=net.min_decoder_rows)
-            scale = node_model.gate_scale
-            gx, gz, hx, hz = decoder_start_parts(
-                node_model.decoder_input.weight * scale,
-                node_model.decoder_input.bias.unsqueeze(1) * scale,
-                node_model.decoder_init.weight,
-                node_model.decoder_init.bias.unsqueeze(1),
-                node_model.x_dim,
-                nodes,
-                net.latent_onehots,
-            )
-            head = node_model.mixture_head
+            (nodes,) = _widened(x[start + first : start + last + 1], width=w.min_decoder_rows)
+            # decoder_start_parts' products; the latent values' parts (gz, hz) are the weights'.
+            gx = torch.addmm(d.b_in, d.w_in[:, : d.x_dim], nodes.t())  # (4H, B)
+            hx = torch.addmm(d.b_init, d.w_init[:, : d.x_dim], nodes.t())  # (H, B)
             used, pieces = decoder_parts(m, threads)
             actions = torch.ops.nhuman.decode_rows(
                 gx,
-                gz,
+                d.gz,
                 hx,
-                hz,
+                d.hz,
                 rows - first,
                 latent[part],
                 start_action[part].t() / velocity_scale,
-                node_model.decoder_recurrent.weight * node_model.gate_scale,  # cell part doubled
-                head.weight,
-                head.bias.unsqueeze(1),
+                d.w_rec,
+                d.w_head,
+                d.b_head,
                 component_noise[part].t(),
                 gaussian_noise[part].permute(1, 2, 0),
-                node_model.log_sigma_min,
-                node_model.log_sigma_max,
-                node_model.max_speed / velocity_scale,
+                d.log_sigma_min,
+                d.log_sigma_max,
+                d.max_speed / velocity_scale,
                 mode,
                 self.bfloat16,
                 pieces,
@@ -372,13 +392,108 @@ def _widened(*tensors: torch.Tensor, width: int) -> tuple[torch.Tensor, ...]:
     return tuple(t[take] for t in tensors)
 
 
-def _lstm(module: torch.nn.Module, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A `model.network.TypedLSTM` (its weights as they are now) over x, mask, in C++."""
-    return torch.ops.nhuman.masked_lstm(x, mask, module.weight_ih, module.weight_hh, module.bias, module.gate_scale)
+class _DecoderWeights(NamedTuple):
+    """A node type's decoder as `decode_rows` takes it: the cell parts doubled."""
+
+    x_dim: int
+    w_in: torch.Tensor  # (4H, X + Z), and b_in (4H, 1): the decoder's input
+    b_in: torch.Tensor
+    w_init: torch.Tensor  # (H, X + Z), and b_init (H, 1): its initial state
+    b_init: torch.Tensor
+    gz: torch.Tensor  # (4H, Z) and (H, Z): the latent values' parts of both
+    hz: torch.Tensor
+    w_rec: torch.Tensor  # (4H, H + 2)
+    w_head: torch.Tensor  # (6M, H), and b_head (6M, 1)
+    b_head: torch.Tensor
+    log_sigma_min: float
+    log_sigma_max: float
+    max_speed: float
+
+
+class _Node(NamedTuple):
+    """What the C++ calls read of one node type: its LSTMs' weights as `masked_lstm` takes
+    them, its prior, its decoder (None where not read)."""
+
+    history: tuple[torch.Tensor, ...]
+    edges: tuple[torch.Tensor, ...]
+    influence_forward: tuple[torch.Tensor, ...]
+    influence_backward: tuple[torch.Tensor, ...]
+    edge_combine_mean: bool
+    edge_influence: str
+    prior_logits: Callable[[torch.Tensor], torch.Tensor]
+    decoder: _DecoderWeights | None
+
+
+class _Weights(NamedTuple):
+    nodes: list[_Node]
+    spans: Callable[[torch.Tensor], list[tuple[int, int]]]
+    encode_plan: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    state_scale: torch.Tensor
+    velocity_scale: float
+    min_decoder_rows: int
+    latent_digits: torch.Tensor
+
+
+def _lstm_weights(module: torch.nn.Module) -> tuple[torch.Tensor, ...]:
+    """A `model.network.TypedLSTM`'s weights, in `masked_lstm`'s order."""
+    return module.weight_ih, module.weight_hh, module.bias, module.gate_scale
+
+
+def _decoder_weights(nm: torch.nn.Module, onehots: torch.Tensor) -> _DecoderWeights:
+    scale, x_dim = nm.gate_scale, nm.x_dim
+    w_in, w_init = nm.decoder_input.weight * scale, nm.decoder_init.weight
+    return _DecoderWeights(
+        x_dim=x_dim,
+        w_in=w_in,
+        b_in=nm.decoder_input.bias.unsqueeze(1) * scale,
+        w_init=w_init,
+        b_init=nm.decoder_init.bias.unsqueeze(1),
+        gz=torch.mm(w_in[:, x_dim:], onehots.t()),
+        hz=torch.mm(w_init[:, x_dim:], onehots.t()),
+        w_rec=nm.decoder_recurrent.weight * scale,
+        w_head=nm.mixture_head.weight,
+        b_head=nm.mixture_head.bias.unsqueeze(1),
+        log_sigma_min=nm.log_sigma_min,
+        log_sigma_max=nm.log_sigma_max,
+        max_speed=nm.max_speed,
+    )
+
+
+def _read_weights(net: torch.nn.Module, node_models: list[torch.nn.Module], *, decoder: bool = True) -> _Weights:
+    """Everything the C++ calls read of the network, from its weights as they are now (the
+    decoders' only with ``decoder``)."""
+    onehots = net.latent_onehots if decoder else None
+    nodes = [
+        _Node(
+            history=_lstm_weights(nm.history_encoder),
+            edges=_lstm_weights(nm.edge_encoders),
+            influence_forward=_lstm_weights(nm.edge_influence_forward),
+            influence_backward=_lstm_weights(nm.edge_influence_backward),
+            edge_combine_mean=nm.edge_combine_mean,
+            edge_influence=nm.edge_influence,
+            prior_logits=nm.prior_logits,
+            decoder=_decoder_weights(nm, onehots) if decoder else None,
+        )
+        for nm in node_models
+    ]
+    return _Weights(
+        nodes=nodes,
+        spans=net._spans,
+        encode_plan=net.encode_plan,
+        state_scale=net.state_scale,
+        velocity_scale=net._velocity_scale(),
+        min_decoder_rows=net.min_decoder_rows,
+        latent_digits=net.latent_digits,
+    )
+
+
+def _lstm(weights: tuple[torch.Tensor, ...], x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A `model.network.TypedLSTM` (its `_lstm_weights`) over x, mask, in C++."""
+    return torch.ops.nhuman.masked_lstm(x, mask, *weights)
 
 
 def _edges(
-    node_model: torch.nn.Module,
+    node: _Node,
     history: torch.Tensor,
     history_mask: torch.Tensor,
     neighbors: torch.Tensor,
@@ -386,13 +501,13 @@ def _edges(
     edge_mask: torch.Tensor,
 ) -> torch.Tensor:
     """`model.network.NodeModel.encode_edges` with its LSTMs in C++: -> (B, edge influence dim)."""
-    edge_in, mask = edge_inputs(history, history_mask, neighbors, neighbor_count, node_model.edge_combine_mean)
-    encoded, _ = _lstm(node_model.edge_encoders, edge_in, mask)
+    edge_in, mask = edge_inputs(history, history_mask, neighbors, neighbor_count, node.edge_combine_mean)
+    encoded, _ = _lstm(node.edges, edge_in, mask)
     encoded = encoded.transpose(0, 1)  # (B, K, He)
-    if node_model.edge_influence != "bilstm":
-        return pool_edges(encoded, edge_mask, node_model.edge_influence == "max")
-    fh, fc = _lstm(node_model.edge_influence_forward, encoded.unsqueeze(0), edge_mask.unsqueeze(0))
-    bh, bc = _lstm(node_model.edge_influence_backward, encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
+    if node.edge_influence != "bilstm":
+        return pool_edges(encoded, edge_mask, node.edge_influence == "max")
+    fh, fc = _lstm(node.influence_forward, encoded.unsqueeze(0), edge_mask.unsqueeze(0))
+    bh, bc = _lstm(node.influence_backward, encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
     return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)
 
 
