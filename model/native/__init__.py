@@ -4,8 +4,8 @@ an optional accelerator for a loaded network.
 The TorchScript artifact stays self-contained and is always enough to serve. Where a C++
 compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
 install` and the Docker image do it ahead of time; otherwise the first load does, in about
-10 s) and `NativeDecoder` then runs the masked history, edge and edge-influence LSTMs row by
-row in one call each, and the decoder's loop: in float32 one fused loop per few dozen rows
+10 s) and `NativeDecoder` then runs the masked history, edge, edge-influence and plan LSTMs
+row by row in one call each, and the decoder's loop: in float32 one fused loop per few dozen rows
 that keeps their state in cache and computes only what sampling reads from the mixture head
 (the logits and the chosen component's parameters); in bfloat16, the library's own
 bfloat16 products with the cell and the sampling fused around them.
@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import torch
 
-from model.network import edge_inputs, expected_future, mode_rows, pool_edges
+from model.network import _gate_scale, edge_inputs, expected_future, mode_rows, pool_edges
 
 log = logging.getLogger(__name__)
 
@@ -262,8 +262,8 @@ class NativeDecoder:
         plan_mask: torch.Tensor,
     ) -> torch.Tensor:
         """The network's `encode` with its masked LSTMs (`model.network.TypedLSTM`: history,
-        edge and edge-influence encoders) in C++ -> x (B, X). The network's own code for the
-        plan encoder (one oneDNN call) and everything else."""
+        edge and edge-influence encoders, and the plan encoder's bidirectional LSTM) in C++
+        -> x (B, X). The network's own code for everything else."""
         return self._encode(
             self._weights(), history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask
         )
@@ -290,7 +290,7 @@ class NativeDecoder:
             own, _ = _lstm(node.history, history_s[sl].unsqueeze(0), history_mask[sl].unsqueeze(0))
             edges = _edges(node, history_s[sl], history_mask[sl], neighbors_s[sl], neighbor_count[sl], edge_mask[sl])
             parts.append(torch.cat([own[0], edges], dim=-1))
-        plan_code = w.encode_plan(plan / scale, plan_mask)
+        plan_code = _plan(w.plan, plan / scale, plan_mask)
         return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
 
     def _decode(
@@ -427,7 +427,7 @@ class _Node(NamedTuple):
 class _Weights(NamedTuple):
     nodes: list[_Node]
     spans: Callable[[torch.Tensor], list[tuple[int, int]]]
-    encode_plan: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+    plan: tuple[torch.Tensor, ...]  # the plan encoder's two directions as two `masked_lstm` groups
     state_scale: torch.Tensor
     velocity_scale: float
     min_decoder_rows: int
@@ -479,12 +479,40 @@ def _read_weights(net: torch.nn.Module, node_models: list[torch.nn.Module], *, d
     return _Weights(
         nodes=nodes,
         spans=net._spans,
-        encode_plan=net.encode_plan,
+        plan=_plan_weights(net.plan_encoder),
         state_scale=net.state_scale,
         velocity_scale=net._velocity_scale(),
         min_decoder_rows=net.min_decoder_rows,
         latent_digits=net.latent_digits,
     )
+
+
+def _plan_weights(lstm: torch.nn.Module) -> tuple[torch.Tensor, ...]:
+    """A bidirectional `nn.LSTM`'s weights as two `masked_lstm` groups (forward, backward):
+    its gates (i, f, g, o) in `masked_lstm`'s order (i, f, o, g), the cell part doubled."""
+    hidden = lstm.hidden_size
+    order = torch.cat(
+        [torch.arange(2 * hidden), torch.arange(3 * hidden, 4 * hidden), torch.arange(2 * hidden, 3 * hidden)]
+    )
+    directions = ("_l0", "_l0_reverse")
+    w_ih = torch.stack([getattr(lstm, "weight_ih" + d)[order].t() for d in directions])
+    w_hh = torch.stack([getattr(lstm, "weight_hh" + d)[order].t() for d in directions])
+    bias = torch.stack([(getattr(lstm, "bias_ih" + d) + getattr(lstm, "bias_hh" + d))[order] for d in directions])
+    return w_ih, w_hh, bias.unsqueeze(1), _gate_scale(hidden)
+
+
+def _plan(weights: tuple[torch.Tensor, ...], plan: torch.Tensor, plan_mask: torch.Tensor) -> torch.Tensor:
+    """The network's `encode_plan` (a bidirectional LSTM over the connected rows' plans) in
+    C++: the backward direction is a second group over the time-reversed plans -> (B, 2H)."""
+    hidden = weights[1].shape[1]
+    out = plan.new_zeros(plan.shape[0], 2 * hidden)
+    if plan.shape[1] == 0 or not bool(plan_mask.any()):
+        return out
+    idx = plan_mask.nonzero().squeeze(1)
+    rows = plan.index_select(0, idx)
+    x = torch.stack([rows, rows.flip(1)])  # (2, B, T, D)
+    h, _ = torch.ops.nhuman.masked_lstm(x, torch.ones(x.shape[:3], dtype=torch.bool), *weights)
+    return out.index_copy(0, idx, torch.cat([h[0], h[1]], dim=-1))
 
 
 def _lstm(weights: tuple[torch.Tensor, ...], x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
