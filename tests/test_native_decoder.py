@@ -280,11 +280,29 @@ def test_decode_rows_is_decode_on_the_gathered_gates_in_any_parts_and_threads(bf
     h0 = hx.index_select(1, node) + hz.index_select(1, latent)
     for mode in (False, True):
         reference = torch.ops.nhuman.decode(gates, h0, a0, *weights, *noise, -5.0, 2.0, 3.0, mode, bf16)
+        packed = torch.ops.nhuman.pack_decoder(*weights, bf16)  # as a loaded artifact's, once
         for parts, threads in ((1, 1), (2, 2), (3, 2), (7, 3), (203, 2)):
-            got = torch.ops.nhuman.decode_rows(
-                gx, gz, hx, hz, node, latent, a0, *weights, *noise, -5.0, 2.0, 3.0, mode, bf16, parts, threads
-            )
-            assert torch.equal(got, reference), (mode, parts, threads)
+            for given in ([], packed):
+                got = torch.ops.nhuman.decode_rows(
+                    gx,
+                    gz,
+                    hx,
+                    hz,
+                    node,
+                    latent,
+                    a0,
+                    *weights,
+                    *noise,
+                    -5.0,
+                    2.0,
+                    3.0,
+                    mode,
+                    bf16,
+                    parts,
+                    threads,
+                    given,
+                )
+                assert torch.equal(got, reference), (mode, parts, threads, len(given))
 
 
 @needs_native
@@ -294,12 +312,18 @@ def test_decode_rows_refuses_rows_outside_the_gates_and_no_parts() -> None:
     with pytest.raises(RuntimeError, match="row 3 indexes outside the gates"):
         bad = node.clone()
         bad[3] = 7
-        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, bad, latent, a0, *tail, 1, 1)
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, bad, latent, a0, *tail, 1, 1, [])
     with pytest.raises(RuntimeError, match="rows and latent must be int64"):
-        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node.int(), latent, a0, *tail, 1, 1)
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node.int(), latent, a0, *tail, 1, 1, [])
     with pytest.raises(RuntimeError, match="parts and threads must be at least 1"):
-        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 0, 1)
-    ok = torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 2, 2)  # and it still works
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 0, 1, [])
+    packed = torch.ops.nhuman.pack_decoder(*weights, False)
+    with pytest.raises(RuntimeError, match="packed weights for the other precision"):
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 1, 1, packed[:4])
+    with pytest.raises(RuntimeError, match="packed weight 2 does not fit this decoder"):
+        misfit = [*packed[:2], packed[2][:, :-1].contiguous(), *packed[3:]]
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 1, 1, misfit)
+    ok = torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail, 2, 2, packed)  # and it still works
     assert ok.shape == (12, 2, 16) and torch.isfinite(ok).all()
     none = torch.ops.nhuman.decode(
         gx[:, :0], hx[:, :0], a0[:, :0], *weights, noise[0][:, :0], noise[1][:, :, :0], -5.0, 2.0, 3.0, False

@@ -168,7 +168,7 @@ class NativeDecoder:
         self.bfloat16 = bfloat16
         # frozen: the weights never change (a loaded artifact), so what the calls read of
         # them is read once; else on every call, as they are then (a network in training).
-        self._frozen = _read_weights(network, self.node_models) if frozen else None
+        self._frozen = _read_weights(network, self.node_models, pack=bfloat16) if frozen else None
 
     def _weights(self, decoder: bool = False) -> _Weights:
         """The weights (frozen, or read now; the decoder's products only if asked for)."""
@@ -359,6 +359,7 @@ class NativeDecoder:
                 self.bfloat16,
                 pieces,
                 used,
+                d.packed,
             )  # (S, 2, m)
             parts.append(actions.permute(2, 0, 1))
         return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
@@ -408,6 +409,7 @@ class _DecoderWeights(NamedTuple):
     log_sigma_min: float
     log_sigma_max: float
     max_speed: float
+    packed: list[torch.Tensor]  # w_rec and the head as the C++ loop reads them ([]: it packs them)
 
 
 class _Node(NamedTuple):
@@ -439,9 +441,15 @@ def _lstm_weights(module: torch.nn.Module) -> tuple[torch.Tensor, ...]:
     return module.weight_ih, module.weight_hh, module.bias, module.gate_scale
 
 
-def _decoder_weights(nm: torch.nn.Module, onehots: torch.Tensor) -> _DecoderWeights:
+def _decoder_weights(nm: torch.nn.Module, onehots: torch.Tensor, bfloat16: bool | None) -> _DecoderWeights:
+    """``bfloat16``: pack the loop's weights for that precision now (None: the loop does)."""
     scale, x_dim = nm.gate_scale, nm.x_dim
     w_in, w_init = nm.decoder_input.weight * scale, nm.decoder_init.weight
+    w_rec, w_head, b_head = (
+        nm.decoder_recurrent.weight * scale,
+        nm.mixture_head.weight,
+        nm.mixture_head.bias.unsqueeze(1),
+    )
     return _DecoderWeights(
         x_dim=x_dim,
         w_in=w_in,
@@ -450,18 +458,21 @@ def _decoder_weights(nm: torch.nn.Module, onehots: torch.Tensor) -> _DecoderWeig
         b_init=nm.decoder_init.bias.unsqueeze(1),
         gz=torch.mm(w_in[:, x_dim:], onehots.t()),
         hz=torch.mm(w_init[:, x_dim:], onehots.t()),
-        w_rec=nm.decoder_recurrent.weight * scale,
-        w_head=nm.mixture_head.weight,
-        b_head=nm.mixture_head.bias.unsqueeze(1),
+        w_rec=w_rec,
+        w_head=w_head,
+        b_head=b_head,
         log_sigma_min=nm.log_sigma_min,
         log_sigma_max=nm.log_sigma_max,
         max_speed=nm.max_speed,
+        packed=[] if bfloat16 is None else torch.ops.nhuman.pack_decoder(w_rec, w_head, b_head, bfloat16),
     )
 
 
-def _read_weights(net: torch.nn.Module, node_models: list[torch.nn.Module], *, decoder: bool = True) -> _Weights:
+def _read_weights(
+    net: torch.nn.Module, node_models: list[torch.nn.Module], *, decoder: bool = True, pack: bool | None = None
+) -> _Weights:
     """Everything the C++ calls read of the network, from its weights as they are now (the
-    decoders' only with ``decoder``)."""
+    decoders' only with ``decoder``; ``pack``: see `_decoder_weights`)."""
     onehots = net.latent_onehots if decoder else None
     nodes = [
         _Node(
@@ -472,7 +483,7 @@ def _read_weights(net: torch.nn.Module, node_models: list[torch.nn.Module], *, d
             edge_combine_mean=nm.edge_combine_mean,
             edge_influence=nm.edge_influence,
             prior_logits=nm.prior_logits,
-            decoder=_decoder_weights(nm, onehots) if decoder else None,
+            decoder=_decoder_weights(nm, onehots, pack) if decoder else None,
         )
         for nm in node_models
     ]

@@ -453,8 +453,8 @@ struct Decoder {
   bool mode, bfloat16;
   float lo, hi, limit;
   at::Tensor gx, gz, hx, hz, node, latent, action0, uniform, normal;  // contiguous
-  at::Tensor w_hidden, w_action, w_head, bias, w_hidden_pairs, w_head_pairs;  // bfloat16's
-  at::Tensor w_gates, w_gate_action, w_logits, w_chosen, b_chosen;  // float32's, packed
+  at::Tensor w_action, bias, w_hidden_pairs, w_head_pairs;  // the weights as `pack_weights` lays them out
+  at::Tensor w_gates, w_gate_action, w_logits, w_chosen, b_chosen;
   at::Tensor out;  // (S, 2, R)
 
   void run(int64_t begin, int64_t end) const { bfloat16 ? run_products(begin, end) : run_fused(begin, end); }
@@ -601,12 +601,55 @@ struct Decoder {
   }
 };
 
+// The decoder's weights as its loops read them, from w_rec (4H, H + 2) with the cell part
+// doubled, w_head (6M, H) and b_head (6M values): the recurrent weights' action part
+// (4H, 2), which goes into the cell (two multiply-adds per gate), and the head's bias (6M);
+// then bfloat16's hidden part (4H, H) and head as bfloat16 pairs along H (round to nearest
+// even), or float32's layouts (see `group_step` and `chosen_params`). A loaded artifact's
+// are packed once (`pack_decoder`); else on every call.
+std::vector<at::Tensor> pack_weights(const char* op, const at::Tensor& w_rec, const at::Tensor& w_head,
+                                     const at::Tensor& b_head, bool bfloat16) {
+  TORCH_CHECK(w_rec.dim() == 2 && w_head.dim() == 2, op, ": w_rec and w_head must be 2-D");
+  const int64_t hidden = w_rec.size(1) - 2, m = w_head.size(0) / 6;
+  TORCH_CHECK(hidden > 0 && w_rec.size(0) == 4 * hidden, op, ": w_rec must be (4H, H + 2)");
+  TORCH_CHECK(w_head.size(0) == 6 * m && w_head.size(1) == hidden && m > 0, op, ": w_head must be (6M, H)");
+  TORCH_CHECK(b_head.numel() == 6 * m, op, ": b_head must hold 6M values");
+  for (const at::Tensor* t : {&w_rec, &w_head, &b_head}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), op, ": float32 CPU tensors only");
+  }
+  TORCH_CHECK(!bfloat16 || hidden % 2 == 0, op, ": bfloat16 needs an even hidden size");
+  const at::Tensor wr = w_rec.contiguous(), head = w_head.contiguous();
+  const at::Tensor w_hidden = wr.narrow(1, 0, hidden).contiguous(), w_action = wr.narrow(1, hidden, 2).contiguous();
+  const at::Tensor bias = b_head.reshape({-1}).contiguous();
+  if (bfloat16) {
+    return {w_action, bias, w_hidden.to(at::kBFloat16).contiguous().view(at::kInt),
+            head.to(at::kBFloat16).contiguous().view(at::kInt)};
+  }
+  // (4, H units, H) -> (units, H, 4): a unit's four gates' weights side by side along k.
+  const at::Tensor w_gates = w_hidden.view({4, hidden, hidden}).permute({1, 2, 0}).contiguous();
+  const at::Tensor w_gate_action = w_action.view({4, hidden, 2}).permute({1, 0, 2}).contiguous();  // (units, 4, 2)
+  const int64_t quads = (m + 3) / 4;
+  at::Tensor logits = at::zeros({4 * quads, hidden}, head.options());  // rows past M stay zero
+  logits.narrow(0, 0, m).copy_(head.narrow(0, 0, m));
+  const at::Tensor w_logits = logits.view({quads, 4, hidden}).permute({0, 2, 1}).contiguous();  // (quads, H, 4)
+  // The parameters (mean x, mean y, log sigma x, log sigma y, correlation) x M -> (M, 5, H).
+  const at::Tensor w_chosen = head.narrow(0, m, 5 * m).view({5, m, hidden}).permute({1, 0, 2}).contiguous();
+  const at::Tensor b_chosen = bias.narrow(0, m, 5 * m).view({5, m}).t().contiguous();  // (M, 5)
+  return {w_action, bias, w_gates, w_gate_action, w_logits, w_chosen, b_chosen};
+}
+
+std::vector<at::Tensor> pack_decoder(const at::Tensor& w_rec, const at::Tensor& w_head, const at::Tensor& b_head,
+                                     bool bfloat16) {
+  TORCH_CHECK(!bfloat16 || bfloat16_supported(), "pack_decoder: bfloat16 needs a CPU with AVX-512 BF16");
+  return pack_weights("pack_decoder", w_rec, w_head, b_head, bfloat16);
+}
+
 Decoder make_decoder(const char* op, const at::Tensor& gx, const at::Tensor& gz, const at::Tensor& hx,
                      const at::Tensor& hz, const at::Tensor& node, const at::Tensor& latent,
                      const at::Tensor& action0, const at::Tensor& w_rec, const at::Tensor& w_head,
                      const at::Tensor& b_head, const at::Tensor& uniform, const at::Tensor& normal,
                      double log_sigma_min, double log_sigma_max, double speed_limit, bool mode, bool bfloat16,
-                     int64_t min_width) {
+                     int64_t min_width, const std::vector<at::Tensor>& packed) {
   TORCH_CHECK(gx.dim() == 2 && gz.dim() == 2 && hx.dim() == 2 && hz.dim() == 2 && action0.dim() == 2 &&
                   w_rec.dim() == 2 && w_head.dim() == 2 && uniform.dim() == 2 && normal.dim() == 3,
               op, ": gates, initial states, action0, w_rec, w_head and uniform must be 2-D, normal 3-D");
@@ -644,27 +687,26 @@ Decoder make_decoder(const char* op, const at::Tensor& gx, const at::Tensor& gz,
     TORCH_CHECK(np[r] >= 0 && np[r] < nx && lp[r] >= 0 && lp[r] < nz, op, ": row ", r, " indexes outside the gates");
   }
   d.action0 = action0.contiguous(), d.uniform = uniform.contiguous(), d.normal = normal.contiguous();
-  // The recurrent weights' hidden part for the matmul; their action part (4H, 2) goes
-  // into the cell's pass (two multiply-adds per gate) and keeps the matmul's depth at H.
-  const at::Tensor wr = w_rec.contiguous();
-  d.w_hidden = wr.narrow(1, 0, hidden).contiguous();
-  d.w_action = wr.narrow(1, hidden, 2).contiguous();
-  d.w_head = w_head.contiguous();
-  d.bias = b_head.reshape({-1}).contiguous();
-  if (bfloat16) {  // both weights as pairs along their hidden dimension (round to nearest even)
-    d.w_hidden_pairs = d.w_hidden.to(at::kBFloat16).contiguous().view(at::kInt);
-    d.w_head_pairs = d.w_head.to(at::kBFloat16).contiguous().view(at::kInt);
-  } else {  // the fused loop's layouts (see `group_step` and `chosen_params`)
-    // (4, H units, H) -> (units, H, 4): a unit's four gates' weights side by side along k.
-    d.w_gates = d.w_hidden.view({4, hidden, hidden}).permute({1, 2, 0}).contiguous();
-    d.w_gate_action = d.w_action.view({4, hidden, 2}).permute({1, 0, 2}).contiguous();  // (units, 4, 2)
-    const int64_t quads = (m + 3) / 4;
-    at::Tensor logits = at::zeros({4 * quads, hidden}, d.w_head.options());  // rows past M stay zero
-    logits.narrow(0, 0, m).copy_(d.w_head.narrow(0, 0, m));
-    d.w_logits = logits.view({quads, 4, hidden}).permute({0, 2, 1}).contiguous();  // (quads, H, 4)
-    // The parameters (mean x, mean y, log sigma x, log sigma y, correlation) x M -> (M, 5, H).
-    d.w_chosen = d.w_head.narrow(0, m, 5 * m).view({5, m, hidden}).permute({1, 0, 2}).contiguous();
-    d.b_chosen = d.bias.narrow(0, m, 5 * m).view({5, m}).t().contiguous();  // (M, 5)
+  // The weights as packed (their shapes checked against `pack_weights`'), else packed now.
+  const std::vector<at::Tensor> p = packed.empty() ? pack_weights(op, w_rec, w_head, b_head, bfloat16) : packed;
+  const int64_t quads = (m + 3) / 4;
+  using Shape = std::vector<int64_t>;
+  const std::vector<Shape> shapes =
+      bfloat16 ? std::vector<Shape>{{4 * hidden, 2}, {6 * m}, {4 * hidden, hidden / 2}, {6 * m, hidden / 2}}
+               : std::vector<Shape>{{4 * hidden, 2}, {6 * m},         {hidden, hidden, 4}, {hidden, 4, 2},
+                                    {quads, hidden, 4}, {m, 5, hidden}, {m, 5}};
+  TORCH_CHECK(p.size() == shapes.size(), op, ": packed weights for the other precision");
+  for (size_t i = 0; i < p.size(); ++i) {
+    const bool pairs = bfloat16 && i >= 2;  // bfloat16 pairs travel as int32
+    TORCH_CHECK(p[i].sizes() == at::IntArrayRef(shapes[i]) && p[i].is_contiguous() && p[i].device().is_cpu() &&
+                    p[i].scalar_type() == (pairs ? at::kInt : at::kFloat),
+                op, ": packed weight ", i, " does not fit this decoder");
+  }
+  d.w_action = p[0], d.bias = p[1];
+  if (bfloat16) {
+    d.w_hidden_pairs = p[2], d.w_head_pairs = p[3];
+  } else {
+    d.w_gates = p[2], d.w_gate_action = p[3], d.w_logits = p[4], d.w_chosen = p[5], d.b_chosen = p[6];
   }
   d.out = at::empty({steps, 2, total}, gx.options());
   return d;
@@ -693,7 +735,7 @@ at::Tensor decode(
   const Decoder d = make_decoder("decode", gates_const, at::zeros({gates_const.size(0), 1}, gates_const.options()),
                                  h0, at::zeros({h0.size(0), 1}, h0.options()), index, at::zeros({rows}, at::kLong),
                                  action0, w_rec, w_head, b_head, uniform, normal, log_sigma_min, log_sigma_max,
-                                 speed_limit, mode, bfloat16, 1);
+                                 speed_limit, mode, bfloat16, 1, {});
   if (rows > 0) d.run(0, rows);
   return d.out;
 }
@@ -707,10 +749,10 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
                        const at::Tensor& w_rec, const at::Tensor& w_head, const at::Tensor& b_head,
                        const at::Tensor& uniform, const at::Tensor& normal, double log_sigma_min,
                        double log_sigma_max, double speed_limit, bool mode, bool bfloat16, int64_t parts,
-                       int64_t threads) {
+                       int64_t threads, const std::vector<at::Tensor>& packed) {
   TORCH_CHECK(parts >= 1 && threads >= 1, "decode_rows: parts and threads must be at least 1");
   Decoder d = make_decoder("decode_rows", gx, gz, hx, hz, node, latent, action0, w_rec, w_head, b_head, uniform,
-                                 normal, log_sigma_min, log_sigma_max, speed_limit, mode, bfloat16, 16);
+                           normal, log_sigma_min, log_sigma_max, speed_limit, mode, bfloat16, 16, packed);
   const int64_t total = d.total;
   parts = std::min(parts, std::max<int64_t>(total, 1));
   threads = std::min(threads, parts);
@@ -847,8 +889,10 @@ TORCH_LIBRARY(nhuman, lib) {
   lib.def(
       "decode_rows(Tensor gx, Tensor gz, Tensor hx, Tensor hz, Tensor node, Tensor latent, Tensor action0, "
       "Tensor w_rec, Tensor w_head, Tensor b_head, Tensor uniform, Tensor normal, float log_sigma_min, "
-      "float log_sigma_max, float speed_limit, bool mode, bool bfloat16, int parts, int threads) -> Tensor",
+      "float log_sigma_max, float speed_limit, bool mode, bool bfloat16, int parts, int threads, "
+      "Tensor[] packed) -> Tensor",
       &decode_rows);
+  lib.def("pack_decoder(Tensor w_rec, Tensor w_head, Tensor b_head, bool bfloat16) -> Tensor[]", &pack_decoder);
   lib.def("bfloat16_supported() -> bool", &bfloat16_supported);
   lib.def(
       "masked_lstm(Tensor x, Tensor mask, Tensor weight_ih, Tensor weight_hh, Tensor bias, Tensor gate_scale) "
