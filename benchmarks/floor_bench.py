@@ -5,9 +5,10 @@
 The floor of a scene is the FLOPs of the matrix products its sampling decoder must do (per
 step and sample: the LSTM's recurrent product [4H x (H+2)] and the mixture head's
 [6M x H]) divided by the rate at which this CPU multiplies float32 matrices of exactly
-those shapes, measured in the same run: on one thread, and on two threads each taking half
+those shapes, measured in the same run on one thread and on two threads each taking half
 of the samples (the service's default: one torch thread, the decoder's samples in two
-threads). Scenes: the standard one (10 people + a robot with one plan, 20 samples, horizon
+threads), whichever is faster (a shared VM's second core is at times worth less than
+nothing). Scenes: the standard one (10 people + a robot with one plan, 20 samples, horizon
 12) and 75 people (20 samples). Each backend is timed through `ScenePredictor.predict` (the
 whole call: graph, noise, encoders, decoder, unpacking) on the shipped default model, in
 blocks that take turns; the AOTInductor decoder from a .pt2 compiled from it in the run,
@@ -146,10 +147,11 @@ def measure(predictors: dict[str, ScenePredictor], calls: int) -> list[dict]:
         }
         calls_of.update({name: (lambda p=p, r=req: p.predict([r])) for name, p in predictors.items()})
         timed = time_blocks(calls_of, calls)
-        one, floor = timed.pop(FLOOR_ONE), timed.pop(FLOOR)
+        one, two = timed.pop(FLOOR_ONE), timed.pop(FLOOR)
+        floor = min(one["p50_ms"], two["p50_ms"])
         for t in timed.values():
-            t["floor_ms"] = floor["p50_ms"]
-            t["x_floor"] = t["p50_ms"] / floor["p50_ms"]
+            t["floor_ms"] = floor
+            t["x_floor"] = t["p50_ms"] / floor
         scenes.append(
             {
                 "scene": label,
@@ -157,9 +159,10 @@ def measure(predictors: dict[str, ScenePredictor], calls: int) -> list[dict]:
                 "decoder_samples": rows,
                 "decoder_mflop": flops / 1e6,
                 "gflops_one_thread": flops / one["p50_ms"] / 1e6,
-                "gflops_two_threads": flops / floor["p50_ms"] / 1e6,
+                "gflops_two_threads": flops / two["p50_ms"] / 1e6,
                 "floor_ms_one_thread": one["p50_ms"],
-                "floor_ms": floor["p50_ms"],
+                "floor_ms_two_threads": two["p50_ms"],
+                "floor_ms": floor,
                 "goal_x_floor": GOALS[label],
                 "backends": timed,
             }
@@ -217,7 +220,7 @@ def write_markdown(s: dict) -> None:
         f"{machine.line(s['machine'])}. Model `{s['model']}`; 1 torch thread, the decoder's samples in 2 threads "
         "(the service's default). Floor = the FLOPs of the decoder's matrix products (recurrent and "
         "mixture-head product, every step and sample) divided by this CPU's float32 rate at those "
-        "shapes on two threads, measured in the same run. p50 of the whole "
+        "shapes on one thread or on two, whichever is faster, measured in the same run. p50 of the whole "
         f"`ScenePredictor.predict` call, {s['calls']} calls per backend and scene in blocks that take turns; "
         "the AOTInductor decoder in a process of its own, against the floor measured there.",
         "",

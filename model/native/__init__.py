@@ -9,7 +9,8 @@ row by row in one call each, and the decoder's loop: in float32 one fused loop p
 that keeps their state in cache and computes only what sampling reads from the mixture head
 (the logits and the chosen component's parameters); in bfloat16, the library's own
 bfloat16 products with the cell and the sampling fused around them.
-It reads the weights of the network it is given, eager or TorchScript, and in float32 gives
+It reads the weights of the network it is given, eager or TorchScript (on every call, or
+once and packed for its loops where they never change: a loaded artifact), and in float32 gives
 the TorchScript code's answer to float rounding (its exp differs in the last bits;
 tests/test_native_decoder.py). Every row is computed alone, so a scene's answer does not
 depend on what it is batched with, bit for bit.
@@ -155,7 +156,8 @@ class NativeDecoder:
 
     ``bfloat16``: the loop's two products take bfloat16 weights and hidden state (float32
     sums) in the library's own kernel; everything else stays float32. Needs AVX-512 BF16
-    (`bfloat16_available`)."""
+    (`bfloat16_available`). ``frozen``: the network's weights never change (a loaded
+    artifact), so they are read, and laid out for the loops, once."""
 
     def __init__(self, network: torch.nn.Module, *, bfloat16: bool = False, frozen: bool = False) -> None:
         reason = unavailable_reason()
@@ -166,8 +168,7 @@ class NativeDecoder:
         self.network = network
         self.node_models = list(network.node_models.children())
         self.bfloat16 = bfloat16
-        # frozen: the weights never change (a loaded artifact), so what the calls read of
-        # them is read once; else on every call, as they are then (a network in training).
+        # Else on every call, as they are then (a network in training).
         self._frozen = _read_weights(network, self.node_models, pack=bfloat16) if frozen else None
 
     def _weights(self, decoder: bool = False) -> _Weights:
