@@ -416,6 +416,25 @@ def test_weights_changed_in_place_are_read_anew() -> None:
 
 
 @needs_native
+@BOTH_PRECISIONS
+def test_a_loaded_artifacts_weights_read_once_give_the_same_answer_bit_for_bit(bf16) -> None:
+    """load() reads (and packs) the weights once; read on every call, the answers are the same."""
+    predictor = load(ARTIFACT, precision="bfloat16" if bf16 else "float32", decoder="native")
+    frozen = predictor._native
+    assert frozen._frozen is not None
+    fresh = native.NativeDecoder(predictor.network, bfloat16=bf16)
+    requests = [Request(crowd(7, plans=2), num_samples=9, seed=4), Request(crowd(3), most_likely=True)]
+    for request in requests:
+        predictor._native = frozen
+        [a] = predictor.predict([request])
+        predictor._native = fresh
+        [b] = predictor.predict([request])
+        for x, y in zip(a.predictions, b.predictions, strict=True):
+            np.testing.assert_array_equal(x.samples, y.samples)
+            np.testing.assert_array_equal(x.latent, y.latent)
+
+
+@needs_native
 def test_a_network_made_under_inference_mode_decodes_natively() -> None:
     """Weights made as inference tensors (no version counter, no autograd) are read right."""
     with torch.inference_mode():

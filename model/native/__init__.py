@@ -168,8 +168,10 @@ class NativeDecoder:
         self.network = network
         self.node_models = list(network.node_models.children())
         self.bfloat16 = bfloat16
-        # Else on every call, as they are then (a network in training).
-        self._frozen = _read_weights(network, self.node_models, pack=bfloat16) if frozen else None
+        self._frozen: _Weights | None = None  # read on every call, as they are then (a network in training)
+        if frozen:
+            with torch.no_grad():  # products of the weights, not a graph that keeps them
+                self._frozen = _read_weights(network, self.node_models, pack=bfloat16)
 
     def _weights(self, decoder: bool = False) -> _Weights:
         """The weights (frozen, or read now; the decoder's products only if asked for)."""
