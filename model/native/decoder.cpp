@@ -421,25 +421,63 @@ __attribute__((noinline)) void group_step(const float* w_gates, const float* w_a
   for (int64_t q = 0; q < quads; ++q) dot4<RV>(w_logits + q * hidden * 4, hn, logits + q * 4 * width, hidden, width);
 }
 
+#if defined(__AVX2__)
+// Eight rows' hidden states out of h (H, width), columns r0..r0+7, into rows (8, H): 8 x 8
+// blocks transposed in registers (H a multiple of 8).
+__attribute__((always_inline)) inline void rows_of8(const float* __restrict h, int64_t hidden, int64_t width,
+                                                    int64_t r0, float* __restrict rows) {
+  for (int64_t j0 = 0; j0 < hidden; j0 += 8) {
+    __m256 r[8];
+    for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(h + (j0 + i) * width + r0);
+    __m256 t[8], u[8];
+    for (int i = 0; i < 4; ++i) {
+      t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+      t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    for (int i = 0; i < 2; ++i) {
+      u[4 * i] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0x44);
+      u[4 * i + 1] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0xEE);
+      u[4 * i + 2] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0x44);
+      u[4 * i + 3] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0xEE);
+    }
+    for (int k = 0; k < 4; ++k) {
+      _mm256_storeu_ps(rows + k * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x20));
+      _mm256_storeu_ps(rows + (k + 4) * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x31));
+    }
+  }
+}
+#endif
+
 // The chosen component's `used` parameters per row, bias included: dot products of the
-// row's hidden state (taken out of h (H, width) into a contiguous row) with that
-// component's weights, w (M, 5, H), b (M, 5) -> param (5, width).
+// row's hidden state (taken out of h (H, width), eight rows at a time, into contiguous
+// rows (8, H)) with that component's weights, w (M, 5, H), b (M, 5) -> param (5, width).
 __attribute__((noinline)) void chosen_params(const float* __restrict h, const float* __restrict pick,
                                              const float* __restrict w, const float* __restrict b, int64_t hidden,
-                                             int64_t width, int64_t rows, int64_t used, float* __restrict row,
+                                             int64_t width, int64_t rows, int64_t used, float* __restrict row8,
                                              float* __restrict param) {
   const int64_t full = hidden / kLanes * kLanes;
-  for (int64_t r = 0; r < rows; ++r) {
-    for (int64_t j = 0; j < hidden; ++j) row[j] = h[j * width + r];
-    const int64_t k = static_cast<int64_t>(pick[r]);
-    for (int64_t p = 0; p < used; ++p) {
-      const float* __restrict wp = w + (k * 5 + p) * hidden;
-      vf acc = {};
-      for (int64_t j = 0; j < full; j += kLanes) acc = vfma(vload(wp + j), vload(row + j), acc);
-      float sum = b[k * 5 + p];
-      for (int64_t i = 0; i < kLanes; ++i) sum += acc[i];
-      for (int64_t j = full; j < hidden; ++j) sum = std::fma(wp[j], row[j], sum);
-      param[p * width + r] = sum;
+  for (int64_t r0 = 0; r0 < rows; r0 += 8) {
+#if defined(__AVX2__)
+    if (hidden % 8 == 0) {
+      rows_of8(h, hidden, width, r0, row8);  // width is a multiple of 8: the columns exist
+    } else
+#endif
+    {
+      for (int64_t i = 0; i < 8; ++i)
+        for (int64_t j = 0; j < hidden; ++j) row8[i * hidden + j] = h[j * width + r0 + i];
+    }
+    for (int64_t r = r0; r < std::min(rows, r0 + 8); ++r) {
+      const float* __restrict row = row8 + (r - r0) * hidden;
+      const int64_t k = static_cast<int64_t>(pick[r]);
+      for (int64_t p = 0; p < used; ++p) {
+        const float* __restrict wp = w + (k * 5 + p) * hidden;
+        vf acc = {};
+        for (int64_t j = 0; j < full; j += kLanes) acc = vfma(vload(wp + j), vload(row + j), acc);
+        float sum = b[k * 5 + p];
+        for (int64_t i = 0; i < kLanes; ++i) sum += acc[i];
+        for (int64_t j = full; j < hidden; ++j) sum = std::fma(wp[j], row[j], sum);
+        param[p * width + r] = sum;
+      }
     }
   }
 }
@@ -500,7 +538,7 @@ struct Decoder {
     // One 64-byte aligned workspace (torch's allocator), each buffer at a multiple of 64
     // bytes in it: an unaligned vector load that crosses a cache line costs two.
     const int64_t sizes[9] = {4 * hidden * most, hidden * most,      hidden * most, hidden * most, 2 * most,
-                              4 * quads * most,  (kChooseScratchRows + m) * most, 5 * most,      hidden};
+                              4 * quads * most,  (kChooseScratchRows + m) * most, 5 * most,      8 * hidden};
     int64_t offsets[9], used_floats = 0;
     for (int i = 0; i < 9; ++i) offsets[i] = used_floats, used_floats += (sizes[i] + 15) / 16 * 16;
     at::Tensor workspace = at::empty({used_floats}, gx.options());
