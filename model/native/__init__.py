@@ -253,23 +253,13 @@ class NativeDecoder:
         return torch.cat(parts, dim=0)
 
     @torch.inference_mode()
-    def encode(
-        self,
-        history: torch.Tensor,
-        history_mask: torch.Tensor,
-        neighbors: torch.Tensor,
-        neighbor_count: torch.Tensor,
-        edge_mask: torch.Tensor,
-        row_type: torch.Tensor,
-        plan: torch.Tensor,
-        plan_mask: torch.Tensor,
-    ) -> torch.Tensor:
-        """The network's `encode` with its masked LSTMs (`model.network.TypedLSTM`: history,
-        edge and edge-influence encoders, and the plan encoder's bidirectional LSTM) in C++
-        -> x (B, X). The network's own code for everything else."""
-        return self._encode(
-            self._weights(), history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask
-        )
+    def encode(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The network's `encode` (its inputs: history, history_mask, neighbors,
+        neighbor_count, edge_mask, row_type, plan, plan_mask) with its masked LSTMs
+        (`model.network.TypedLSTM`: history, edge and edge-influence encoders, and the plan
+        encoder's bidirectional LSTM) in C++ -> x (B, X). The network's own code for
+        everything else."""
+        return self._encode(self._weights(), *inputs)
 
     def _encode(
         self,

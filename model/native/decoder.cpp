@@ -340,16 +340,16 @@ __attribute__((always_inline)) inline vf vexp(vf x) {
 }
 __attribute__((always_inline)) inline vf vsigmoid(vf x) { return 1.0f / (1.0f + vexp(-x)); }
 
-// One hidden unit's four gates over RV vectors of rows: w (H, 4) the unit's recurrent
-// weights, k-major; k (4, width) its constant gates; h (H, width) the state -> g (4, width)
-// (all at the group's first row).
+// Four outputs over RV vectors of rows: w (H, 4) their weights, k-major; h (H, width) the
+// state -> out (4, width), each output starting from start (4, width) (the constant gates
+// of a hidden unit) or from zero (all at the group's first row).
 template <int RV>
-__attribute__((always_inline)) inline void gates4(const float* __restrict w, const float* __restrict k,
-                                                  const float* __restrict h, float* __restrict g, int64_t hidden,
-                                                  int64_t width) {
+__attribute__((always_inline)) inline void dot4(const float* __restrict w, const float* __restrict start,
+                                                const float* __restrict h, float* __restrict out, int64_t hidden,
+                                                int64_t width) {
   vf acc[4][RV];
   for (int q = 0; q < 4; ++q)
-    for (int v = 0; v < RV; ++v) acc[q][v] = vload(k + q * width + v * kLanes);
+    for (int v = 0; v < RV; ++v) acc[q][v] = start ? vload(start + q * width + v * kLanes) : vf{};
   for (int64_t j = 0; j < hidden; ++j) {
     vf x[RV];
     for (int v = 0; v < RV; ++v) x[v] = vload(h + j * width + v * kLanes);
@@ -359,7 +359,7 @@ __attribute__((always_inline)) inline void gates4(const float* __restrict w, con
     }
   }
   for (int q = 0; q < 4; ++q)
-    for (int v = 0; v < RV; ++v) vstore(g + q * width + v * kLanes, acc[q][v]);
+    for (int v = 0; v < RV; ++v) vstore(out + q * width + v * kLanes, acc[q][v]);
 }
 
 // The cell of n units on their gates g (n, 4, width) plus the action's part (wa (n, 4, 2),
@@ -384,23 +384,6 @@ __attribute__((noinline)) void cells(const float* __restrict g, const float* __r
   }
 }
 
-// Four outputs (w (H, 4), k-major) over RV vectors of rows of h (H, width) -> out (4, width).
-template <int RV>
-__attribute__((always_inline)) inline void dot4(const float* __restrict w, const float* __restrict h,
-                                                float* __restrict out, int64_t hidden, int64_t width) {
-  vf acc[4][RV] = {};
-  for (int64_t j = 0; j < hidden; ++j) {
-    vf x[RV];
-    for (int v = 0; v < RV; ++v) x[v] = vload(h + j * width + v * kLanes);
-    for (int q = 0; q < 4; ++q) {
-      const vf b = vset(w[4 * j + q]);
-      for (int v = 0; v < RV; ++v) acc[q][v] = vfma(b, x[v], acc[q][v]);
-    }
-  }
-  for (int q = 0; q < 4; ++q)
-    for (int v = 0; v < RV; ++v) vstore(out + q * width + v * kLanes, acc[q][v]);
-}
-
 // A step of a group of RV vectors: the hidden units' gates, kChunk units at a time into
 // an L1-sized buffer, and their cells (h -> hn); then the head's logits (rounded up to a
 // multiple of 4) from hn.
@@ -415,38 +398,43 @@ __attribute__((noinline)) void group_step(const float* w_gates, const float* w_a
   for (int64_t u0 = 0; u0 < hidden; u0 += kChunk) {
     const int64_t n = std::min(kChunk, hidden - u0);
     for (int64_t u = u0; u < u0 + n; ++u)
-      gates4<RV>(w_gates + u * hidden * 4, constant + u * 4 * width, h, g + (u - u0) * 4 * width, hidden, width);
+      dot4<RV>(w_gates + u * hidden * 4, constant + u * 4 * width, h, g + (u - u0) * 4 * width, hidden, width);
     cells(g, w_action + u0 * 8, action, c + u0 * width, hn + u0 * width, n, width);
   }
-  for (int64_t q = 0; q < quads; ++q) dot4<RV>(w_logits + q * hidden * 4, hn, logits + q * 4 * width, hidden, width);
+  for (int64_t q = 0; q < quads; ++q)
+    dot4<RV>(w_logits + q * hidden * 4, nullptr, hn, logits + q * 4 * width, hidden, width);
 }
 
+// Eight rows' hidden states out of h (H, width), columns r0..r0+7, into rows (8, H); with
+// AVX2 and H a multiple of 8, in 8 x 8 blocks transposed in registers.
+__attribute__((always_inline)) inline void eight_rows(const float* __restrict h, int64_t hidden, int64_t width,
+                                                      int64_t r0, float* __restrict rows) {
 #if defined(__AVX2__)
-// Eight rows' hidden states out of h (H, width), columns r0..r0+7, into rows (8, H): 8 x 8
-// blocks transposed in registers (H a multiple of 8).
-__attribute__((always_inline)) inline void rows_of8(const float* __restrict h, int64_t hidden, int64_t width,
-                                                    int64_t r0, float* __restrict rows) {
-  for (int64_t j0 = 0; j0 < hidden; j0 += 8) {
-    __m256 r[8];
-    for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(h + (j0 + i) * width + r0);
-    __m256 t[8], u[8];
-    for (int i = 0; i < 4; ++i) {
-      t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
-      t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+  if (hidden % 8 == 0) {
+    for (int64_t j0 = 0; j0 < hidden; j0 += 8) {
+      __m256 r[8], t[8], u[8];
+      for (int i = 0; i < 8; ++i) r[i] = _mm256_loadu_ps(h + (j0 + i) * width + r0);
+      for (int i = 0; i < 4; ++i) {
+        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+      }
+      for (int i = 0; i < 2; ++i) {
+        u[4 * i] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0x44);
+        u[4 * i + 1] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0xEE);
+        u[4 * i + 2] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0x44);
+        u[4 * i + 3] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0xEE);
+      }
+      for (int k = 0; k < 4; ++k) {
+        _mm256_storeu_ps(rows + k * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x20));
+        _mm256_storeu_ps(rows + (k + 4) * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x31));
+      }
     }
-    for (int i = 0; i < 2; ++i) {
-      u[4 * i] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0x44);
-      u[4 * i + 1] = _mm256_shuffle_ps(t[4 * i], t[4 * i + 2], 0xEE);
-      u[4 * i + 2] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0x44);
-      u[4 * i + 3] = _mm256_shuffle_ps(t[4 * i + 1], t[4 * i + 3], 0xEE);
-    }
-    for (int k = 0; k < 4; ++k) {
-      _mm256_storeu_ps(rows + k * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x20));
-      _mm256_storeu_ps(rows + (k + 4) * hidden + j0, _mm256_permute2f128_ps(u[k], u[k + 4], 0x31));
-    }
+    return;
   }
-}
 #endif
+  for (int64_t i = 0; i < 8; ++i)
+    for (int64_t j = 0; j < hidden; ++j) rows[i * hidden + j] = h[j * width + r0 + i];
+}
 
 // The chosen component's `used` parameters per row, bias included: dot products of the
 // row's hidden state (taken out of h (H, width), eight rows at a time, into contiguous
@@ -457,15 +445,7 @@ __attribute__((noinline)) void chosen_params(const float* __restrict h, const fl
                                              float* __restrict param) {
   const int64_t full = hidden / kLanes * kLanes;
   for (int64_t r0 = 0; r0 < rows; r0 += 8) {
-#if defined(__AVX2__)
-    if (hidden % 8 == 0) {
-      rows_of8(h, hidden, width, r0, row8);  // width is a multiple of 8: the columns exist
-    } else
-#endif
-    {
-      for (int64_t i = 0; i < 8; ++i)
-        for (int64_t j = 0; j < hidden; ++j) row8[i * hidden + j] = h[j * width + r0 + i];
-    }
+    eight_rows(h, hidden, width, r0, row8);  // width is a multiple of 8: the columns exist
     for (int64_t r = r0; r < std::min(rows, r0 + 8); ++r) {
       const float* __restrict row = row8 + (r - r0) * hidden;
       const int64_t k = static_cast<int64_t>(pick[r]);
