@@ -47,7 +47,7 @@ class BatchInfo:
     model_s: float  # duration of the model call
 
 
-@dataclass(eq=False)  # compared by identity: `deque.remove` must not compare requests' numpy arrays
+@dataclass(eq=False, repr=False)  # by identity; no repr: deque.remove's error message would print the arrays
 class _Pending(Generic[T]):
     item: T
     key: Hashable

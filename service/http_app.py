@@ -9,10 +9,9 @@ responses are encoded by orjson straight from numpy arrays.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator, Coroutine
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any, TypeVar
 
@@ -24,6 +23,7 @@ from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.types import Receive, Scope, Send
 
 from model.graph import MAX_COORDINATE, Agent
 from service import schemas
@@ -202,25 +202,54 @@ async def _disconnected(request: Request) -> None:
         pass
 
 
-async def _unless_disconnected(request: Request, work: Coroutine[Any, Any, T]) -> T:
+async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T:
     """Await ``work`` (the body already read); if the client disconnects first, cancel it (its
     queued request is dropped before the model runs) and raise ClientDisconnect. uvicorn does
-    not cancel a handler whose client went away, hence the watch on the receive channel."""
-    task = asyncio.ensure_future(work)
+    not cancel a handler whose client went away, hence the watch on the receive channel: one
+    task that cancels this one, so that the work itself runs in the handler's own task."""
+    handler = asyncio.current_task()
+    assert handler is not None
+    state = {"waiting": True, "gone": False}
+
+    def on_gone(watch: asyncio.Future) -> None:
+        if state["waiting"] and not watch.cancelled() and watch.exception() is None:
+            state["gone"] = True
+            handler.cancel()
+
     watch = asyncio.ensure_future(_disconnected(request))
+    watch.add_done_callback(on_gone)
     try:
-        await asyncio.wait((task, watch), return_when=asyncio.FIRST_COMPLETED)
-    except BaseException:  # the handler itself is cancelled
-        watch.cancel()
-        task.cancel()
+        return await work
+    except asyncio.CancelledError:
+        if state["gone"] and handler.uncancel() == 0:
+            raise ClientDisconnect() from None
         raise
-    watch.cancel()
-    if task.done():
-        return task.result()
-    task.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await task
-    raise ClientDisconnect()
+    finally:
+        state["waiting"] = False
+        watch.cancel()
+
+
+class _App(FastAPI):
+    """FastAPI, with ``POST /predict`` handed straight to its handler (which answers every
+    outcome itself, errors included): the framework's routing and middleware stack would
+    cost that hot path about a fifth of its own time. Every other request, and the OpenAPI
+    description of this one, go through FastAPI as usual."""
+
+    predict_handler: Callable[[Request], Awaitable[Response]] | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        handler = self.predict_handler
+        if (
+            handler is not None
+            and scope["type"] == "http"
+            and scope["path"] == "/predict"
+            and scope["method"] == "POST"
+            and not scope.get("root_path")
+        ):
+            response = await handler(Request(scope, receive, send))
+            await response(scope, receive, send)
+            return
+        await super().__call__(scope, receive, send)
 
 
 # The app -----------------------------------------------------------------------------
@@ -260,7 +289,7 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
                 await predictor.drain(settings.shutdown_grace_s)
                 await predictor.stop()
 
-    app = FastAPI(
+    app = _App(
         title="nhuman",
         summary="Predicts where the people around a robot will go next.",
         version="1",
@@ -318,6 +347,8 @@ def create_app(settings: Settings, predictor: Predictor) -> FastAPI:
             response.headers["connection"] = "close"  # clients reconnect, to another replica
         metrics.observe_request("http", str(response.status_code), time.monotonic() - received)
         return response
+
+    app.predict_handler = predict
 
     @app.get("/healthz", summary="Liveness: the process answers", response_model=schemas.Status)
     async def healthz() -> Response:

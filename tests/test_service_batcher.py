@@ -192,6 +192,43 @@ def test_a_cancelled_item_anywhere_in_the_queue_is_dropped_even_if_items_compare
     assert seen == [[0], [1]]  # 2 and 3 never reached the model
 
 
+def test_an_item_given_up_in_the_model_call_is_never_printed() -> None:
+    """A caller that gives up while its item is in the model call (no longer queued) costs
+    nothing: the queue's "not in deque" error would format the item, and printing a request's
+    numpy arrays takes milliseconds of the event loop (a burst of disconnects, one each)."""
+    printed: list[int] = []
+
+    class Loud:
+        def __init__(self, n: int) -> None:
+            self.n = n
+
+        def __repr__(self) -> str:
+            printed.append(self.n)
+            return f"Loud({self.n})"
+
+    model = FakeModel()
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(1)
+        batcher = Batcher(lambda items: model([i.n for i in items]), executor, max_rows=1, max_wait_s=0.0, max_queue=9)
+        batcher.start()
+        model.gate.clear()
+        waiting = asyncio.ensure_future(batcher.submit(Loud(7), key="k", cost=1, timeout=10))
+        while not model.calls and batcher.depth:
+            await asyncio.sleep(0.001)
+        await asyncio.sleep(0.01)
+        assert batcher.depth == 0  # in the call, not queued
+        waiting.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await waiting
+        model.gate.set()
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert printed == []
+
+
 class SlotModel:
     """Counts the calls inside it at once; each waits for ``gate``."""
 

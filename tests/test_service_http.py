@@ -246,3 +246,30 @@ def test_a_large_answer_is_encoded_and_returned_whole(client: httpx.Client) -> N
     assert r.status_code == 200
     preds = r.json()["predictions"]
     assert len(preds) == 20 and np.asarray(preds[-1]["samples"]).shape == (500, 12, 2)
+
+
+def test_predict_answers_the_same_by_its_direct_route_and_through_fastapis_router() -> None:
+    """POST /predict skips FastAPI's routing (the hot path); behind a path prefix (an ASGI
+    root_path) it goes through the router. The same handler answers both ways, and the
+    router still answers other methods on the path."""
+    import asyncio
+
+    from service.http_app import create_app
+    from service.predictor import Predictor
+
+    app = create_app(Settings(), Predictor(Settings()))  # not started: every prediction is refused, 503
+
+    async def main() -> list[httpx.Response]:
+        direct = httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://nhuman")
+        routed = httpx.AsyncClient(transport=httpx.ASGITransport(app=app, root_path="/p"), base_url="http://nhuman")
+        async with direct, routed:
+            return [
+                await direct.post("/predict", json=small_body()),
+                await routed.post("/p/predict", json=small_body()),
+                await direct.get("/predict"),
+            ]
+
+    fast, via_router, wrong_method = asyncio.run(main())
+    assert fast.status_code == via_router.status_code == 503
+    assert fast.json() == via_router.json() and fast.json()["status"] == "UNAVAILABLE"
+    assert wrong_method.status_code == 405
