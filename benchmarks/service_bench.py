@@ -84,7 +84,10 @@ def model_time(model: Path, n: int = 100) -> dict:
 
 
 class ServerProcess:
-    def __init__(self, model: Path, batching: bool, internal: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, model: Path, batching: bool, internal: dict[str, str] | None = None, launcher: Path | None = None
+    ) -> None:
+        """``launcher``: a script run instead of ``python -m service.testing`` (same arguments)."""
         env = {
             **os.environ,
             **GLIBC_MALLOC_ENV,
@@ -93,7 +96,8 @@ class ServerProcess:
             "NHUMAN_QUEUE_MAX": "1024",
         }
         sets = [arg for k, v in (internal or {}).items() for arg in ("--set", f"{k}={v}")]
-        cmd = [sys.executable, "-m", "service.testing", "serve", *sets, "--http-port", "0", "--grpc-port", "0"]
+        start = [str(launcher)] if launcher is not None else ["-m", "service.testing"]
+        cmd = [sys.executable, *start, "serve", *sets, "--http-port", "0", "--grpc-port", "0"]
         cmd += ["--model", str(model)]
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
         lines = []
@@ -111,6 +115,11 @@ class ServerProcess:
                 return
             time.sleep(0.05)
         raise RuntimeError("server never became ready")
+
+    def cpu_seconds(self) -> float:
+        """User and system CPU time the server process has used so far."""
+        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
     def peak_rss_mb(self) -> float:
         status = Path(f"/proc/{self.proc.pid}/status").read_text()

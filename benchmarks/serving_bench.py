@@ -9,7 +9,14 @@ Served: ``nhuman serve`` with its default settings, loaded by generators that ta
 no CPU from the server on a 2-core machine: `wrk` (HTTP/1.1, ``--clients`` keep-alive
 connections) and `h2load` from nghttp2 (gRPC unary calls: HTTP/2 POSTs of the
 length-prefixed protobuf, ``--clients`` connections with one call in flight each). Each
-generator's CPU time is reported. Goal: served >= 90% of in process over both transports.
+generator's CPU time is reported, and the server's. Goal: served >= 90% of in process over
+both transports.
+
+Where the difference goes, measured in the same run: the same scenes through the predictor's
+batcher and worker threads from 32 coroutines in this process (no transport), and each
+transport alone, against `cached_answer_server.py` (the service with every model call
+answered at once from one cached answer): requests a second and the server's CPU
+milliseconds per request.
 
 Needs `wrk` and `h2load` (Debian: ``apt install wrk nghttp2-client``).
 Writes benchmarks/results/<cpu family>/serving.{json,md}.
@@ -18,6 +25,7 @@ Writes benchmarks/results/<cpu family>/serving.{json,md}.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import re
 import resource
@@ -26,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import grpc
@@ -46,6 +55,7 @@ from service.testing import grpc_request  # noqa: E402
 
 RESULTS = machine.results_dir()
 GOAL = 0.90
+CACHED = "cached_answer_server.py"
 
 
 def in_process(predictor: Predictor, clients: int, seconds: float) -> float:
@@ -59,6 +69,35 @@ def in_process(predictor: Predictor, clients: int, seconds: float) -> float:
         predictor._run(jobs)
         rates.append(clients / (time.perf_counter() - t))
     return float(np.median(rates))
+
+
+def through_batcher(model: Path, clients: int, seconds: float) -> float:
+    """Scenes per second of ``clients`` coroutines each predicting standard scenes one after
+    another through `Predictor.predict` (the batcher and the worker threads of `nhuman
+    serve`, its default settings), in this process: no transport."""
+    queries = [to_query(orjson.dumps(standard_scene(seed=i))) for i in range(clients)]
+
+    async def run() -> float:
+        predictor = Predictor(Settings(model=model))
+        await predictor.start()
+        try:
+            assert await predictor.wait_loaded(120), predictor.error
+            counts = [0] * clients
+
+            async def client(i: int, until: float) -> None:
+                while time.perf_counter() < until:
+                    await predictor.predict(queries[i])
+                    counts[i] += 1
+
+            await asyncio.gather(*(client(i, time.perf_counter() + seconds / 4) for i in range(clients)))  # warm
+            counts = [0] * clients
+            started = time.perf_counter()
+            await asyncio.gather(*(client(i, started + seconds) for i in range(clients)))
+            return sum(counts) / (time.perf_counter() - started)
+        finally:
+            await predictor.stop()
+
+    return asyncio.run(run())
 
 
 def _generate(command: list[str]) -> tuple[str, float]:
@@ -128,24 +167,38 @@ def main() -> None:
     # In process before, between and after the served runs (the server idle meanwhile): each
     # served run is set against the mean of the two around it, as this VM's speed drifts.
     reference = [in_process(predictor, args.clients, args.seconds / 2)]
-    server = ServerProcess(model, batching=True, internal=dict(kv.split("=", 1) for kv in args.set))
+    batcher_rate = through_batcher(model, args.clients, args.seconds / 2)
+    reference.append(in_process(predictor, args.clients, args.seconds / 2))
+    internal = dict(kv.split("=", 1) for kv in args.set)
+    runs = {
+        "HTTP (wrk)": lambda srv: run_wrk(srv.http, body, args.clients, args.seconds),
+        "gRPC (h2load)": lambda srv: run_h2load(srv.grpc, message, args.clients, args.seconds),
+    }
+    server = ServerProcess(model, batching=True, internal=internal)
     try:
         with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
             reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
             assert reply.predictions, "empty gRPC answer"
         served = {}
-        for name, run in (
-            ("HTTP (wrk)", lambda: run_wrk(server.http, body, args.clients, args.seconds)),
-            ("gRPC (h2load)", lambda: run_h2load(server.grpc, message, args.clients, args.seconds)),
-        ):
-            run()  # warm: the first seconds fill the batcher's and the allocator's pools
-            served[name] = run()
+        for name, run in runs.items():
+            run(server)  # warm: the first seconds fill the batcher's and the allocator's pools
+            served[name] = _with_cpu(server, run)
             reference.append(in_process(predictor, args.clients, args.seconds / 2))
             served[name]["in_process_scenes_per_s"] = (reference[-2] + reference[-1]) / 2
             served[name]["ratio"] = served[name]["scenes_per_s"] / served[name]["in_process_scenes_per_s"]
             print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s, {served[name]['ratio']:.0%}", flush=True)
     finally:
         server.stop()
+    transport = {}
+    server = ServerProcess(model, batching=True, internal=internal, launcher=Path(__file__).with_name(CACHED))
+    try:
+        for name, run in runs.items():
+            run(server)
+            transport[name] = _with_cpu(server, run)
+            print(f"{name} alone: {transport[name]['scenes_per_s']:.0f} requests/s", flush=True)
+    finally:
+        server.stop()
+    batcher_reference = (reference[0] + reference[1]) / 2
     summary = {
         "machine": machine.describe(),
         "model": model.name,
@@ -153,11 +206,27 @@ def main() -> None:
         "seconds": args.seconds,
         "in_process_scenes_per_s": reference,
         "served": served,
+        "through_batcher": {
+            "scenes_per_s": batcher_rate,
+            "in_process_scenes_per_s": batcher_reference,
+            "ratio": batcher_rate / batcher_reference,
+        },
+        "transport_alone": transport,
         "goal_ratio": GOAL,
     }
     (RESULTS / "serving.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_markdown(summary)
     print((RESULTS / "serving.md").read_text())
+
+
+def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> dict:
+    """``run(server)``'s result, with the server's CPU over it: cores, and ms per request."""
+    cpu, started = server.cpu_seconds(), time.perf_counter()
+    result = run(server)
+    cpu, wall = server.cpu_seconds() - cpu, time.perf_counter() - started
+    result["server_cpu_cores"] = cpu / wall
+    result["server_cpu_ms_per_request"] = 1000 * cpu / max(1.0, result["scenes_per_s"] * wall)
+    return result
 
 
 def write_markdown(s: dict) -> None:
@@ -168,19 +237,37 @@ def write_markdown(s: dict) -> None:
         f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings; "
         f"standard scene (10 people + robot, 20 samples, horizon 12); {s['clients']} clients, "
         f"{s['seconds']:g} s per run after a warm-up run. In process: one model call of {s['clients']} scenes, "
-        f"back to back, before, between and after the served runs ({ref} scenes/s); each served run "
-        "against the mean of the two around it.",
+        f"back to back, at the start, after the batcher run, and after each served run ({ref} scenes/s); "
+        "each served run against the mean of the two around it.",
         "",
         "| transport (generator) | served scenes/s | in process scenes/s | served / in process | errors | "
-        "generator CPU (cores) | goal |",
-        "|---|---:|---:|---:|---:|---:|---|",
+        "generator CPU (cores) | server CPU (cores) | goal |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0)
         met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
-            f"{r['generator_cpu_cores']:.2f} | >= {s['goal_ratio']:.0%}: {met} |"
+            f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | >= {s['goal_ratio']:.0%}: {met} |"
+        )
+    b = s["through_batcher"]
+    lines += [
+        "",
+        "Where the difference goes:",
+        "",
+        f"- Through the batcher without a transport ({s['clients']} coroutines calling `Predictor.predict` in "
+        f"one process, the server's default settings): {b['scenes_per_s']:.0f} scenes/s, {b['ratio']:.0%} of "
+        f"in process ({b['in_process_scenes_per_s']:.0f}).",
+        "- Each transport alone (`benchmarks/cached_answer_server.py`: the service with every model call "
+        "answered at once from one cached answer; parsing, validation, batching, encoding and sockets its own):",
+        "",
+        "| transport (generator) | requests/s | server CPU (cores) | server CPU ms per request |",
+        "|---|---:|---:|---:|",
+    ]
+    for name, r in s["transport_alone"].items():
+        lines.append(
+            f"| {name} | {r['scenes_per_s']:.0f} | {r['server_cpu_cores']:.2f} | {r['server_cpu_ms_per_request']:.2f} |"
         )
     lines.append("")
     (RESULTS / "serving.md").write_text("\n".join(lines))
