@@ -384,6 +384,8 @@ def build_batch(
         per_scene.append(rows)
 
     def cat(name: str) -> np.ndarray:
+        if len(per_scene) == 1:
+            return per_scene[0][name]
         return np.concatenate([r[name] for r in per_scene], axis=0)
 
     # Every row has a plan of `horizon` steps (zeros, masked off, without conditioning), so
@@ -393,10 +395,14 @@ def build_batch(
         for r in per_scene
     ]
     row_type = cat("row_type")
-    order = np.argsort(row_type, kind="stable")
+    # Rows already sorted by type (one type, or scenes in type order) need no reordering copy.
+    order = None if bool(np.all(row_type[1:] >= row_type[:-1])) else np.argsort(row_type, kind="stable")
+
+    def sort(array: np.ndarray) -> np.ndarray:
+        return array if order is None else array[order]
 
     def tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(array[order])).to(dtype)
+        return torch.from_numpy(np.ascontiguousarray(sort(array))).to(dtype)
 
     has_future = futures is not None
     return GraphBatch(
@@ -410,9 +416,9 @@ def build_batch(
         plan_mask=tensor(cat("plan_mask"), torch.bool),
         origin=tensor(cat("origin")),
         future=tensor(cat("future")) if has_future else None,
-        row_scene=cat("row_scene")[order],
-        row_agent=cat("row_agent")[order],
-        row_plan=cat("row_plan")[order],
+        row_scene=sort(cat("row_scene")),
+        row_agent=sort(cat("row_agent")),
+        row_plan=sort(cat("row_plan")),
         edges=[r["edges"] for r in per_scene],
     )
 

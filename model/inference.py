@@ -343,7 +343,12 @@ class ScenePredictor:
         starts = key_start[np.searchsorted(keys, row_keys)]
         take = np.repeat(starts - np.cumsum(per_row) + per_row, per_row)
         take += np.arange(take.shape[0], dtype=np.int64)
-        flat = torch.cat(blocks, dim=0)[torch.from_numpy(take)] if blocks else torch.zeros(0, width)  # (R, width)
+        if not blocks:
+            flat = torch.zeros(0, width)
+        else:
+            flat = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=0)
+            if not (take.shape[0] == flat.shape[0] and bool(np.all(take[1:] > take[:-1]))):  # not the identity
+                flat = flat[torch.from_numpy(take)]  # (R, width)
         r = flat.shape[0]
         latent_noise = flat[:, : nk * kz].reshape(r, nk, kz)
         component_noise = flat[:, nk * kz : nk * kz + horizon]
