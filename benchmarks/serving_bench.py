@@ -219,12 +219,20 @@ def main() -> None:
     print((RESULTS / "serving.md").read_text())
 
 
+def _cpu_ticks() -> list[int]:
+    """The machine's CPU time by kind (/proc/stat: user, nice, system, idle, iowait, irq, softirq, steal)."""
+    return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+
+
 def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> dict:
     """``run(server)``'s result, with the server's CPU over it: cores, and ms per request."""
-    cpu, started = server.cpu_seconds(), time.perf_counter()
+    cpu, started, ticks = server.cpu_seconds(), time.perf_counter(), _cpu_ticks()
     result = run(server)
     cpu, wall = server.cpu_seconds() - cpu, time.perf_counter() - started
+    ticks = [b - a for a, b in zip(ticks, _cpu_ticks(), strict=True)]
     result["server_cpu_cores"] = cpu / wall
+    result["machine_idle_share"] = (ticks[3] + ticks[4]) / max(1, sum(ticks))  # idle + iowait
+    result["machine_steal_share"] = ticks[7] / max(1, sum(ticks))  # the hypervisor's: not ours to use
     result["server_cpu_ms_per_request"] = 1000 * cpu / max(1.0, result["scenes_per_s"] * wall)
     return result
 
@@ -241,15 +249,16 @@ def write_markdown(s: dict) -> None:
         "each served run against the mean of the two around it.",
         "",
         "| transport (generator) | served scenes/s | in process scenes/s | served / in process | errors | "
-        "generator CPU (cores) | server CPU (cores) | goal |",
-        "|---|---:|---:|---:|---:|---:|---:|---|",
+        "generator CPU (cores) | server CPU (cores) | machine idle | VM steal | goal |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0)
         met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
-            f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | >= {s['goal_ratio']:.0%}: {met} |"
+            f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | {r['machine_idle_share']:.0%} | "
+            f"{r['machine_steal_share']:.0%} | >= {s['goal_ratio']:.0%}: {met} |"
         )
     b = s["through_batcher"]
     lines += [
