@@ -231,9 +231,9 @@ async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T:
 
 class _App(FastAPI):
     """FastAPI, with ``POST /predict`` handed straight to its handler (which answers every
-    outcome itself, errors included): the framework's routing and middleware stack would
-    cost that hot path about a fifth of its own time. Every other request, and the OpenAPI
-    description of this one, go through FastAPI as usual."""
+    outcome itself, errors included), past the framework's routing and middleware stack: a
+    large share of the hot path's own work on the event loop. Every other request, one under
+    a root_path, and the OpenAPI description of this one go through FastAPI as usual."""
 
     predict_handler: Callable[[Request], Awaitable[Response]] | None = None
 
