@@ -49,11 +49,21 @@ def decoder_start_parts(
     part (4H, Z), the initial state's x part (H, B) and z part (H, Z). Row r takes column
     node[r] of the x parts plus column latent[r] of the z parts (model.native does that in
     C++, with these same products, for artifacts exported before this function existed too)."""
-    gx = torch.addmm(b_in, w_in[:, :x_dim], x.t())  # (4H, B)
-    gz = torch.mm(w_in[:, x_dim:], onehots.t())  # (4H, Z)
-    hx = torch.addmm(b_init, w_init[:, :x_dim], x.t())  # (H, B)
-    hz = torch.mm(w_init[:, x_dim:], onehots.t())  # (H, Z)
+    gx, hx = decoder_start_nodes(w_in, b_in, w_init, b_init, x_dim, x)
+    gz, hz = decoder_start_latents(w_in, w_init, x_dim, onehots)
     return gx, gz, hx, hz
+
+
+def decoder_start_nodes(
+    w_in: Tensor, b_in: Tensor, w_init: Tensor, b_init: Tensor, x_dim: int, x: Tensor
+) -> tuple[Tensor, Tensor]:
+    """`decoder_start_parts`' x parts: (4H, B) and (H, B), bias included."""
+    return torch.addmm(b_in, w_in[:, :x_dim], x.t()), torch.addmm(b_init, w_init[:, :x_dim], x.t())
+
+
+def decoder_start_latents(w_in: Tensor, w_init: Tensor, x_dim: int, onehots: Tensor) -> tuple[Tensor, Tensor]:
+    """`decoder_start_parts`' z parts: (4H, Z) and (H, Z), functions of the weights alone."""
+    return torch.mm(w_in[:, x_dim:], onehots.t()), torch.mm(w_init[:, x_dim:], onehots.t())
 
 
 def edge_inputs(

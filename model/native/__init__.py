@@ -40,7 +40,15 @@ from typing import NamedTuple
 
 import torch
 
-from model.network import _gate_scale, edge_inputs, expected_future, mode_rows, pool_edges
+from model.network import (
+    _gate_scale,
+    decoder_start_latents,
+    decoder_start_nodes,
+    edge_inputs,
+    expected_future,
+    mode_rows,
+    pool_edges,
+)
 
 log = logging.getLogger(__name__)
 
@@ -328,9 +336,8 @@ class NativeDecoder:
             # Only the nodes these rows come from (at least 16, see above).
             first, last = int(rows.min()), int(rows.max())
             (nodes,) = _widened(x[start + first : start + last + 1], width=w.min_decoder_rows)
-            # decoder_start_parts' products; the latent values' parts (gz, hz) are the weights'.
-            gx = torch.addmm(d.b_in, d.w_in[:, : d.x_dim], nodes.t())  # (4H, B)
-            hx = torch.addmm(d.b_init, d.w_init[:, : d.x_dim], nodes.t())  # (H, B)
+            # decoder_start_parts' node products; its latent ones (gz, hz) are the weights'.
+            gx, hx = decoder_start_nodes(d.w_in, d.b_in, d.w_init, d.b_init, d.x_dim, nodes)
             used, pieces = decoder_parts(m, threads)
             actions = torch.ops.nhuman.decode_rows(
                 gx,
@@ -443,14 +450,15 @@ def _decoder_weights(nm: torch.nn.Module, onehots: torch.Tensor, bfloat16: bool 
         nm.mixture_head.weight,
         nm.mixture_head.bias.unsqueeze(1),
     )
+    gz, hz = decoder_start_latents(w_in, w_init, x_dim, onehots)
     return _DecoderWeights(
         x_dim=x_dim,
         w_in=w_in,
         b_in=nm.decoder_input.bias.unsqueeze(1) * scale,
         w_init=w_init,
         b_init=nm.decoder_init.bias.unsqueeze(1),
-        gz=torch.mm(w_in[:, x_dim:], onehots.t()),
-        hz=torch.mm(w_init[:, x_dim:], onehots.t()),
+        gz=gz,
+        hz=hz,
         w_rec=w_rec,
         w_head=w_head,
         b_head=b_head,
