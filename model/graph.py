@@ -145,6 +145,23 @@ class GraphBatch:
             future=None if self.future is None else turn(self.future),
         )
 
+    def mirror(self, flip_x: torch.Tensor, flip_y: torch.Tensor) -> GraphBatch:
+        """Mirror row b in x where ``flip_x[b]`` and in y where ``flip_y[b]`` (bool, (B,)):
+        a sign change of every x (y) feature, linear like `rotate` (augmentation)."""
+        signs = torch.stack((1.0 - 2.0 * flip_x.float(), 1.0 - 2.0 * flip_y.float()), dim=-1)  # (B, 2)
+
+        def flip(x: torch.Tensor) -> torch.Tensor:
+            shape = x.shape
+            return (x.reshape(shape[0], -1, 2) * signs.to(x.dtype).unsqueeze(1)).reshape(shape)
+
+        return replace(
+            self,
+            history=flip(self.history),
+            neighbors=flip(self.neighbors),
+            plan=flip(self.plan),
+            future=None if self.future is None else flip(self.future),
+        )
+
     @staticmethod
     def concat(batches: Sequence[GraphBatch]) -> GraphBatch:
         """Rows of several batches in one, re-sorted by type (stable)."""

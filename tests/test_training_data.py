@@ -11,7 +11,8 @@ import torch
 from model.config import ModelConfig
 from model.graph import build_batch
 from training import data as D
-from training.train import precompute
+from training.config import TrainConfig
+from training.train import load_recordings, precompute
 
 DATA = Path(__file__).parent / "data"
 ETH = DATA / "eth_ucy"
@@ -191,3 +192,36 @@ def test_rotation_augmentation_preserves_norms_of_features():
         nb = b.reshape(b.shape[0], -1, 2).norm(dim=-1)
         torch.testing.assert_close(na, nb)
     assert not torch.allclose(batch.history, turned.history)
+
+
+def test_mirror_augmentation_changes_the_sign_of_x_or_y_features_row_by_row():
+    snap = next(s for s in D.snapshots(_toy_recording(), history_points=9, horizon=12) if s.frame == 10)
+    [batch] = precompute([snap], CFG, 0.0, 0)
+    assert batch.num_rows >= 2
+    flip_x = torch.zeros(batch.num_rows, dtype=torch.bool)
+    flip_x[0] = True
+    flip_y = torch.zeros(batch.num_rows, dtype=torch.bool)
+    flip_y[1] = True
+    mirrored = batch.mirror(flip_x, flip_y)
+    for name in ("history", "future", "neighbors"):
+        a = getattr(batch, name).reshape(batch.num_rows, -1, 2)
+        b = getattr(mirrored, name).reshape(batch.num_rows, -1, 2)
+        torch.testing.assert_close(b[0], a[0] * torch.tensor([-1.0, 1.0]), rtol=0, atol=0)
+        torch.testing.assert_close(b[1], a[1] * torch.tensor([1.0, -1.0]), rtol=0, atol=0)
+        torch.testing.assert_close(b[2:], a[2:], rtol=0, atol=0)
+    back = mirrored.mirror(flip_x, flip_y)
+    torch.testing.assert_close(back.history, batch.history, rtol=0, atol=0)
+    assert not torch.equal(mirrored.history, batch.history)
+
+
+def test_nba_early_stopping_holds_out_training_examples_not_the_validation_games():
+    held = TrainConfig(dataset="nba", nba_holdout_every=2)
+    train = [r.name for r in load_recordings(held, NBA, "train")]
+    val = [r.name for r in load_recordings(held, NBA, "val")]
+    assert train == ["nba/train/example1"]
+    assert val == ["nba/train/example2"]
+    games = TrainConfig(dataset="nba", nba_holdout_every=0)
+    assert [r.name for r in load_recordings(games, NBA, "val")] == ["nba/val/example1", "nba/val/example2"]
+    assert [r.name for r in load_recordings(games, NBA, "train")] == ["nba/train/example1", "nba/train/example2"]
+    with pytest.raises(ValueError, match="nba_holdout_every"):
+        TrainConfig(dataset="nba", nba_holdout_every=1)

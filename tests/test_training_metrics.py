@@ -201,13 +201,20 @@ def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_p
     net = NHumanModel(tiny)
     train_cfg = {"dataset": "nba", "nba_types": "team_role"}
     save_checkpoint(tmp_path / "best.pt", net, torch.optim.Adam(net.parameters()), train_config=train_cfg, epoch=1)
-    result = evaluate_nba(DATA_NBA, tmp_path / "best.pt", tmp_path, samples=20, stride=20)
+    other = tmp_path / "mirrored" / "best.pt"
+    other.parent.mkdir()
+    mirrored = {**train_cfg, "mirror_augmentation": True}
+    save_checkpoint(other, NHumanModel(tiny), torch.optim.Adam(net.parameters()), train_config=mirrored, epoch=1)
+    result = evaluate_nba(DATA_NBA, tmp_path / "best.pt", tmp_path, samples=20, stride=20, compare=[other])
     # one usable example of 144 steps: frames 7 .. 128 have the full 8 + 15 window; every 20th from 0
     assert result["model"]["count"] == 10 * len([t for t in range(0, 144, 20) if 7 <= t <= 128])
     assert (tmp_path / "nba.json").is_file()
     table = (tmp_path / "nba.md").read_text()
     assert "constant velocity" in table and "typed as his team's forward" in table
     assert result["model_all_forwards"]["count"] == result["model"]["count"]
+    # A compared run: scored on the same agents, its own rows in the table.
+    assert result["compared"]["mirrored"]["model"]["count"] == result["model"]["count"]
+    assert "run `mirrored` (with mirror augmentation), best of 20" in table
 
 
 def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):

@@ -43,6 +43,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--diagnostics-rows", type=int, default=d.diagnostics_rows, help="latent diagnostics (0: off)")
     p.add_argument("--conditioning-fraction", type=float, default=d.conditioning_fraction)
     p.add_argument("--no-rotation", action="store_true", help="no rotation augmentation")
+    p.add_argument("--mirror", action="store_true", help="mirror augmentation in x and y (courts)")
+    p.add_argument(
+        "--nba-holdout-every",
+        type=int,
+        default=d.nba_holdout_every,
+        help="NBA: validate on every k-th training example (0: on the validation games)",
+    )
     p.add_argument("--frame-stride", type=int, default=d.frame_stride)
     p.add_argument("--max-val-rows", type=int, default=d.max_val_rows)
     p.add_argument("--nba-types", choices=["team_role", "team"], default=d.nba_types)
@@ -62,6 +69,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--dataset", choices=["eth_ucy", "nba"], default="eth_ucy")
     p.add_argument("--frame-stride", type=int, default=5, help="NBA: every k-th validation frame")
+    p.add_argument("--compare", default="", help="NBA: comma-separated other runs under --runs, scored beside it")
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
@@ -183,9 +191,16 @@ def _export(args: argparse.Namespace) -> int:
     if args.results:
         out = Path(args.out)
         if train_cfg.get("dataset") == "nba":
+            k = int(train_cfg.get("nba_holdout_every", 0))
+            stopping = (
+                f"every {k}th training example held out for early stopping; evaluated on the 4 validation games"
+                if k
+                else "early-stopped and evaluated on the 4 validation games"
+            )
+            mirrored = "; mirrored in x and y at random" if train_cfg.get("mirror_augmentation") else ""
             data = (
                 "NBA SportVU, Cleveland starters, 5 Hz, in metres (x * 28.65, y * 15.24); trained on the 5 training "
-                "games, early-stopped and evaluated on the 4 validation games (the 5 test games are held back). "
+                f"games{mirrored}; {stopping} (the 5 test games are held back). "
                 f"Node types: {', '.join(meta['node_types'])}."
             )
         else:
@@ -287,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
             diagnostics_rows=args.diagnostics_rows,
             conditioning_fraction=args.conditioning_fraction,
             rotation_augmentation=not args.no_rotation and args.dataset == "eth_ucy",
+            mirror_augmentation=args.mirror,
+            nba_holdout_every=args.nba_holdout_every,
             frame_stride=args.frame_stride,
             max_val_rows=args.max_val_rows,
             threads=args.threads,
@@ -311,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 stride=args.frame_stride,
                 threads=args.threads,
+                compare=[Path(args.runs) / name / "best.pt" for name in args.compare.split(",") if name],
             )
             return 0
         splits = [s for s in args.splits.split(",") if s]

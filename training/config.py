@@ -66,6 +66,12 @@ class TrainConfig:
     conditioning_fraction: float = 0.5
     # Rotate every row by a uniform random angle each step (pedestrians; not for NBA courts).
     rotation_augmentation: bool = True
+    # Mirror every row in x, in y, in both or in neither, at random each step: the symmetries
+    # of a basketball court (NBA; off for the paper's setting).
+    mirror_augmentation: bool = False
+    # NBA: every k-th training example is held out for validation and early stopping, so the
+    # validation games are first seen at evaluation (0: validate on the validation games).
+    nba_holdout_every: int = 10
     # Rows need at least this many history positions (present included) to be trained on.
     min_history_points: int = 2
     # Use every k-th frame of the recordings as a prediction time (1: every frame).
@@ -87,6 +93,8 @@ class TrainConfig:
             raise ValueError(f"objective: {self.objective!r} is not 'elbo' or 'marginal'")
         if self.kl_schedule not in ("linear", "sigmoid"):
             raise ValueError(f"kl_schedule: {self.kl_schedule!r} is not 'linear' or 'sigmoid'")
+        if self.nba_holdout_every < 0 or self.nba_holdout_every == 1:
+            raise ValueError(f"nba_holdout_every: must be 0 or at least 2, got {self.nba_holdout_every}")
         for name in ("latent_samples", "kl_floor", "mi_weight", "input_noise", "diagnostics_rows"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must not be negative, got {getattr(self, name)}")

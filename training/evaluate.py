@@ -357,11 +357,18 @@ def evaluate_nba(
     seed: int = 0,
     stride: int = 5,
     threads: int = 1,
+    compare: Sequence[str | Path] = (),
 ) -> dict[str, Any]:
-    """The NBA validation games (the test games are held back), every ``stride``-th frame."""
+    """The NBA validation games (the test games are held back), every ``stride``-th frame;
+    ``compare``: other runs' checkpoints (e.g. the paper's setting), scored the same way."""
     torch.set_num_threads(threads)
     result = evaluate_split(data_dir, "nba_val", checkpoint, samples=samples, seed=seed, dataset="nba", stride=stride)
     result["frame_stride"] = stride
+    result["compared"] = {}
+    for other in compare:
+        scored = evaluate_split(data_dir, "nba_val", other, samples=samples, seed=seed, dataset="nba", stride=stride)
+        train_config = load_checkpoint(other).get("train_config", {})
+        result["compared"][Path(other).parent.name] = {**scored, "train_config": train_config}
     ckpt = load_checkpoint(checkpoint)
     if ckpt["train_config"].get("nba_types", "team_role") == "team_role":
         # The same model and players, every player typed as a forward of his team: do the roles help?
@@ -392,12 +399,27 @@ def evaluate_nba(
         if "ade_most_likely_argmax" in m
         else "",
         *_forwards_rows(result, samples),
+        *_compared_rows(result, samples),
         f"| constant velocity | {_fmt((b['constant_velocity']['ade'], b['constant_velocity']['fde']))} | | "
         f"{b['constant_velocity']['count']} |\n",
         f"| linear least squares | {_fmt((b['linear']['ade'], b['linear']['fde']))} | | {b['linear']['count']} |\n",
     ]
     (out_dir / "nba.md").write_text("".join(lines))
     return result
+
+
+def _compared_rows(result: dict[str, Any], samples: int) -> list[str]:
+    rows = []
+    for name, run in result.get("compared", {}).items():
+        m = run["model"]
+        mirror = "with" if run["train_config"].get("mirror_augmentation") else "without"
+        label = f"run `{name}` ({mirror} mirror augmentation)"
+        rows += [
+            f"| {label}, best of {samples} | {_fmt((m[f'ade_best_of_{samples}'], m[f'fde_best_of_{samples}']))} | "
+            f"{m['nll']:.2f} | {m['count']} |\n",
+            f"| {label}, most likely | {_fmt((m['ade_most_likely'], m['fde_most_likely']))} | | {m['count']} |\n",
+        ]
+    return rows
 
 
 def as_forwards(snap: D.Snapshot) -> D.Snapshot:

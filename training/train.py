@@ -44,9 +44,15 @@ CHECKPOINT_KIND = "nhuman-training-checkpoint"
 
 
 def load_recordings(cfg: TrainConfig, data_dir: str | Path, part: str) -> list[D.Recording]:
+    """A part's recordings for training ("train") or early stopping ("val"). NBA with
+    ``nba_holdout_every`` k: "val" is every k-th training example and "train" the rest."""
     if cfg.dataset == "eth_ucy":
         return D.load_eth_ucy(data_dir, cfg.split, part)
-    return D.load_nba(data_dir, part, cfg.nba_types)
+    k = cfg.nba_holdout_every
+    if k == 0:
+        return D.load_nba(data_dir, part, cfg.nba_types)
+    examples = D.load_nba(data_dir, "train", cfg.nba_types)
+    return [r for i, r in enumerate(examples) if (i % k == k - 1) == (part == "val")]
 
 
 def default_model_config(cfg: TrainConfig, **changes: Any) -> ModelConfig:
@@ -173,10 +179,14 @@ def kl_weight_at(cfg: TrainConfig, step: int) -> float:
 def step_batch(
     batches: Sequence[GraphBatch], group: Sequence[int], cfg: TrainConfig, angles: torch.Generator
 ) -> GraphBatch:
-    """One optimiser step's rows: the group's snapshots together, rotated for pedestrians."""
+    """One optimiser step's rows: the group's snapshots together, rotated for pedestrians,
+    mirrored for courts."""
     batch = GraphBatch.concat([batches[j] for j in group])
     if cfg.rotation_augmentation:
         batch = batch.rotate(torch.rand(batch.num_rows, generator=angles) * (2 * math.pi))
+    if cfg.mirror_augmentation:
+        flips = torch.rand(batch.num_rows, 2, generator=angles) < 0.5
+        batch = batch.mirror(flips[:, 0], flips[:, 1])
     return batch
 
 

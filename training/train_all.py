@@ -25,7 +25,7 @@ SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 def run_config(name: str, patience: int, minutes: float, seed: int) -> TrainConfig:
     base = TrainConfig(patience=patience, max_minutes=minutes, seed=seed, max_epochs=1000)
     if name == "nba":
-        return base.replace(dataset="nba", rotation_augmentation=False, frame_stride=5)
+        return base.replace(dataset="nba", rotation_augmentation=False, mirror_augmentation=True, frame_stride=5)
     return base.replace(split=name)
 
 
