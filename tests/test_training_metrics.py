@@ -215,6 +215,7 @@ def test_nba_evaluation_on_the_validation_excerpt_writes_json_and_markdown(tmp_p
     # A compared run: scored on the same agents, its own rows in the table.
     assert result["compared"]["mirrored"]["model"]["count"] == result["model"]["count"]
     assert "run `mirrored` (with mirror augmentation), best of 20" in table
+    assert "`--compare mirrored`" in table and "`mirrored` on the validation games" in table
 
 
 def test_ablate_command_trains_each_variant_with_the_same_steps(tmp_path):

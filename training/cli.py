@@ -210,11 +210,13 @@ def _export(args: argparse.Namespace) -> int:
                 f"`{train_cfg.get('split')}/val/*.txt`, metrics on `{train_cfg.get('split')}/test/*.txt` "
                 "(8 observed positions, 12 predicted, agents with the full window)."
             )
+        k = int(train_cfg.get("nba_holdout_every", 0)) if train_cfg.get("dataset") == "nba" else 0
+        stopped_on = f"best NLL on every {k}th training example (held out)" if k else "best validation NLL"
         training = {
             "epochs": ckpt.get("epoch"),
             "steps": ckpt.get("step"),
             "wall time (s)": round(ckpt.get("wall_s", 0)),
-            "best validation NLL": round(ckpt.get("best_val_nll", 0), 3),
+            stopped_on: round(ckpt.get("best_val_nll", 0), 3),
             "parameters": meta["parameters"],
             "machine": f"{cpu_name()}, 1 thread",
         }
@@ -342,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         base = TrainConfig(
             dataset="nba",
             rotation_augmentation=False,
+            nba_holdout_every=0,  # every variant scored on the validation games, not used to pick a model
             frame_stride=args.frame_stride,
             max_val_rows=args.max_val_rows,
             batch_rows=args.batch_rows,

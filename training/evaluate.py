@@ -370,6 +370,7 @@ def evaluate_nba(
         train_config = load_checkpoint(other).get("train_config", {})
         result["compared"][Path(other).parent.name] = {**scored, "train_config": train_config}
     ckpt = load_checkpoint(checkpoint)
+    result["run"], result["train_config"] = Path(checkpoint).parent.name, ckpt.get("train_config", {})
     if ckpt["train_config"].get("nba_types", "team_role") == "team_role":
         # The same model and players, every player typed as a forward of his team: do the roles help?
         network = model_from_checkpoint(ckpt).eval()
@@ -387,7 +388,9 @@ def evaluate_nba(
         f"{cfg['history_length']} observed positions ({cfg['history_length'] * cfg['dt']:.1f} s, present included), ",
         f"{cfg['horizon']} predicted ({cfg['horizon'] * cfg['dt']:.1f} s); every {stride}th frame of the 4 validation ",
         "games (the 5 test games are held back and not in the data); metres. Produced by ",
-        "`python -m training evaluate --dataset nba`.\n\n",
+        "`python -m training evaluate --dataset nba`",
+        f" `--compare {','.join(result['compared'])}`" if result["compared"] else "",
+        f". {_stopping(result)}\n\n",
         "| method | ADE / FDE (m) | NLL (nats) | agent-times |\n|---|---|---|---|\n",
         f"| nhuman best of {samples} | {_fmt((m['ade_best_of_20'], m['fde_best_of_20']))} | {m['nll']:.2f} | "
         f"{m['count']} |\n"
@@ -406,6 +409,19 @@ def evaluate_nba(
     ]
     (out_dir / "nba.md").write_text("".join(lines))
     return result
+
+
+def _stopping(result: dict[str, Any]) -> str:
+    """Which data each run was early-stopped on, and its best NLL there."""
+    runs = {f"`{result['run']}`": (result["training"], result["train_config"])}
+    runs.update({f"`{n}`": (r["training"], r["train_config"]) for n, r in result["compared"].items()})
+    parts = []
+    for name, (training, cfg) in runs.items():
+        k = int(cfg.get("nba_holdout_every", 0))
+        on = f"every {k}th training example, held out" if k else "the validation games"
+        best = training.get("best_val_nll")
+        parts.append(f"{name} on {on}" + (f" (best NLL there {best:.2f})" if best is not None else ""))
+    return "Early stopping: " + "; ".join(parts) + "."
 
 
 def _compared_rows(result: dict[str, Any], samples: int) -> list[str]:
