@@ -118,6 +118,29 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     assert checkpoint_dict  # the checkpoint helper is the model's
 
 
+def test_evaluate_runs_keeps_the_scores_of_splits_without_a_run(tmp_path):
+    import json
+
+    from model.network import NHumanModel
+    from training.evaluate import evaluate_runs
+    from training.train import save_checkpoint
+
+    tiny = ModelConfig(decoder_hidden=16, mixture_components=2, history_hidden=8, latent_mlp_hidden=8)
+    out = tmp_path / "results"
+    out.mkdir()
+    runs = tmp_path / "runs"
+    (runs / "eth").mkdir(parents=True)
+    net = NHumanModel(tiny)
+    save_checkpoint(runs / "eth" / "best.pt", net, torch.optim.Adam(net.parameters()), train_config={}, epoch=1)
+    scored = evaluate_split(ETH, "eth", runs / "eth" / "best.pt")
+    kept = json.loads(json.dumps({**scored, "split": "hotel", "model": {**scored["model"], "ade_best_of_20": 0.123}}))
+    (out / "eth_ucy.json").write_text(json.dumps({"hotel": kept}))
+    results = evaluate_runs(ETH, runs, ["eth", "hotel"], out)
+    assert results["hotel"] == kept  # no run: the committed entry stays
+    assert results["eth"]["model"]["count"] > 0  # scored afresh from its run
+    assert set(json.loads((out / "eth_ucy.json").read_text())) == {"eth", "hotel"}
+
+
 def test_export_with_results_writes_a_model_card_with_the_sha256(tmp_path):
     import hashlib
     import json

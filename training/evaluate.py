@@ -234,15 +234,22 @@ def evaluate_runs(
     seed: int = 0,
     threads: int = 1,
 ) -> dict[str, Any]:
-    """Every split (``<runs>/<split>/best.pt`` when it exists), to JSON and Markdown."""
+    """Every split (``<runs>/<split>/best.pt`` when it exists), to JSON and Markdown. A split
+    without a run keeps the model scores ``out_dir/eth_ucy.json`` already holds for it (each
+    entry names its checkpoint and training), so one retrained split updates only its own."""
     torch.set_num_threads(threads)
+    out_dir = Path(out_dir)
+    previous_file = out_dir / "eth_ucy.json"
+    previous = json.loads(previous_file.read_text()) if previous_file.is_file() else {}
     results = {}
     for split in splits:
         ckpt = Path(runs) / split / "best.pt"
+        if not ckpt.is_file() and "model" in previous.get(split, {}):
+            results[split] = previous[split]
+            print(json.dumps({"split": split, "kept": str(previous_file)}))
+            continue
         results[split] = evaluate_split(data_dir, split, ckpt if ckpt.is_file() else None, samples=samples, seed=seed)
         print(json.dumps(results[split]))
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "eth_ucy.json").write_text(json.dumps(results, indent=1) + "\n")
     (out_dir / "eth_ucy.md").write_text(markdown_table(results))
     return results
