@@ -23,7 +23,7 @@ so the network can take the mean instead).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -122,44 +122,35 @@ class GraphBatch:
         return replace(self, **values)
 
     def rotate(self, angle: torch.Tensor) -> GraphBatch:
-        """Rotate every feature of row b by ``angle[b]`` radians about its origin.
+        """Rotate every feature of row b by ``angle[b]`` radians about its origin (augmentation)."""
+        c, s = torch.cos(angle).view(-1, 1), torch.sin(angle).view(-1, 1)  # (B, 1)
 
-        Features are relative positions, velocities and accelerations, so a rotation is
-        linear in them and leaves edges, masks and counts unchanged (augmentation).
-        """
-        cos, sin = torch.cos(angle), torch.sin(angle)  # (B,)
-
-        def turn(x: torch.Tensor) -> torch.Tensor:
-            shape = x.shape
-            pairs = x.reshape(shape[0], -1, 2)  # (B, n, 2)
-            c = cos.view(-1, 1)
-            s = sin.view(-1, 1)
+        def turn(pairs: torch.Tensor) -> torch.Tensor:
             px, py = pairs[..., 0], pairs[..., 1]
-            return torch.stack((c * px - s * py, s * px + c * py), dim=-1).reshape(shape)
+            return torch.stack((c * px - s * py, s * px + c * py), dim=-1)
 
-        return replace(
-            self,
-            history=turn(self.history),
-            neighbors=turn(self.neighbors),
-            plan=turn(self.plan),
-            future=None if self.future is None else turn(self.future),
-        )
+        return self._map_pairs(turn)
 
     def mirror(self, flip_x: torch.Tensor, flip_y: torch.Tensor) -> GraphBatch:
         """Mirror row b in x where ``flip_x[b]`` and in y where ``flip_y[b]`` (bool, (B,)):
-        a sign change of every x (y) feature, linear like `rotate` (augmentation)."""
+        a sign change of every x (y) feature (augmentation)."""
         signs = torch.stack((1.0 - 2.0 * flip_x.float(), 1.0 - 2.0 * flip_y.float()), dim=-1)  # (B, 2)
+        return self._map_pairs(lambda pairs: pairs * signs.to(pairs.dtype).unsqueeze(1))
 
-        def flip(x: torch.Tensor) -> torch.Tensor:
-            shape = x.shape
-            return (x.reshape(shape[0], -1, 2) * signs.to(x.dtype).unsqueeze(1)).reshape(shape)
+    def _map_pairs(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> GraphBatch:
+        """``fn`` on every (x, y) pair of every row's features, as (B, n, 2). Features are
+        relative positions, velocities and accelerations, so a linear map of the plane
+        applies to each pair and leaves edges, masks and counts unchanged."""
+
+        def apply(x: torch.Tensor) -> torch.Tensor:
+            return fn(x.reshape(x.shape[0], -1, 2)).reshape(x.shape)
 
         return replace(
             self,
-            history=flip(self.history),
-            neighbors=flip(self.neighbors),
-            plan=flip(self.plan),
-            future=None if self.future is None else flip(self.future),
+            history=apply(self.history),
+            neighbors=apply(self.neighbors),
+            plan=apply(self.plan),
+            future=None if self.future is None else apply(self.future),
         )
 
     @staticmethod

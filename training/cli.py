@@ -190,8 +190,8 @@ def _export(args: argparse.Namespace) -> int:
     meta = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version, extra=extra)
     if args.results:
         out = Path(args.out)
+        k = int(train_cfg.get("nba_holdout_every", 0)) if train_cfg.get("dataset") == "nba" else 0
         if train_cfg.get("dataset") == "nba":
-            k = int(train_cfg.get("nba_holdout_every", 0))
             stopping = (
                 f"every {k}th training example held out for early stopping; evaluated on the 4 validation games"
                 if k
@@ -210,7 +210,6 @@ def _export(args: argparse.Namespace) -> int:
                 f"`{train_cfg.get('split')}/val/*.txt`, metrics on `{train_cfg.get('split')}/test/*.txt` "
                 "(8 observed positions, 12 predicted, agents with the full window)."
             )
-        k = int(train_cfg.get("nba_holdout_every", 0)) if train_cfg.get("dataset") == "nba" else 0
         stopped_on = f"best NLL on every {k}th training example (held out)" if k else "best validation NLL"
         training = {
             "epochs": ckpt.get("epoch"),

@@ -250,6 +250,7 @@ def evaluate_runs(
             continue
         results[split] = evaluate_split(data_dir, split, ckpt if ckpt.is_file() else None, samples=samples, seed=seed)
         print(json.dumps(results[split]))
+    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "eth_ucy.json").write_text(json.dumps(results, indent=1) + "\n")
     (out_dir / "eth_ucy.md").write_text(markdown_table(results))
     return results
