@@ -12,6 +12,7 @@ requests' own: never a server for anything but a benchmark.
 from __future__ import annotations
 
 import sys
+import threading
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -21,11 +22,13 @@ from service.testing import main
 
 _real_run = predictor.Predictor._run
 _cached: list = []
+_first = threading.Lock()  # two model calls run at once: only one makes the cached answer
 
 
 def _cached_run(self: predictor.Predictor, jobs: list) -> list:
-    if not _cached:
-        _cached.extend(_real_run(self, jobs[:1]))
+    with _first:
+        if not _cached:
+            _cached.extend(_real_run(self, jobs[:1]))
     return _cached * len(jobs)
 
 

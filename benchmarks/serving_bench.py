@@ -38,6 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import grpc
+import httpx
 import numpy as np
 import orjson
 
@@ -224,11 +225,30 @@ def _cpu_ticks() -> list[int]:
     return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
 
 
+_OUTCOME = re.compile(r'^nhuman_requests_total\{code="(\w+)",transport="(\w+)"\} ([\d.e+]+)$', re.M)
+
+
+def _outcomes(server: ServerProcess) -> dict[str, float]:
+    """The server's request counts by outcome ("transport code"), from ``GET /metrics``."""
+    text = httpx.get(f"{server.http}/metrics", timeout=10).text
+    return {f"{transport} {code}": float(n) for code, transport, n in _OUTCOME.findall(text)}
+
+
 def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> dict:
-    """``run(server)``'s result, with the server's CPU over it: cores, and ms per request."""
+    """``run(server)``'s result, with the server's CPU over it (cores, ms per request) and the
+    requests it answered with an error: h2load counts HTTP statuses only, and a gRPC error
+    comes in an HTTP 200 (its code is in the trailers), so the server's own counts are read.
+    CANCELLED (calls still open when the generator stops) is not an error."""
+    before = _outcomes(server)
     cpu, started, ticks = server.cpu_seconds(), time.perf_counter(), _cpu_ticks()
     result = run(server)
     cpu, wall = server.cpu_seconds() - cpu, time.perf_counter() - started
+    after = _outcomes(server)
+    result["server_errors"] = {
+        k: int(v - before.get(k, 0.0))
+        for k, v in after.items()
+        if v > before.get(k, 0.0) and not k.endswith((" OK", " CANCELLED"))
+    }
     ticks = [b - a for a, b in zip(ticks, _cpu_ticks(), strict=True)]
     result["server_cpu_cores"] = cpu / wall
     result["machine_idle_share"] = (ticks[3] + ticks[4]) / max(1, sum(ticks))  # idle + iowait
@@ -253,7 +273,7 @@ def write_markdown(s: dict) -> None:
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for name, r in s["served"].items():
-        errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0)
+        errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0) + sum(r.get("server_errors", {}).values())
         met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
@@ -271,12 +291,14 @@ def write_markdown(s: dict) -> None:
         "- Each transport alone (`benchmarks/cached_answer_server.py`: the service with every model call "
         "answered at once from one cached answer; parsing, validation, batching, encoding and sockets its own):",
         "",
-        "| transport (generator) | requests/s | server CPU (cores) | server CPU ms per request |",
-        "|---|---:|---:|---:|",
+        "| transport (generator) | requests/s | errors | server CPU (cores) | server CPU ms per request |",
+        "|---|---:|---:|---:|---:|",
     ]
     for name, r in s["transport_alone"].items():
+        errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0) + sum(r.get("server_errors", {}).values())
         lines.append(
-            f"| {name} | {r['scenes_per_s']:.0f} | {r['server_cpu_cores']:.2f} | {r['server_cpu_ms_per_request']:.2f} |"
+            f"| {name} | {r['scenes_per_s']:.0f} | {errors} | {r['server_cpu_cores']:.2f} | "
+            f"{r['server_cpu_ms_per_request']:.2f} |"
         )
     lines.append("")
     (RESULTS / "serving.md").write_text("\n".join(lines))
