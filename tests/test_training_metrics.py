@@ -139,6 +139,9 @@ def test_evaluate_runs_keeps_the_scores_of_splits_without_a_run(tmp_path):
     assert results["hotel"] == kept  # no run: the committed entry stays
     assert results["eth"]["model"]["count"] > 0  # scored afresh from its run
     assert set(json.loads((out / "eth_ucy.json").read_text())) == {"eth", "hotel"}
+    # A split left out of the splits asked for keeps its entry too.
+    assert evaluate_runs(ETH, runs, ["eth"], out)["hotel"] == kept
+    assert list(json.loads((out / "eth_ucy.json").read_text())) == ["eth", "hotel"]
 
 
 def test_export_with_results_writes_a_model_card_with_the_sha256(tmp_path):

@@ -235,13 +235,14 @@ def evaluate_runs(
     threads: int = 1,
 ) -> dict[str, Any]:
     """Every split (``<runs>/<split>/best.pt`` when it exists), to JSON and Markdown. A split
-    without a run keeps the model scores ``out_dir/eth_ucy.json`` already holds for it (each
-    entry names its checkpoint and training), so one retrained split updates only its own."""
+    without a run, or not among ``splits``, keeps the entry ``out_dir/eth_ucy.json`` already
+    holds for it (each names its checkpoint and training), so one retrained split updates
+    only its own."""
     torch.set_num_threads(threads)
     out_dir = Path(out_dir)
     previous_file = out_dir / "eth_ucy.json"
     previous = json.loads(previous_file.read_text()) if previous_file.is_file() else {}
-    results = {}
+    results = dict(previous)
     for split in splits:
         ckpt = Path(runs) / split / "best.pt"
         if not ckpt.is_file() and "model" in previous.get(split, {}):
@@ -250,6 +251,8 @@ def evaluate_runs(
             continue
         results[split] = evaluate_split(data_dir, split, ckpt if ckpt.is_file() else None, samples=samples, seed=seed)
         print(json.dumps(results[split]))
+    order = [*D.ETH_UCY_SPLITS, *sorted(set(results) - set(D.ETH_UCY_SPLITS))]
+    results = {s: results[s] for s in order if s in results}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "eth_ucy.json").write_text(json.dumps(results, indent=1) + "\n")
     (out_dir / "eth_ucy.md").write_text(markdown_table(results))
