@@ -54,6 +54,7 @@ class _Pending(Generic[T]):
     cost: int
     future: asyncio.Future
     enqueued: float
+    eager: bool = False  # starts without waiting for companions
 
 
 class Batcher(Generic[T, R]):
@@ -135,8 +136,12 @@ class Batcher(Generic[T, R]):
 
     # Submitting ----------------------------------------------------------------------
 
-    async def submit(self, item: T, *, key: Hashable, cost: int, timeout: float | None) -> tuple[R, BatchInfo]:
-        """Queue ``item`` and wait for its result; raises Overloaded, ShuttingDown, DeadlineExceeded."""
+    async def submit(
+        self, item: T, *, key: Hashable, cost: int, timeout: float | None, eager: bool = False
+    ) -> tuple[R, BatchInfo]:
+        """Queue ``item`` and wait for its result; raises Overloaded, ShuttingDown, DeadlineExceeded.
+        ``eager``: a batch it heads starts at once, without waiting ``max_wait`` for companions
+        (items queued by then still join it): for a caller that queues all it has together."""
         if not self._accepting:
             raise ShuttingDown("server is shutting down")
         if len(self._queue) >= self.max_queue:
@@ -146,7 +151,7 @@ class Batcher(Generic[T, R]):
         loop = asyncio.get_running_loop()
         now = time.monotonic()
         self._last_gap, self._last_arrival = now - self._last_arrival, now
-        pending = _Pending(item, key, max(1, cost), loop.create_future(), now)
+        pending = _Pending(item, key, max(1, cost), loop.create_future(), now, eager)
         self._queue.append(pending)
         self._idle.clear()
         self._update_depth()
@@ -196,7 +201,7 @@ class Batcher(Generic[T, R]):
         head = self._queue[0]
         # Wait for companions only while requests come closer together than the wait: a lone
         # client (one request every few ms) never pays it, busy traffic fills the batch.
-        if self.enabled and self._last_gap < self.max_wait_s:
+        if self.enabled and self._last_gap < self.max_wait_s and not head.eager:
             deadline = head.enqueued + self.max_wait_s
             while self._same_key_cost(head.key) < self.max_rows:
                 left = deadline - time.monotonic()

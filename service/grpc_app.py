@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -281,45 +282,49 @@ def stream_options(message: pb.StreamPredictRequest, limit: int) -> StreamOption
 
 
 class NewestFirst:
-    """The turns of one newest-first stream: at most ``depth`` of its snapshots in the model; of
-    those waiting for a turn only the newest is kept, each older one superseded at once."""
+    """The turns of one newest-first stream: one model call of its snapshots at a time. A
+    snapshot that finds the stream idle goes at once; the others wait, and of those only the
+    newest ``depth`` are kept (each older one superseded at once). When the call ends, all
+    that wait go into the next call together: under overload a call predicts the ``depth``
+    newest snapshots, which costs less per snapshot than one call each."""
 
     def __init__(self, depth: int) -> None:
         self.depth = depth
-        self.running = 0
-        self._waiting: tuple[str, asyncio.Future[str | None]] | None = None
+        self.running = 0  # snapshots of the stream in the model call now
+        self._waiting: deque[tuple[str, asyncio.Future[str | None]]] = deque()
 
     async def turn(self, request_id: str) -> str | None:
         """Wait for a turn: None once the snapshot may go to the model (call `done` after), or
         the id of the newer snapshot that superseded it while it waited."""
-        if self._waiting is not None:
-            _, older = self._waiting
-            self._waiting = None
-            if not older.done():
-                older.set_result(request_id)
-        if self.running < self.depth:
-            self.running += 1
+        if len(self._waiting) >= self.depth:
+            _, oldest = self._waiting.popleft()
+            if not oldest.done():
+                oldest.set_result(request_id)
+        if self.running == 0 and not self._waiting:
+            self.running = 1
             return None
         turn: asyncio.Future[str | None] = asyncio.get_running_loop().create_future()
-        self._waiting = (request_id, turn)
+        self._waiting.append((request_id, turn))
         try:
             return await turn
         except BaseException:  # its deadline passed, or the stream ended
-            if self._waiting is not None and self._waiting[1] is turn:
-                self._waiting = None
+            for i, (_, waiting) in enumerate(self._waiting):
+                if waiting is turn:
+                    del self._waiting[i]
+                    break
             if turn.done() and not turn.cancelled() and turn.result() is None:
-                self.done()  # given a turn at the moment it gave up: pass it on
+                self.done()  # given a turn at the moment it gave up: its call goes on without it
             raise
 
     def done(self) -> None:
-        """A snapshot left the model: the one waiting, if any, takes its turn."""
+        """A snapshot left the model; once the call's last one has, all that wait take their turn."""
         self.running -= 1
-        if self._waiting is not None:
-            _, turn = self._waiting
-            self._waiting = None
-            if not turn.done():
-                self.running += 1
-                turn.set_result(None)
+        if self.running == 0:
+            while self._waiting:
+                _, turn = self._waiting.popleft()
+                if not turn.done():
+                    self.running += 1
+                    turn.set_result(None)
 
 
 class Window:
@@ -439,7 +444,8 @@ class PredictorServicer(pb_grpc.PredictorServicer):
             superseded = pb.Superseded(by_request_id=newer)
             return pb.StreamPredictResponse(request_id=message.request_id, superseded=superseded)
         try:
-            prediction = await self.predictor.predict(query, timeout=timeout, received=received, job=job)
+            # Eager: the stream's waiting snapshots were all queued together; none come to wait for.
+            prediction = await self.predictor.predict(query, timeout=timeout, received=received, job=job, eager=True)
         finally:
             turns.done()  # the next snapshot's turn: its model call overlaps this one's encoding
         response = await self._response(prediction)

@@ -430,10 +430,17 @@ class Predictor:
         return Prediction(scene, int(job.request.seed), job.horizon, Timing(0.0, took, 1, took))
 
     async def predict(
-        self, query: Query, *, timeout: float | None = None, received: float | None = None, job: Job | None = None
+        self,
+        query: Query,
+        *,
+        timeout: float | None = None,
+        received: float | None = None,
+        job: Job | None = None,
+        eager: bool = False,
     ) -> Prediction:
         """Validate, then predict through the batcher; ``timeout`` in seconds (from ``received``)
-        caps the wait. ``job``: ``query`` as `prepare` gave it already (not validated again)."""
+        caps the wait. ``job``: ``query`` as `prepare` gave it already (not validated again).
+        ``eager``: the batch does not wait for companions (`Batcher.submit`)."""
         self.last_request = time.monotonic()
         received = self.last_request if received is None else received
         if self._batcher is None:
@@ -443,7 +450,7 @@ class Predictor:
         left = limit - (time.monotonic() - received)
         self.metrics.in_flight.inc()
         try:
-            scene, info = await self._batcher.submit(job, key=job.key, cost=job.cost, timeout=left)
+            scene, info = await self._batcher.submit(job, key=job.key, cost=job.cost, timeout=left, eager=eager)
         finally:
             self.metrics.in_flight.dec()
         return Prediction(scene, int(job.request.seed), job.horizon, _timing(info, received))

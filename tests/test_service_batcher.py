@@ -56,6 +56,25 @@ def test_concurrent_items_share_one_call_and_get_their_own_results() -> None:
     assert all(info.size == 5 for _, info in out)
 
 
+def test_eager_items_queued_together_start_at_once_in_one_call_others_wait_for_companions() -> None:
+    model = FakeModel()
+
+    async def main(eager: bool) -> list:
+        batcher, executor = make(model, max_wait_s=1.0)
+        batcher.start()
+        out = await asyncio.gather(*(batcher.submit(i, key="k", cost=1, timeout=5, eager=eager) for i in range(3)))
+        await batcher.stop()
+        executor.shutdown()
+        return out
+
+    eager = run(main(True))
+    assert model.calls == [[0, 1, 2]] and all(info.size == 3 for _, info in eager)
+    assert max(info.queue_s for _, info in eager) < 0.5  # no wait for companions
+    patient = run(main(False))
+    assert model.calls[1:] == [[0, 1, 2]]
+    assert min(info.queue_s for _, info in patient) >= 0.9  # arrivals close together: it waits max_wait
+
+
 def test_a_batch_never_exceeds_max_rows_and_keeps_arrival_order() -> None:
     model = FakeModel()
 

@@ -137,6 +137,26 @@ def test_newest_first_predicts_the_newest_waiting_snapshot_and_supersedes_the_ol
     assert {100, 103} <= ran(model) and not {101, 102} & ran(model)
 
 
+def test_newest_first_with_two_in_flight_predicts_the_two_newest_waiting_snapshots_in_one_call(held, channel, gate):
+    srv, model = held
+    stream = Stream(channel)
+    snapshots = [message(f"g{i}", 300 + i) for i in range(4)]  # 4 replies held at most: MAX_REPLIES
+    for m in snapshots:
+        m.options.max_in_flight = 2
+    stream.send(snapshots[0])
+    wait_until(gate.waiting.is_set)  # g0 is in the model
+    calls = len(model.seeds)
+    superseded = count(srv, "SUPERSEDED")
+    stream.send(*snapshots[1:])
+    wait_until(lambda: count(srv, "SUPERSEDED") == superseded + 1)  # g1; g2 and g3, the two newest, wait
+    gate.gate.set()
+    replies = stream.close()
+    assert outcomes(replies) == [("g0", "prediction"), ("g1", "superseded"), ("g2", "prediction"), ("g3", "prediction")]
+    assert replies[1].superseded.by_request_id == "g3"
+    assert sorted(model.seeds[calls:]) == [[300], [302, 303]]  # g2 and g3 together, in one call
+    assert replies[2].prediction.timing.batch_size == replies[3].prediction.timing.batch_size == 2
+
+
 def test_in_order_by_default_every_waiting_snapshot_is_predicted(held, channel, gate):
     srv, model = held
     stream = Stream(channel)
@@ -390,6 +410,29 @@ def test_newest_first_turns_keep_only_the_newest_waiter():
         return [turns.running]
 
     assert asyncio.run(run()) == [1]
+
+
+def test_newest_first_turns_of_depth_two_keep_the_two_newest_and_release_them_together():
+    async def run() -> None:
+        turns = NewestFirst(depth=2)
+        assert await turns.turn("a") is None  # the stream was idle: a goes at once
+        waiting = {}
+        for rid in "bcd":
+            waiting[rid] = asyncio.ensure_future(turns.turn(rid))
+            await asyncio.sleep(0)
+        assert await waiting["b"] == "d"  # b superseded when d came: c and d are the two newest
+        assert not waiting["c"].done() and not waiting["d"].done()
+        turns.done()  # a's call ends: c and d go together
+        assert await waiting["c"] is None and await waiting["d"] is None and turns.running == 2
+        e = asyncio.ensure_future(turns.turn("e"))
+        await asyncio.sleep(0)
+        turns.done()  # c leaves; d is still in the call, so e still waits
+        await asyncio.sleep(0)
+        assert not e.done()
+        turns.done()
+        assert await e is None and turns.running == 1
+
+    asyncio.run(run())
 
 
 @pytest.mark.parametrize(
