@@ -281,6 +281,7 @@ def line(s: dict) -> str:
 def goals(result: dict) -> list[str]:
     limit = 2.0 * result["unloaded"]["p50_ms"]
     capacity = result["capacity"]["answers_per_s"]
+    serial = 1000.0 / result["unloaded"]["p50_ms"]  # one snapshot per call, calls back to back
     out = []
     for run in result["overload"]:
         if not run["label"].startswith("newest first"):
@@ -290,7 +291,8 @@ def goals(result: dict) -> list[str]:
         out.append(
             f"{run['label']}: p50 age {fmt(run['age_p50_ms'])} ms against the goal of <= {limit:.1f} ms "
             f"(2x unloaded): {'met' if age_ok else 'NOT met'}; answered {run['answered_per_s']:.1f}/s, "
-            f"{share:.0%} of the capacity of {capacity:.1f}/s"
+            f"{share:.0%} of the capacity of {capacity:.1f}/s ({run['answered_per_s'] / serial:.0%} of "
+            f"{serial:.1f}/s, one unary call after another)"
         )
     return out
 
