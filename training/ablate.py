@@ -1,11 +1,12 @@
-"""The paper's ablations, rerun: every variant with the same (short) budget and seed.
+"""The paper's ablations, rerun: every variant with the same budget and seeds.
 
-    python -m training ablate --data DATA/nba/cle_starters_5hz --out training/results --steps 120
+    python -m training ablate --data DATA/nba/cle_starters_5hz --out training/results --steps 0 --seeds 0,1,2
 
 Variants (model config changes from the defaults): N_K / K_z / N_GMM as in Table I, the
 edge radius 1-5 m (Table II), sum vs mean edge combination, and bi-LSTM / sum / max edge
-influence. Each is trained on the NBA training games for the same number of optimiser steps
-(a wall-clock cap guards the total) and scored by its best validation NLL (exact, nats
+influence. Each is trained on the NBA training games for the same number of optimiser steps,
+or with ``--steps 0`` until its validation NLL stops improving (a wall-clock cap guards the
+total), and scored by its best validation NLL (exact, nats
 per row, on the same fixed subset of the validation games). Results are written after every variant, so a cut run keeps
 what it finished, and two invocations with different ``--only`` (one per core) share one results file.
 """
