@@ -238,7 +238,7 @@ def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> di
     """``run(server)``'s result, with the server's CPU over it (cores, ms per request) and the
     requests it answered with an error: h2load counts HTTP statuses only, and a gRPC error
     comes in an HTTP 200 (its code is in the trailers), so the server's own counts are read.
-    CANCELLED (calls still open when the generator stops) is not an error."""
+    Calls still open when the generator stops (gRPC CANCELLED, HTTP 499) are not errors."""
     before = _outcomes(server)
     cpu, started, ticks = server.cpu_seconds(), time.perf_counter(), _cpu_ticks()
     result = run(server)
@@ -247,7 +247,7 @@ def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> di
     result["server_errors"] = {
         k: int(v - before.get(k, 0.0))
         for k, v in after.items()
-        if v > before.get(k, 0.0) and not k.endswith((" OK", " CANCELLED"))
+        if v > before.get(k, 0.0) and not k.endswith((" OK", " 200", " CANCELLED", " 499"))
     }
     ticks = [b - a for a, b in zip(ticks, _cpu_ticks(), strict=True)]
     result["server_cpu_cores"] = cpu / wall
