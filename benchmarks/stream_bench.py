@@ -12,7 +12,9 @@ producer that the stream holds back (flow control) still stamps each snapshot wi
 2. Capacity: one in-order stream kept full (its window of in-flight snapshots), answers a second.
 3. Overload: a producer at 2x that capacity for ``--seconds``, newest first (1 and 2 snapshots
    in the model) and in order: answered a second, superseded, p50 / p99 age, and, in order,
-   the p50 age of the snapshots sent in each second (the backlog's growth).
+   the p50 age of the snapshots sent in each second (the backlog's growth). Then ``--streams``
+   newest-first streams (a fleet, one channel each) sharing that rate: their snapshots share
+   model calls, as one stream's cannot.
 4. Paced loops at 10 Hz and 30 Hz for ``--paced-seconds``, both modes: p50 and p99 age.
 
     .venv/bin/python benchmarks/stream_bench.py [--seconds 10] [--paced-seconds 10] [--model PATH]
@@ -199,6 +201,34 @@ async def run_stream(
     return run
 
 
+async def fleet_run(target: str, streams: int, rate_hz: float, seconds: float, request: bytes) -> StreamRun:
+    """``streams`` newest-first streams at once, one channel each (robots of a fleet), that
+    send ``rate_hz`` between them: one answer set, as if from one stream."""
+
+    async def one() -> StreamRun:
+        async with grpc.aio.insecure_channel(target) as channel:
+            return await run_stream(
+                channel,
+                "",
+                rate_hz=rate_hz / streams,
+                seconds=seconds,
+                stream_options=options("newest first"),
+                request=request,
+                drain_s=max(30.0, 3 * seconds),
+            )
+
+    parts = await asyncio.gather(*(one() for _ in range(streams)))
+    total = StreamRun(f"{streams} streams newest first, 1 in flight each", rate_hz, seconds)
+    for part in parts:
+        total.sent += part.sent
+        total.answered += part.answered
+        total.superseded += part.superseded
+        total.errors += part.errors
+        total.missing += part.missing
+        total.answered_in_window += part.answered_in_window
+    return total
+
+
 async def unloaded_ms(channel: grpc.aio.Channel, n: int) -> dict:
     stub = pb_grpc.PredictorStub(channel)
     request = standard_request()
@@ -248,6 +278,10 @@ async def bench(target: str, args: argparse.Namespace) -> dict:
             )
             runs.append(run.summary())
             print(line(runs[-1]), flush=True)
+        await asyncio.sleep(1.0)
+        fleet = await fleet_run(target, args.streams, overload_hz, args.seconds, field_bytes)
+        runs.append(fleet.summary())
+        print(line(runs[-1]), flush=True)
         paced = []
         for hz in (10.0, 30.0):
             for label, opts in (("newest first", options("newest first")), ("in order", None)):
@@ -284,7 +318,7 @@ def goals(result: dict) -> list[str]:
     serial = 1000.0 / result["unloaded"]["p50_ms"]  # one snapshot per call, calls back to back
     out = []
     for run in result["overload"]:
-        if not run["label"].startswith("newest first"):
+        if "newest first" not in run["label"]:
             continue
         age_ok = run["age_p50_ms"] is not None and run["age_p50_ms"] <= limit
         share = run["answered_per_s"] / capacity if capacity else 0.0
@@ -342,6 +376,7 @@ def main() -> None:
     parser.add_argument("--paced-seconds", type=float, default=10.0, help="seconds of each 10 Hz and 30 Hz loop")
     parser.add_argument("--capacity-seconds", type=float, default=5.0, help="seconds of the capacity run")
     parser.add_argument("--unloaded-requests", type=int, default=50)
+    parser.add_argument("--streams", type=int, default=4, help="streams of the fleet run, sharing the overload rate")
     parser.add_argument("--model", type=Path, default=default_model_path())
     parser.add_argument("--results", type=Path, default=None, help="folder of stream.md and stream.json")
     args = parser.parse_args()
