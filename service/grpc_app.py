@@ -15,6 +15,7 @@ and ``RetryInfo`` (worth retrying), for clients in any language.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
@@ -308,10 +309,8 @@ class NewestFirst:
         try:
             return await turn
         except BaseException:  # its deadline passed, or the stream ended
-            for i, (_, waiting) in enumerate(self._waiting):
-                if waiting is turn:
-                    del self._waiting[i]
-                    break
+            with contextlib.suppress(ValueError):  # not there once superseded or given its turn
+                self._waiting.remove((request_id, turn))
             if turn.done() and not turn.cancelled() and turn.result() is None:
                 self.done()  # given a turn at the moment it gave up: its call goes on without it
             raise

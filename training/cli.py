@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from training.config import TrainConfig
+from training.config import TrainConfig, nba_holdout_every
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -190,7 +190,7 @@ def _export(args: argparse.Namespace) -> int:
     meta = export_checkpoint(args.checkpoint, args.out, name=args.name, version=args.version, extra=extra)
     if args.results:
         out = Path(args.out)
-        k = int(train_cfg.get("nba_holdout_every", 0)) if train_cfg.get("dataset") == "nba" else 0
+        k = nba_holdout_every(train_cfg)
         if train_cfg.get("dataset") == "nba":
             stopping = (
                 f"every {k}th training example held out for early stopping; evaluated on the 4 validation games"

@@ -111,3 +111,9 @@ class TrainConfig:
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
+
+
+def nba_holdout_every(train_config: dict[str, Any]) -> int:
+    """k of a run's stored train config: every k-th NBA training example was held out for
+    early stopping (0: it stopped on the validation data, as every ETH/UCY run does)."""
+    return int(train_config.get("nba_holdout_every", 0)) if train_config.get("dataset") == "nba" else 0

@@ -30,6 +30,7 @@ from model.inference import Request, ScenePredictor
 from model.network import NHumanModel
 from training import data as D
 from training import metrics as M
+from training.config import nba_holdout_every
 from training.train import load_checkpoint, read_log
 
 # Published best-of-20 ADE/FDE (metres) on the same protocol, as the papers (and the leak-fixed rerun) report them.
@@ -246,8 +247,7 @@ def evaluate_runs(
     for split in splits:
         ckpt = Path(runs) / split / "best.pt"
         if not ckpt.is_file() and "model" in previous.get(split, {}):
-            results[split] = previous[split]
-            print(json.dumps({"split": split, "kept": str(previous_file)}))
+            print(json.dumps({"split": split, "kept": str(previous_file)}))  # already in results
             continue
         results[split] = evaluate_split(data_dir, split, ckpt if ckpt.is_file() else None, samples=samples, seed=seed)
         print(json.dumps(results[split]))
@@ -428,7 +428,7 @@ def _stopping(result: dict[str, Any]) -> str:
     runs.update({f"`{n}`": (r["training"], r["train_config"]) for n, r in result["compared"].items()})
     parts = []
     for name, (training, cfg) in runs.items():
-        k = int(cfg.get("nba_holdout_every", 0))
+        k = nba_holdout_every(cfg)
         on = f"every {k}th training example, held out" if k else "the validation games"
         best = training.get("best_val_nll")
         parts.append(f"{name} on {on}" + (f" (best NLL there {best:.2f})" if best is not None else ""))
