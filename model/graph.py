@@ -203,8 +203,28 @@ def _positions(value: object, name: str, min_points: int) -> np.ndarray:
     return array
 
 
+def _usable_histories(scene: Scene, config: ModelConfig) -> bool:
+    """Whether every agent's id, type and history pass `validate_scene`'s checks, tested
+    all at once (one finiteness and range test over all the positions); False sends the
+    scene through the field-by-field checks, which name the first bad field."""
+    agents = scene.agents
+    if len({a.id for a in agents}) != len(agents) or any(a.type not in config.node_types for a in agents):
+        return False
+    try:
+        arrays = [np.asarray(a.history, dtype=np.float64) for a in agents]
+    except (TypeError, ValueError):
+        return False
+    if any(a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1 for a in arrays):
+        return False
+    points = np.concatenate(arrays)
+    return bool(np.isfinite(points).all()) and float(np.abs(points).max()) <= MAX_COORDINATE
+
+
 def validate_scene(scene: Scene, config: ModelConfig, horizon: int) -> None:
     """Raise SceneError naming the first field of ``scene`` the model cannot use."""
+    if scene.agents and _usable_histories(scene, config):
+        _validate_conditioning(scene, horizon)
+        return
     if not scene.agents:
         raise SceneError("agents", "the scene has no agents")
     seen: set[str] = set()
@@ -218,10 +238,14 @@ def validate_scene(scene: Scene, config: ModelConfig, horizon: int) -> None:
                 f"unknown node type {agent.type!r}; the model knows {list(config.node_types)}",
             )
         _positions(agent.history, f"agents[{i}].history", 1)
+    _validate_conditioning(scene, horizon)
+
+
+def _validate_conditioning(scene: Scene, horizon: int) -> None:
     cond = scene.conditioning
     if cond is None:
         return
-    if cond.agent_id not in seen:
+    if all(a.id != cond.agent_id for a in scene.agents):
         raise SceneError("conditioning.agent_id", f"no agent has id {cond.agent_id!r}")
     plans = np.asarray(cond.plans, dtype=np.float64)
     if plans.ndim != 3 or plans.shape[0] < 1:
@@ -301,7 +325,8 @@ def _scene_rows(
     present = tracks[:, -1]  # (A, 2)
     types = np.array([config.node_types.index(a.type) for a in scene.agents])
 
-    dist = np.linalg.norm(present[:, None] - present[None], axis=-1)
+    offsets = present[:, None] - present[None]
+    dist = np.sqrt((offsets * offsets).sum(axis=-1))  # np.linalg.norm's sum and root, without its overhead
     adjacent = (dist < config.edge_radius) & ~np.eye(n_agents, dtype=bool)  # (A, A)
     by_type = adjacent[:, None, :] & (types[None, None, :] == np.arange(n_types)[None, :, None])
     by_type = by_type.astype(np.float64)  # (A, K, A): neighbour j of i has type k
@@ -359,8 +384,9 @@ def _scene_rows(
         fut = _continue_states(present[agent_idx], states[agent_idx, -1], future[agent_idx], config)
         fut[..., :2] -= present[agent_idx][:, None, :]
         out["future"] = fut
-    iu, ju = np.nonzero(np.triu(adjacent))
-    out["edges"] = [(int(a), int(b)) for a, b in zip(iu, ju, strict=True)]
+    iu, ju = np.nonzero(adjacent)
+    upper = iu < ju
+    out["edges"] = list(zip(iu[upper].tolist(), ju[upper].tolist(), strict=True))
     return out
 
 

@@ -256,9 +256,9 @@ class ScenePredictor:
         fast = self._native  # read once: set_decoder may run on another thread
         row_type = inputs[5]
         if fast is not None:  # the C++ loop splits the samples between its own threads
-            x, latent, start = fast.sample_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
+            x, latent, start, starts = fast.encode_latent(*inputs, sample_row=sample_row, latent_noise=latent_noise)
             positions = fast.decode_samples(
-                x, row_type, sample_row, latent, start, component_noise, gaussian_noise, threads=threads
+                x, row_type, sample_row, latent, start, component_noise, gaussian_noise, threads=threads, starts=starts
             )
             return positions, latent
         total = sample_row.shape[0]
@@ -317,44 +317,45 @@ class ScenePredictor:
         """Per-scene seeded noise, laid out in the batch's row order."""
         cfg = self.config
         nk, kz = cfg.latent_variables, cfg.latent_values
-        width = nk * kz + horizon + horizon * 2
+        lw = nk * kz
         # Each modeled agent once, sorted by scene, then agent: the order its noise is drawn in.
         base = int(batch.row_agent.max(initial=0)) + 1
         row_keys = batch.row_scene * base + batch.row_agent
         keys = np.unique(row_keys)
-        key_scene = keys // base
-        agents_of_scene = np.bincount(key_scene, minlength=len(requests)).tolist()
-        blocks: list[torch.Tensor] = []
+        agents_of_scene = np.bincount(keys // base, minlength=len(requests)).tolist()
+        gumbels: list[torch.Tensor] = []
+        components: list[torch.Tensor] = []
+        gaussians: list[torch.Tensor] = []
+        samples_of_key: list[int] = []
         for s, request in enumerate(requests):
             seed = secrets.randbits(63) if request.seed is None else request.seed
             gen = torch.Generator().manual_seed(int(seed))
-            agents = agents_of_scene[s]
-            n = request.num_samples
+            agents, n = agents_of_scene[s], request.num_samples
             # Gumbel for the latent, uniform for mixture components, normal for the rest: drawn
             # and transformed scene by scene (an element's rounding must not depend on the batch).
-            uniform = torch.rand(agents, n, nk * kz + horizon, generator=gen)
-            gumbel = -torch.log(-torch.log(uniform[..., : nk * kz].clamp(1e-12, 1.0 - 1e-7)))
-            gauss = torch.randn(agents, n, horizon * 2, generator=gen)
-            block = torch.cat([gumbel, uniform[..., nk * kz :], gauss], dim=-1)  # (A, N, width)
-            blocks.append(block.reshape(-1, width))
+            uniform = torch.rand(agents * n, lw + horizon, generator=gen)
+            gaussians.append(torch.randn(agents * n, horizon, 2, generator=gen))
+            gumbels.append(uniform[:, :lw].clamp(1e-12, 1.0 - 1e-7).log_().neg_().log_().neg_())
+            components.append(uniform[:, lw:])
+            samples_of_key += [n] * agents
         # Every row's N noise rows (its agent's: shared by its plans), in row order, in one gather.
-        samples_of_key = np.array([requests[s].num_samples for s in key_scene.tolist()], dtype=np.int64)
-        key_start = np.cumsum(samples_of_key) - samples_of_key  # where each agent's rows start
+        counts = np.array(samples_of_key, dtype=np.int64)
+        key_start = np.cumsum(counts) - counts  # where each agent's rows start
         starts = key_start[np.searchsorted(keys, row_keys)]
         take = np.repeat(starts - np.cumsum(per_row) + per_row, per_row)
         take += np.arange(take.shape[0], dtype=np.int64)
-        if not blocks:
-            flat = torch.zeros(0, width)
-        else:
-            flat = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=0)
-            if not (take.shape[0] == flat.shape[0] and bool(np.all(take[1:] > take[:-1]))):  # not the identity
-                flat = flat[torch.from_numpy(take)]  # (R, width)
-        r = flat.shape[0]
-        latent_noise = flat[:, : nk * kz].reshape(r, nk, kz)
-        component_noise = flat[:, nk * kz : nk * kz + horizon]
-        gaussian_noise = flat[:, nk * kz + horizon :].reshape(r, horizon, 2)
-        sample_row = torch.repeat_interleave(torch.arange(batch.num_rows), torch.from_numpy(per_row))
-        return sample_row, latent_noise.contiguous(), component_noise.contiguous(), gaussian_noise.contiguous()
+        noise = [torch.cat(parts) if len(parts) > 1 else parts[0] for parts in (gumbels, components, gaussians)]
+        if not (take.shape[0] == noise[0].shape[0] and bool(np.all(take[1:] > take[:-1]))):  # not the identity
+            index = torch.from_numpy(take)
+            noise = [part[index] for part in noise]
+        latent_noise, component_noise, gaussian_noise = noise
+        sample_row = torch.from_numpy(np.repeat(np.arange(batch.num_rows, dtype=np.int64), per_row))
+        return (
+            sample_row,
+            latent_noise.reshape(-1, nk, kz),
+            component_noise.contiguous(),
+            gaussian_noise.contiguous(),
+        )
 
     @staticmethod
     def _split(

@@ -74,8 +74,8 @@ def test_native_gives_the_torchscript_decoders_answer(scripted) -> None:
     reference, fast = both_decoders(scripted)
     calls = counted(fast)
     encodes: list[int] = []
-    encode = fast._native._encode  # (weights, *inputs)
-    fast._native._encode = lambda w, *a: encodes.append(a[0].shape[0]) or encode(w, *a)
+    encode = fast._native._encode_rows  # (weights, inputs, starts=...)
+    fast._native._encode_rows = lambda w, a, **k: encodes.append(a[0].shape[0]) or encode(w, a, **k)
     kinds = ("PEDESTRIAN", "BIKE")
     requests = [
         Request(crowd(9, kinds=kinds, plans=2), num_samples=23, seed=5),
@@ -118,11 +118,59 @@ def test_native_encoders_give_the_networks_encoding(scripted, config) -> None:
     fast = native.NativeDecoder(network)
     batch = build_batch([ragged_scene(config.node_types), crowd(5, kinds=config.node_types, plans=3)], config)
     assert not bool(batch.history_mask.all()) and not bool(batch.edge_mask.any(dim=1).all())  # both cases occur
+    inputs = batch.network_inputs()
     with torch.inference_mode():
-        expected = network.encode(*batch.network_inputs())
-        got = fast.encode(*batch.network_inputs())
+        expected = network.encode(*inputs)
+        got = fast.encode(*inputs)
+        expected_logits = network.prior_logits(expected, batch.row_type)
+        logits = fast.prior_logits(*inputs)
     assert got.shape == expected.shape
     torch.testing.assert_close(got, expected, rtol=0, atol=2e-6)
+    torch.testing.assert_close(logits, expected_logits, rtol=0, atol=1e-5)
+
+
+@needs_native
+def test_the_encoders_call_makes_the_decoders_start_and_draws_the_latent_as_the_network() -> None:
+    """`encode_latent`'s per-type decoder start against the network's products, and its
+    Gumbel-max latent against the network's `sample_latent` on the same noise."""
+    network = make_model(TWO_TYPES)
+    fast = native.NativeDecoder(network)
+    batch = build_batch([ragged_scene(TWO_TYPES.node_types), crowd(5, kinds=TWO_TYPES.node_types, plans=3)], TWO_TYPES)
+    inputs = batch.network_inputs()
+    torch.manual_seed(3)
+    sample_row = torch.arange(batch.num_rows).repeat_interleave(7)
+    noise = -torch.log(-torch.log(torch.rand(sample_row.shape[0], 2, 5).clamp(1e-12, 1 - 1e-7)))
+    with torch.inference_mode():
+        x, latent, start, starts = fast.encode_latent(*inputs, sample_row=sample_row, latent_noise=noise)
+        _, want_latent, want_start = network.sample_latent(*inputs, sample_row, noise)
+        w = fast._weights(decoder=True)
+        spans = w.spans(batch.row_type)
+        assert len(starts) == len(spans) == 2 and all(n > 0 for _, n in spans)
+        for node, (first, n), (gx, hx) in zip(w.nodes, spans, starts, strict=True):
+            d = node.decoder
+            rows = x[first : first + n]
+            want_gx, want_hx = native.decoder_start_nodes(d.w_in, d.b_in, d.w_init, d.b_init, d.x_dim, rows)
+            torch.testing.assert_close(gx, want_gx, rtol=0, atol=1e-5)
+            torch.testing.assert_close(hx, want_hx, rtol=0, atol=1e-5)
+    assert torch.equal(latent, want_latent) and torch.equal(start, want_start)
+
+
+@needs_native
+def test_the_encoders_call_refuses_inputs_that_do_not_fit() -> None:
+    fast = native.NativeDecoder(make_model())
+    batch = build_batch([crowd(3)], CFG)
+    inputs = list(batch.network_inputs())
+    w = fast._weights()
+    args = [*inputs[:5], *inputs[6:], w.state_scale]
+    with pytest.raises(RuntimeError, match="the node types' row counts must add up to the rows"):
+        torch.ops.nhuman.encode_rows(*args, [batch.num_rows + 1], w.flags, w.encoder_alone)
+    with pytest.raises(RuntimeError, match="24 weights per node type and 4 for the plan"):
+        torch.ops.nhuman.encode_rows(*args, [batch.num_rows], w.flags, w.encoder_alone[:-1])
+    with pytest.raises(RuntimeError, match="the inputs' sizes do not match"):
+        torch.ops.nhuman.encode_rows(inputs[0][:, 1:], *args[1:], [batch.num_rows], w.flags, w.encoder_alone)
+    logits = torch.zeros(2, 2, 5)
+    with pytest.raises(RuntimeError, match="draws for a row outside the logits"):
+        torch.ops.nhuman.gumbel_latent(logits, torch.tensor([0, 2]), torch.zeros(2, 2, 5), w.latent_digits)
 
 
 @needs_native
@@ -142,10 +190,10 @@ def test_a_lone_agent_gets_the_same_answer_alone_or_batched_bit_for_bit(bf16) ->
         np.testing.assert_array_equal(alone.predictions[0].samples, batched.predictions[0].samples)
         np.testing.assert_array_equal(alone.predictions[0].latent, batched.predictions[0].latent)
     batch = build_batch([lone, *company], CFG)
+    inputs = batch.network_inputs()
     with torch.inference_mode():
-        x = predictor._native.encode(*batch.network_inputs())
-        together = predictor._native._prior_logits(x, batch.row_type)
-        apart = predictor._native._prior_logits(x[:1], batch.row_type[:1])
+        together = predictor._native.prior_logits(*inputs)
+        apart = predictor._native.prior_logits(*(t[:1] for t in inputs))
     assert torch.equal(together[:1], apart)
 
 

@@ -4,8 +4,11 @@ an optional accelerator for a loaded network.
 The TorchScript artifact stays self-contained and is always enough to serve. Where a C++
 compiler is present, `decoder.cpp` is compiled once against the installed torch (`make
 install` and the Docker image do it ahead of time; otherwise the first load does, in about
-10 s) and `NativeDecoder` then runs the masked history, edge, edge-influence and plan LSTMs
-row by row in one call each, and the decoder's loop: in float32 one fused loop per few dozen rows
+10 s) and `NativeDecoder` then runs, in one call (`encode_rows`), the encoders (the masked
+history, edge, edge-influence and plan LSTMs and the glue between them), the prior and each
+row's decoder start, row by row with the library's own small loops (a few hundred microseconds of
+many small torch calls otherwise, most of it in caches the decoder's loop has just evicted);
+then the latent's Gumbel-max draw, and the decoder's loop: in float32 one fused loop per few dozen rows
 that keeps their state in cache and computes only what sampling reads from the mixture head
 (the logits and the chosen component's parameters); in bfloat16, the library's own
 bfloat16 products with the cell and the sampling fused around them.
@@ -28,7 +31,9 @@ either is used.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import itertools
 import logging
 import os
 import subprocess
@@ -44,10 +49,8 @@ from model.network import (
     _gate_scale,
     decoder_start_latents,
     decoder_start_nodes,
-    edge_inputs,
     expected_future,
     mode_rows,
-    pool_edges,
 )
 
 log = logging.getLogger(__name__)
@@ -199,11 +202,13 @@ class NativeDecoder:
         gaussian_noise: torch.Tensor,
         *,
         threads: int = 1,
+        starts: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
         """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2),
-        on up to ``threads`` threads (`decoder_parts`; the answer does not depend on them)."""
+        on up to ``threads`` threads (`decoder_parts`; the answer does not depend on them).
+        ``starts``: the decoder's per-node start that `encode_latent` made from this x."""
         actions = self._decode(
-            x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False, threads
+            x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False, threads, starts
         )
         return torch.cumsum(actions * self.network.dt, dim=1)
 
@@ -213,10 +218,9 @@ class NativeDecoder:
         component's mean at each step, for every latent value or the most probable one)
         on up to ``threads`` threads -> positions (B, S, 2), latent (B,)."""
         net = self.network
-        w = self._weights()
-        x = self._encode(w, *inputs)
+        w = self._weights(decoder=True)
+        x, logits, starts = self._encode_rows(w, inputs, starts=True)
         row_type = inputs[5]
-        logits = self._prior_logits(x, row_type, w)
         latent = (logits.argmax(dim=-1) * net.latent_digits).sum(dim=-1)
         expected = net.expected_most_likely
         rows, values = mode_rows(x.shape[0], net.latent_onehots.shape[0], latent, expected)
@@ -231,6 +235,7 @@ class NativeDecoder:
             unused.unsqueeze(-1).expand(-1, -1, 2),
             True,
             threads,
+            starts,
         )
         positions = torch.cumsum(actions * net.dt, dim=1)
         if expected:
@@ -243,56 +248,57 @@ class NativeDecoder:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The network's `sample_latent`: the encoders, then z ~ p(z|x) by Gumbel-max ->
         x (B, X), latent (R,), start action (R, 2)."""
-        w = self._weights()
-        x = self._encode(w, *inputs)
-        log_p = torch.log_softmax(self._prior_logits(x, inputs[5], w), dim=-1)  # (B, N_K, K_z)
-        digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
-        return x, (digits * w.latent_digits).sum(dim=-1), inputs[0][:, -1, 2:4][sample_row]
+        x, latent, start, _ = self._latent(self._weights(), inputs, sample_row, latent_noise, starts=False)
+        return x, latent, start
 
-    def _prior_logits(self, x: torch.Tensor, row_type: torch.Tensor, w: _Weights | None = None) -> torch.Tensor:
-        """The network's `prior_logits`, each type's rows padded to 16 or more (the last one
-        repeated) so that MKL's narrow path, which rounds otherwise, is never taken."""
-        w = w or self._weights()
-        parts: list[torch.Tensor] = []
-        for node, (start, n) in zip(w.nodes, w.spans(row_type), strict=True):
-            if n > 0:
-                (rows,) = _widened(x[start : start + n], width=w.min_decoder_rows)
-                parts.append(node.prior_logits(rows)[:n])
-        return torch.cat(parts, dim=0)
+    @torch.inference_mode()
+    def encode_latent(
+        self, *inputs: torch.Tensor, sample_row: torch.Tensor, latent_noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """`sample_latent`, plus each node type's decoder start (input gates and initial state
+        of its rows, made from x in the same C++ call) for `decode_samples`' ``starts``."""
+        return self._latent(self._weights(decoder=True), inputs, sample_row, latent_noise, starts=True)
+
+    def _latent(
+        self,
+        w: _Weights,
+        inputs: tuple[torch.Tensor, ...],
+        sample_row: torch.Tensor,
+        latent_noise: torch.Tensor,
+        *,
+        starts: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        x, logits, parts = self._encode_rows(w, inputs, starts=starts)
+        latent = torch.ops.nhuman.gumbel_latent(logits, sample_row, latent_noise, w.latent_digits)
+        return x, latent, inputs[0][:, -1, 2:4][sample_row], parts
 
     @torch.inference_mode()
     def encode(self, *inputs: torch.Tensor) -> torch.Tensor:
         """The network's `encode` (its inputs: history, history_mask, neighbors,
-        neighbor_count, edge_mask, row_type, plan, plan_mask) with its masked LSTMs
+        neighbor_count, edge_mask, row_type, plan, plan_mask) in C++: its masked LSTMs
         (`model.network.TypedLSTM`: history, edge and edge-influence encoders, and the plan
-        encoder's bidirectional LSTM) in C++ -> x (B, X). The network's own code for
-        everything else."""
-        return self._encode(self._weights(), *inputs)
+        encoder's bidirectional LSTM) and the glue between them -> x (B, X)."""
+        return self._encode_rows(self._weights(), inputs, starts=False)[0]
 
-    def _encode(
-        self,
-        w: _Weights,
-        history: torch.Tensor,
-        history_mask: torch.Tensor,
-        neighbors: torch.Tensor,
-        neighbor_count: torch.Tensor,
-        edge_mask: torch.Tensor,
-        row_type: torch.Tensor,
-        plan: torch.Tensor,
-        plan_mask: torch.Tensor,
-    ) -> torch.Tensor:
-        scale = w.state_scale
-        history_s, neighbors_s = history / scale, neighbors / scale
-        parts: list[torch.Tensor] = []
-        for node, (start, n) in zip(w.nodes, w.spans(row_type), strict=True):
-            if n == 0:
-                continue
-            sl = slice(start, start + n)
-            own, _ = _lstm(node.history, history_s[sl].unsqueeze(0), history_mask[sl].unsqueeze(0))
-            edges = _edges(node, history_s[sl], history_mask[sl], neighbors_s[sl], neighbor_count[sl], edge_mask[sl])
-            parts.append(torch.cat([own[0], edges], dim=-1))
-        plan_code = _plan(w.plan, plan / scale, plan_mask)
-        return torch.cat([torch.cat(parts, dim=0), plan_code], dim=-1)
+    @torch.inference_mode()
+    def prior_logits(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The network's `prior_logits` of its encoding of the inputs -> (B, N_K, K_z)."""
+        return self._encode_rows(self._weights(), inputs, starts=False)[1]
+
+    def _encode_rows(
+        self, w: _Weights, inputs: tuple[torch.Tensor, ...], *, starts: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """One `encode_rows` call: x (B, X), the prior's logits (B, N_K, K_z), and (with
+        ``starts``, the decoders' weights read) each node type's decoder start."""
+        history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask = inputs
+        counts = torch.bincount(row_type, minlength=len(w.nodes)).tolist()
+        weights = w.encoder if starts else w.encoder_alone
+        out = torch.ops.nhuman.encode_rows(
+            history, history_mask, neighbors, neighbor_count, edge_mask, plan, plan_mask, w.state_scale, counts,
+            w.flags, weights,
+        )  # fmt: skip
+        x, logits = out[0], out[1].view(-1, *w.latent_shape)
+        return x, logits, list(zip(out[2::2], out[3::2], strict=True)) if starts else []
 
     def _decode(
         self,
@@ -305,39 +311,43 @@ class NativeDecoder:
         gaussian_noise: torch.Tensor,
         mode: bool,
         threads: int = 1,
+        starts: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
         """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s.
 
         One call per node type (`nhuman::decode_rows`), which decodes the type's rows in parts
         of at most `MAX_PART_ROWS` on up to ``threads`` threads of its own, without the GIL.
-        The network's own spans, and the products of `model.network.decoder_start_parts`
-        (each type's `_start`), once per call; the per-row gather of `_start` in C++. The
-        weights are read on every call unless frozen: an eager network being trained is
-        read as it is now.
+        Each type's per-node start (`model.network.decoder_start_parts`' x part): ``starts``
+        as `encode_rows` made them, else its products here; the per-row gather of `_start`
+        in C++. The weights are read on every call unless frozen: an eager network being
+        trained is read as it is now.
 
-        A scene's answer does not depend on its batch company, bit for bit: every matrix
-        product before the loop is at least 16 columns wide (the nodes and the prior are padded
-        here by repeating their last row), where MKL computes each column the same way
-        whatever the width (its paths for 1 and for 2 to 15 columns round differently);
-        the C++ loop computes each row alone; and the encoders and prior before it
-        (`encode`, `_prior_logits`) work row by row or on 16 rows or more too.
-        tests/test_service_load.py and tests/test_native_decoder.py pin it for both precisions.
+        A scene's answer does not depend on its batch company, bit for bit: `encode_rows`
+        and the C++ loop compute each row alone, and the products made here are at least 16
+        columns wide (the nodes padded by repeating the last), where MKL computes each
+        column the same way whatever the width (its paths for 1 and for 2 to 15 columns
+        round differently). tests/test_service_load.py and tests/test_native_decoder.py pin
+        it for both precisions.
         """
         w = self._weights(decoder=True)
         velocity_scale = w.velocity_scale
         parts: list[torch.Tensor] = []
         spans = zip(w.spans(row_type), w.spans(row_type[rows_of]), strict=True)
-        for node, ((start, _), (dstart, m)) in zip(w.nodes, spans, strict=True):
+        for t, (node, ((start, _), (dstart, m))) in enumerate(zip(w.nodes, spans, strict=True)):
             if m == 0:
                 continue
             d = node.decoder
             part = slice(dstart, dstart + m)
             rows = rows_of[part] - start
-            # Only the nodes these rows come from (at least 16, see above).
-            first, last = int(rows.min()), int(rows.max())
-            (nodes,) = _widened(x[start + first : start + last + 1], width=w.min_decoder_rows)
-            # decoder_start_parts' node products; its latent ones (gz, hz) are the weights'.
-            gx, hx = decoder_start_nodes(d.w_in, d.b_in, d.w_init, d.b_init, d.x_dim, nodes)
+            if starts is not None:
+                gx, hx = starts[t]
+                first = 0
+            else:
+                # Only the nodes these rows come from (at least 16, see above).
+                first, last = int(rows.min()), int(rows.max())
+                (nodes,) = _widened(x[start + first : start + last + 1], width=w.min_decoder_rows)
+                # decoder_start_parts' node products; its latent ones (gz, hz) are the weights'.
+                gx, hx = decoder_start_nodes(d.w_in, d.b_in, d.w_init, d.b_init, d.x_dim, nodes)
             used, pieces = decoder_parts(m, threads)
             actions = torch.ops.nhuman.decode_rows(
                 gx,
@@ -413,27 +423,69 @@ class _DecoderWeights(NamedTuple):
 
 
 class _Node(NamedTuple):
-    """What the C++ calls read of one node type: its LSTMs' weights as `masked_lstm` takes
-    them, its prior, its decoder (None where not read)."""
+    """What the C++ calls read of one node type: its encoders' and prior's weights in
+    `encode_rows`' order, its flags there, its decoder (None where not read)."""
 
-    history: tuple[torch.Tensor, ...]
-    edges: tuple[torch.Tensor, ...]
-    influence_forward: tuple[torch.Tensor, ...]
-    influence_backward: tuple[torch.Tensor, ...]
-    edge_combine_mean: bool
-    edge_influence: str
-    prior_logits: Callable[[torch.Tensor], torch.Tensor]
+    encoder: list[torch.Tensor]
+    flags: list[int]
     decoder: _DecoderWeights | None
 
 
 class _Weights(NamedTuple):
     nodes: list[_Node]
     spans: Callable[[torch.Tensor], list[tuple[int, int]]]
-    plan: tuple[torch.Tensor, ...]  # the plan encoder's two directions as two `masked_lstm` groups
     state_scale: torch.Tensor
     velocity_scale: float
     min_decoder_rows: int
     latent_digits: torch.Tensor
+    latent_shape: tuple[int, int]  # (N_K, K_z)
+    # `encode_rows`' weights (per node type, then the plan encoder's), with the decoders'
+    # start weights where they were read, and without them; and its flags.
+    encoder: list[torch.Tensor]
+    encoder_alone: list[torch.Tensor]
+    flags: list[int]
+
+
+def _type_spans(row_type: torch.Tensor, types: int) -> list[tuple[int, int]]:
+    """The network's `_spans` (each type's (start, count) in type-sorted rows), in Python:
+    a TorchScript method costs several times more to call."""
+    counts = torch.bincount(row_type, minlength=types).tolist()
+    starts = itertools.accumulate(counts, initial=0)
+    return list(zip(starts, counts, strict=False))
+
+
+_INFLUENCE_FLAGS = {"bilstm": 0, "sum": 1, "max": 2}
+
+
+def _node_encoder(nm: torch.nn.Module) -> tuple[list[torch.Tensor], list[int]]:
+    """A node model's history, edge and edge-influence LSTMs (`masked_lstm`'s order each)
+    and its prior MLP (Linear-ReLU-Linear: w1, b1, w2, b2) as `encode_rows` takes them,
+    and its two flags there (mean combination; edge influence)."""
+    p = dict(nm.prior.named_parameters())
+    weights = [
+        *_lstm_weights(nm.history_encoder),
+        *_lstm_weights(nm.edge_encoders),
+        *_lstm_weights(nm.edge_influence_forward),
+        *_lstm_weights(nm.edge_influence_backward),
+        p["0.weight"],
+        p["0.bias"],
+        p["2.weight"],
+        p["2.bias"],
+    ]
+    return [t.contiguous() for t in weights], [int(nm.edge_combine_mean), _INFLUENCE_FLAGS[nm.edge_influence]]
+
+
+def _decoder_start(d: _DecoderWeights | None) -> list[torch.Tensor]:
+    """The x parts of a decoder's input and initial-state weights, transposed (X, 4H) and
+    (X, H), and their biases, as `encode_rows` takes them (four empty tensors: none)."""
+    if d is None:
+        return [torch.empty(0)] * 4
+    return [
+        d.w_in[:, : d.x_dim].t().contiguous(),
+        d.b_in.reshape(-1).contiguous(),
+        d.w_init[:, : d.x_dim].t().contiguous(),
+        d.b_init.reshape(-1).contiguous(),
+    ]
 
 
 def _lstm_weights(module: torch.nn.Module) -> tuple[torch.Tensor, ...]:
@@ -475,27 +527,22 @@ def _read_weights(
     """Everything the C++ calls read of the network, from its weights as they are now (the
     decoders' only with ``decoder``; ``pack``: see `_decoder_weights`)."""
     onehots = net.latent_onehots if decoder else None
-    nodes = [
-        _Node(
-            history=_lstm_weights(nm.history_encoder),
-            edges=_lstm_weights(nm.edge_encoders),
-            influence_forward=_lstm_weights(nm.edge_influence_forward),
-            influence_backward=_lstm_weights(nm.edge_influence_backward),
-            edge_combine_mean=nm.edge_combine_mean,
-            edge_influence=nm.edge_influence,
-            prior_logits=nm.prior_logits,
-            decoder=_decoder_weights(nm, onehots, pack) if decoder else None,
-        )
-        for nm in node_models
-    ]
+    nodes = []
+    for nm in node_models:
+        encoder, flags = _node_encoder(nm)
+        nodes.append(_Node(encoder, flags, _decoder_weights(nm, onehots, pack) if decoder else None))
+    plan = [t.contiguous() for t in _plan_weights(net.plan_encoder)]
     return _Weights(
         nodes=nodes,
-        spans=net._spans,
-        plan=_plan_weights(net.plan_encoder),
+        spans=functools.partial(_type_spans, types=len(node_models)),
         state_scale=net.state_scale,
         velocity_scale=net._velocity_scale(),
         min_decoder_rows=net.min_decoder_rows,
         latent_digits=net.latent_digits,
+        latent_shape=(node_models[0].latent_variables, node_models[0].latent_values),
+        encoder=[t for n in nodes for t in (*n.encoder, *_decoder_start(n.decoder))] + plan,
+        encoder_alone=[t for n in nodes for t in (*n.encoder, *_decoder_start(None))] + plan,
+        flags=[f for n in nodes for f in n.flags],
     )
 
 
@@ -511,44 +558,6 @@ def _plan_weights(lstm: torch.nn.Module) -> tuple[torch.Tensor, ...]:
     w_hh = torch.stack([getattr(lstm, "weight_hh" + d)[order].t() for d in directions])
     bias = torch.stack([(getattr(lstm, "bias_ih" + d) + getattr(lstm, "bias_hh" + d))[order] for d in directions])
     return w_ih, w_hh, bias.unsqueeze(1), _gate_scale(hidden)
-
-
-def _plan(weights: tuple[torch.Tensor, ...], plan: torch.Tensor, plan_mask: torch.Tensor) -> torch.Tensor:
-    """The network's `encode_plan` (a bidirectional LSTM over the connected rows' plans) in
-    C++: the backward direction is a second group over the time-reversed plans -> (B, 2H)."""
-    hidden = weights[1].shape[1]
-    out = plan.new_zeros(plan.shape[0], 2 * hidden)
-    if plan.shape[1] == 0 or not bool(plan_mask.any()):
-        return out
-    idx = plan_mask.nonzero().squeeze(1)
-    rows = plan.index_select(0, idx)
-    x = torch.stack([rows, rows.flip(1)])  # (2, B, T, D)
-    h, _ = torch.ops.nhuman.masked_lstm(x, torch.ones(x.shape[:3], dtype=torch.bool), *weights)
-    return out.index_copy(0, idx, torch.cat([h[0], h[1]], dim=-1))
-
-
-def _lstm(weights: tuple[torch.Tensor, ...], x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A `model.network.TypedLSTM` (its `_lstm_weights`) over x, mask, in C++."""
-    return torch.ops.nhuman.masked_lstm(x, mask, *weights)
-
-
-def _edges(
-    node: _Node,
-    history: torch.Tensor,
-    history_mask: torch.Tensor,
-    neighbors: torch.Tensor,
-    neighbor_count: torch.Tensor,
-    edge_mask: torch.Tensor,
-) -> torch.Tensor:
-    """`model.network.NodeModel.encode_edges` with its LSTMs in C++: -> (B, edge influence dim)."""
-    edge_in, mask = edge_inputs(history, history_mask, neighbors, neighbor_count, node.edge_combine_mean)
-    encoded, _ = _lstm(node.edges, edge_in, mask)
-    encoded = encoded.transpose(0, 1)  # (B, K, He)
-    if node.edge_influence != "bilstm":
-        return pool_edges(encoded, edge_mask, node.edge_influence == "max")
-    fh, fc = _lstm(node.influence_forward, encoded.unsqueeze(0), edge_mask.unsqueeze(0))
-    bh, bc = _lstm(node.influence_backward, encoded.flip(1).unsqueeze(0), edge_mask.flip(1).unsqueeze(0))
-    return torch.cat([fh[0], bh[0], fc[0], bc[0]], dim=-1)
 
 
 def main() -> None:

@@ -1,7 +1,8 @@
 // The sampling decoder's autoregressive loop for one node type: `decode_rows`, one call per
 // node type and model call, splits the rows into parts decoded on several threads without
-// the GIL (`decode` runs one part as given); and the encoders' masked LSTMs (`masked_lstm`,
-// at the end).
+// the GIL (`decode` runs one part as given); and, at the end, the encoders' masked LSTMs
+// (`masked_lstm`), the whole encoding with the prior and the decoder's per-node start in one
+// call (`encode_rows`), and the latent's Gumbel-max draw (`gumbel_latent`).
 //
 // float32 (`Decoder::run_fused`): a few dozen rows at a time run the whole horizon, their
 // state in L1/L2; per step each hidden unit's four gates are dot products accumulated in
@@ -819,56 +820,43 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
   return shared->d.out;
 }
 
-// model.network.TypedLSTM.forward: G independent LSTMs over B rows and T steps, the state
-// carried over unchanged where the mask is False; the weights come unscaled, with the
-// gate scale (4H) that doubles the cell part. -> final (h, c), each (G, B, H). Row by
-// row: the weights are row-major (In or H, 4H), so each input or state value adds one
-// contiguous row of 4H to the gates (vectorized); then the cell as in `lstm_cell`.
-std::tuple<at::Tensor, at::Tensor> masked_lstm(const at::Tensor& x,          // (G, B, T, In)
-                                               const at::Tensor& mask,       // (G, B, T) bool
-                                               const at::Tensor& weight_ih,  // (G, In, 4H)
-                                               const at::Tensor& weight_hh,  // (G, H, 4H)
-                                               const at::Tensor& bias,       // (G, 1, 4H)
-                                               const at::Tensor& gate_scale) {  // (4H,)
-  TORCH_CHECK(x.dim() == 4 && mask.dim() == 3 && weight_ih.dim() == 3 && weight_hh.dim() == 3 && bias.dim() == 3,
-              "masked_lstm: x must be 4-D, mask, weight_ih, weight_hh and bias 3-D");
-  const int64_t groups = x.size(0), rows = x.size(1), steps = x.size(2), in = x.size(3);
-  const int64_t hidden = weight_hh.size(1), width = 4 * hidden;
-  TORCH_CHECK(mask.size(0) == groups && mask.size(1) == rows && mask.size(2) == steps && mask.scalar_type() == at::kBool,
-              "masked_lstm: mask must be bool (G, B, T)");
-  TORCH_CHECK(weight_ih.size(0) == groups && weight_ih.size(1) == in && weight_ih.size(2) == width,
-              "masked_lstm: weight_ih must be (G, In, 4H)");
-  TORCH_CHECK(weight_hh.size(0) == groups && weight_hh.size(2) == width, "masked_lstm: weight_hh must be (G, H, 4H)");
-  TORCH_CHECK(bias.size(0) == groups && bias.numel() == groups * width, "masked_lstm: bias must be (G, 1, 4H)");
-  TORCH_CHECK(gate_scale.numel() == width, "masked_lstm: gate_scale must hold 4H values");
-  for (const at::Tensor* t : {&x, &weight_ih, &weight_hh, &bias, &gate_scale}) {
-    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), "masked_lstm: float32 CPU tensors only");
-  }
-  const at::Tensor xc = x.contiguous(), m = mask.contiguous(), wi = weight_ih.contiguous();
-  const at::Tensor wh = weight_hh.contiguous(), bc = bias.contiguous(), sc = gate_scale.contiguous();
-  at::Tensor h = at::zeros({groups, rows, hidden}, x.options());
-  at::Tensor c = at::zeros({groups, rows, hidden}, x.options());
-  const float* xp = xc.data_ptr<float>();
-  const bool* mp = m.data_ptr<bool>();
-  const float* scale = sc.data_ptr<float>();
-  float* hp = h.data_ptr<float>();
-  float* cp = c.data_ptr<float>();
-  std::vector<float> w_in(static_cast<size_t>(in * width)), w_rec(static_cast<size_t>(hidden * width));
-  std::vector<float> b_in(static_cast<size_t>(width)), gates(static_cast<size_t>(width));
-  for (int64_t g = 0; g < groups; ++g) {
-    const float* wig = wi.data_ptr<float>() + g * in * width;
-    const float* whg = wh.data_ptr<float>() + g * hidden * width;
-    const float* bg = bc.data_ptr<float>() + g * width;
+// An LSTM's weights as its loop reads them: group g of (G, In, 4H), (G, H, 4H) and
+// (G, 1, 4H) weights, each multiplied by the (4H) gate scale that doubles the cell part.
+struct ScaledLstm {
+  int64_t in = 0, hidden = 0;
+  std::vector<float> w_in, w_rec, b_in;
+
+  ScaledLstm(const at::Tensor& weight_ih, const at::Tensor& weight_hh, const at::Tensor& bias,
+             const at::Tensor& gate_scale, int64_t g)
+      : in(weight_ih.size(1)), hidden(weight_hh.size(1)) {
+    const int64_t width = 4 * hidden;
+    const float* wig = weight_ih.data_ptr<float>() + g * in * width;
+    const float* whg = weight_hh.data_ptr<float>() + g * hidden * width;
+    const float* bg = bias.data_ptr<float>() + g * width;
+    const float* scale = gate_scale.data_ptr<float>();
+    w_in.resize(static_cast<size_t>(in * width));
+    w_rec.resize(static_cast<size_t>(hidden * width));
+    b_in.resize(static_cast<size_t>(width));
     for (int64_t k = 0; k < in * width; ++k) w_in[k] = wig[k] * scale[k % width];
     for (int64_t k = 0; k < hidden * width; ++k) w_rec[k] = whg[k] * scale[k % width];
     for (int64_t n = 0; n < width; ++n) b_in[n] = bg[n] * scale[n];
+  }
+
+  // Final (h, c) (rows, H) of `rows` sequences x (rows, steps, In), from a zero state, the
+  // state carried over unchanged where mask (rows, steps) is false. Row by row: each input
+  // or state value adds one contiguous row of 4H to the gates (vectorized), then the cell
+  // as in `lstm_cell`.
+  void run(const float* x, const bool* mask, int64_t rows, int64_t steps, float* h, float* c) const {
+    const int64_t width = 4 * hidden;
+    std::fill(h, h + rows * hidden, 0.0f);
+    std::fill(c, c + rows * hidden, 0.0f);
+    std::vector<float> gates(static_cast<size_t>(width));
     for (int64_t b = 0; b < rows; ++b) {
-      const int64_t row = g * rows + b;
-      float* __restrict hr = hp + row * hidden;
-      float* __restrict cr = cp + row * hidden;
+      float* __restrict hr = h + b * hidden;
+      float* __restrict cr = c + b * hidden;
       for (int64_t t = 0; t < steps; ++t) {
-        if (!mp[row * steps + t]) continue;
-        const float* xt = xp + (row * steps + t) * in;
+        if (!mask[b * steps + t]) continue;
+        const float* xt = x + (b * steps + t) * in;
         float* __restrict gt = gates.data();
         for (int64_t n = 0; n < width; ++n) gt[n] = b_in[n];
         for (int64_t k = 0; k < in; ++k) {
@@ -893,7 +881,350 @@ std::tuple<at::Tensor, at::Tensor> masked_lstm(const at::Tensor& x,          // 
       }
     }
   }
+};
+
+void check_lstm(const at::Tensor& weight_ih, const at::Tensor& weight_hh, const at::Tensor& bias,
+                const at::Tensor& gate_scale, int64_t groups, int64_t in, const char* op) {
+  const int64_t width = 4 * weight_hh.size(1);
+  TORCH_CHECK(weight_ih.dim() == 3 && weight_hh.dim() == 3 && bias.dim() == 3, op, ": LSTM weights must be 3-D");
+  TORCH_CHECK(weight_ih.size(0) == groups && weight_ih.size(1) == in && weight_ih.size(2) == width, op,
+              ": weight_ih must be (G, In, 4H)");
+  TORCH_CHECK(weight_hh.size(0) == groups && weight_hh.size(2) == width, op, ": weight_hh must be (G, H, 4H)");
+  TORCH_CHECK(bias.size(0) == groups && bias.numel() == groups * width, op, ": bias must be (G, 1, 4H)");
+  TORCH_CHECK(gate_scale.numel() == width, op, ": gate_scale must hold 4H values");
+  for (const at::Tensor* t : {&weight_ih, &weight_hh, &bias, &gate_scale}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu() && t->is_contiguous(), op,
+                ": LSTM weights must be contiguous float32 CPU tensors");
+  }
+}
+
+// model.network.TypedLSTM.forward: G independent LSTMs over B rows and T steps, the state
+// carried over unchanged where the mask is False; the weights come unscaled, with the
+// gate scale (4H) that doubles the cell part. -> final (h, c), each (G, B, H).
+std::tuple<at::Tensor, at::Tensor> masked_lstm(const at::Tensor& x,          // (G, B, T, In)
+                                               const at::Tensor& mask,       // (G, B, T) bool
+                                               const at::Tensor& weight_ih,  // (G, In, 4H)
+                                               const at::Tensor& weight_hh,  // (G, H, 4H)
+                                               const at::Tensor& bias,       // (G, 1, 4H)
+                                               const at::Tensor& gate_scale) {  // (4H,)
+  TORCH_CHECK(x.dim() == 4 && mask.dim() == 3, "masked_lstm: x must be 4-D, mask 3-D");
+  TORCH_CHECK(x.scalar_type() == at::kFloat && x.device().is_cpu(), "masked_lstm: float32 CPU tensors only");
+  const int64_t groups = x.size(0), rows = x.size(1), steps = x.size(2);
+  TORCH_CHECK(mask.size(0) == groups && mask.size(1) == rows && mask.size(2) == steps && mask.scalar_type() == at::kBool,
+              "masked_lstm: mask must be bool (G, B, T)");
+  const at::Tensor wi = weight_ih.contiguous(), wh = weight_hh.contiguous(), bc = bias.contiguous();
+  const at::Tensor sc = gate_scale.contiguous();
+  check_lstm(wi, wh, bc, sc, groups, x.size(3), "masked_lstm");
+  const int64_t hidden = wh.size(1);
+  const at::Tensor xc = x.contiguous(), m = mask.contiguous();
+  at::Tensor h = at::empty({groups, rows, hidden}, x.options());
+  at::Tensor c = at::empty({groups, rows, hidden}, x.options());
+  for (int64_t g = 0; g < groups; ++g) {
+    const ScaledLstm lstm(wi, wh, bc, sc, g);
+    lstm.run(xc.data_ptr<float>() + g * rows * steps * lstm.in, m.data_ptr<bool>() + g * rows * steps, rows, steps,
+             h.data_ptr<float>() + g * rows * hidden, c.data_ptr<float>() + g * rows * hidden);
+  }
   return {h, c};
+}
+
+// out (rows, O) = in (rows, I) w^T + b for w (O, I): per row, each input adds one row of
+// the transposed weights (I, O) to the outputs (vectorized along them).
+void linear_rows(const float* in, int64_t rows, int64_t inputs, const float* wt, const float* b, int64_t outputs,
+                 float* out, bool relu) {
+  for (int64_t r = 0; r < rows; ++r) {
+    float* __restrict o = out + r * outputs;
+    const float* x = in + r * inputs;
+    for (int64_t n = 0; n < outputs; ++n) o[n] = b[n];
+    for (int64_t k = 0; k < inputs; ++k) {
+      const float v = x[k];
+      const float* __restrict w = wt + k * outputs;
+      for (int64_t n = 0; n < outputs; ++n) o[n] = std::fma(v, w[n], o[n]);
+    }
+    if (relu)
+      for (int64_t n = 0; n < outputs; ++n) o[n] = o[n] > 0.0f ? o[n] : 0.0f;
+  }
+}
+
+std::vector<float> transposed(const at::Tensor& w) {  // (O, I) -> (I, O), row-major
+  const int64_t o = w.size(0), i = w.size(1);
+  const float* p = w.data_ptr<float>();
+  std::vector<float> t(static_cast<size_t>(o * i));
+  for (int64_t a = 0; a < o; ++a)
+    for (int64_t k = 0; k < i; ++k) t[k * o + a] = p[a * i + k];
+  return t;
+}
+
+constexpr int64_t kNodeWeights = 24;  // per node type in `encode_rows`' weights
+
+// The encoders, p(z|x) and the decoder's per-node start of every row in one call, the
+// rows sorted by node type (`counts` rows of each): model.network's `encode` (history,
+// edge and edge-influence encoders, the plan's bidirectional LSTM) -> x (B, X), the
+// prior's logits (B, N_K * K_z), and per type its rows' decoder input gates (4H, n) and
+// initial state (H, n) from x (`decoder_start_nodes`; zero-size where the type's decoder
+// weights are not given). Every output is a function of its own row alone.
+//
+// weights, per type: history LSTM (4: `masked_lstm`'s), edge LSTMs (4, one group per edge
+// type), edge-influence forward and backward LSTMs (4 + 4), the prior (w1, b1, w2, b2), the
+// decoder start (its input and initial-state weights' x part TRANSPOSED, (X, 4H) and
+// (X, H), and their biases); then the plan encoder's two directions (4: two groups).
+// flags, per type: combine the neighbours by mean (1) or sum (0); edge influence by
+// bidirectional LSTM (0), sum (1) or max (2).
+std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor& history_mask,
+                                    const at::Tensor& neighbors, const at::Tensor& neighbor_count,
+                                    const at::Tensor& edge_mask, const at::Tensor& plan, const at::Tensor& plan_mask,
+                                    const at::Tensor& state_scale, at::IntArrayRef counts, at::IntArrayRef flags,
+                                    const std::vector<at::Tensor>& weights) {
+  const char* op = "encode_rows";
+  TORCH_CHECK(history.dim() == 3 && history_mask.dim() == 2 && neighbors.dim() == 4 && neighbor_count.dim() == 3 &&
+                  edge_mask.dim() == 2 && plan.dim() == 3 && plan_mask.dim() == 1,
+              op, ": history (B, T, D), history_mask (B, T), neighbors (B, K, T, D), neighbor_count (B, K, T), "
+                  "edge_mask (B, K), plan (B, S, D), plan_mask (B,)");
+  const int64_t rows = history.size(0), steps = history.size(1), dim = history.size(2);
+  const int64_t kinds = neighbors.size(1), plan_steps = plan.size(1), types = static_cast<int64_t>(counts.size());
+  TORCH_CHECK(history_mask.size(0) == rows && history_mask.size(1) == steps && neighbors.size(0) == rows &&
+                  neighbors.size(2) == steps && neighbors.size(3) == dim && neighbor_count.size(0) == rows &&
+                  neighbor_count.size(1) == kinds && neighbor_count.size(2) == steps && edge_mask.size(0) == rows &&
+                  edge_mask.size(1) == kinds && plan.size(0) == rows && plan.size(2) == dim &&
+                  plan_mask.size(0) == rows && state_scale.numel() == dim,
+              op, ": the inputs' sizes do not match");
+  for (const at::Tensor* t : {&history, &neighbors, &neighbor_count, &plan, &state_scale}) {
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), op, ": float32 CPU tensors only");
+  }
+  for (const at::Tensor* t : {&history_mask, &edge_mask, &plan_mask}) {
+    TORCH_CHECK(t->scalar_type() == at::kBool, op, ": masks must be bool");
+  }
+  TORCH_CHECK(static_cast<int64_t>(flags.size()) == 2 * types, op, ": two flags per node type");
+  TORCH_CHECK(static_cast<int64_t>(weights.size()) == kNodeWeights * types + 4, op, ": ", kNodeWeights,
+              " weights per node type and 4 for the plan");
+  int64_t total = 0;
+  for (const int64_t n : counts) {
+    TORCH_CHECK(n >= 0, op, ": negative row count");
+    total += n;
+  }
+  TORCH_CHECK(total == rows, op, ": the node types' row counts must add up to the rows");
+  std::vector<at::Tensor> w;
+  for (const at::Tensor& t : weights) {
+    TORCH_CHECK(t.scalar_type() == at::kFloat && t.device().is_cpu(), op, ": float32 CPU weights only");
+    w.push_back(t.contiguous());
+  }
+  const at::Tensor hist = history.contiguous(), nb = neighbors.contiguous(), cnt = neighbor_count.contiguous();
+  const at::Tensor hm = history_mask.contiguous(), em = edge_mask.contiguous();
+  const at::Tensor pl = plan.contiguous(), pm = plan_mask.contiguous(), sc = state_scale.contiguous();
+  const float* scale = sc.data_ptr<float>();
+
+  // The plan encoder's two directions (hidden Hp each), over the connected rows only.
+  const at::Tensor* pw = &w[kNodeWeights * types];
+  check_lstm(pw[0], pw[1], pw[2], pw[3], 2, dim, op);
+  const int64_t plan_hidden = pw[1].size(1);
+  const int64_t history_hidden = w[1].size(1);
+  int64_t edge_out = 0;  // the edge influence's width, the same for every type
+  {
+    const int64_t he = w[5].size(1), hi = w[9].size(1);
+    edge_out = flags[1] == 0 ? 4 * hi : he;
+  }
+  const int64_t x_dim = history_hidden + edge_out + 2 * plan_hidden;
+  at::Tensor x = at::zeros({rows, x_dim}, history.options());
+  float* xp = x.data_ptr<float>();
+  {
+    const ScaledLstm forward(pw[0], pw[1], pw[2], pw[3], 0), backward(pw[0], pw[1], pw[2], pw[3], 1);
+    const float* pp = pl.data_ptr<float>();
+    const bool* pmp = pm.data_ptr<bool>();
+    std::vector<float> seq(static_cast<size_t>(2 * plan_steps * dim)), h(2 * plan_hidden), c(2 * plan_hidden);
+    const std::vector<char> ones(static_cast<size_t>(std::max<int64_t>(plan_steps, 1)), 1);
+    for (int64_t b = 0; b < rows && plan_steps > 0; ++b) {
+      if (!pmp[b]) continue;
+      for (int64_t t = 0; t < plan_steps; ++t)
+        for (int64_t d = 0; d < dim; ++d) {
+          const float v = pp[(b * plan_steps + t) * dim + d] / scale[d];
+          seq[t * dim + d] = v;                                     // forward
+          seq[(plan_steps + plan_steps - 1 - t) * dim + d] = v;     // backward: time reversed
+        }
+      const bool* mask = reinterpret_cast<const bool*>(ones.data());
+      forward.run(seq.data(), mask, 1, plan_steps, h.data(), c.data());
+      backward.run(seq.data() + plan_steps * dim, mask, 1, plan_steps, h.data() + plan_hidden, c.data());
+      float* out = xp + b * x_dim + history_hidden + edge_out;
+      std::copy(h.begin(), h.end(), out);
+    }
+  }
+
+  at::Tensor logits;
+  std::vector<at::Tensor> starts;
+  int64_t first = 0;
+  for (int64_t type = 0; type < types; ++type) {
+    const int64_t n = counts[type];
+    const at::Tensor* tw = &w[kNodeWeights * type];
+    const bool mean = flags[2 * type] != 0;
+    const int64_t influence = flags[2 * type + 1];
+    TORCH_CHECK(influence >= 0 && influence <= 2, op, ": edge influence flag must be 0, 1 or 2");
+    check_lstm(tw[0], tw[1], tw[2], tw[3], 1, dim, op);
+    check_lstm(tw[4], tw[5], tw[6], tw[7], kinds, 2 * dim, op);
+    const int64_t he = tw[5].size(1), hi = tw[9].size(1);
+    check_lstm(tw[8], tw[9], tw[10], tw[11], 1, he, op);
+    check_lstm(tw[12], tw[13], tw[14], tw[15], 1, he, op);
+    TORCH_CHECK(tw[1].size(1) == history_hidden && (influence == 0 ? 4 * hi : he) == edge_out, op,
+                ": every node type's encoders must have the same widths");
+    const int64_t prior_hidden = tw[16].size(0), z = tw[18].size(0);
+    TORCH_CHECK(tw[16].dim() == 2 && tw[16].size(1) == x_dim && tw[17].numel() == prior_hidden &&
+                    tw[18].dim() == 2 && tw[18].size(1) == prior_hidden && tw[19].numel() == z,
+                op, ": prior weights must be (Hp, X), (Hp), (Z, Hp), (Z)");
+    if (type == 0) logits = at::empty({rows, z}, history.options());
+    TORCH_CHECK(logits.size(1) == z, op, ": every node type's prior must have the same number of logits");
+    if (n == 0) {
+      starts.push_back(at::empty({0}, history.options()));
+      starts.push_back(at::empty({0}, history.options()));
+      continue;
+    }
+    // Scaled history and neighbours of the type's rows.
+    std::vector<float> own(static_cast<size_t>(n * steps * dim));
+    const float* hp = hist.data_ptr<float>() + first * steps * dim;
+    for (int64_t i = 0; i < n * steps * dim; ++i) own[i] = hp[i] / scale[i % dim];
+    const bool* own_mask = hm.data_ptr<bool>() + first * steps;
+    std::vector<float> h(static_cast<size_t>(n * std::max({history_hidden, he, hi}))), c(h.size());
+    const ScaledLstm history_lstm(tw[0], tw[1], tw[2], tw[3], 0);
+    history_lstm.run(own.data(), own_mask, n, steps, h.data(), c.data());
+    for (int64_t b = 0; b < n; ++b)
+      std::copy(h.data() + b * history_hidden, h.data() + (b + 1) * history_hidden, xp + (first + b) * x_dim);
+    // Edge encoders: per edge type, the node's history beside its combined neighbours.
+    std::vector<float> edge_in(static_cast<size_t>(n * steps * 2 * dim));
+    std::vector<float> encoded(static_cast<size_t>(n * kinds * he));  // (n, K, He)
+    const float* np_ = nb.data_ptr<float>() + first * kinds * steps * dim;
+    const float* cp = cnt.data_ptr<float>() + first * kinds * steps;
+    for (int64_t k = 0; k < kinds; ++k) {
+      for (int64_t b = 0; b < n; ++b)
+        for (int64_t t = 0; t < steps; ++t) {
+          float* e = edge_in.data() + (b * steps + t) * 2 * dim;
+          const float count = std::max(cp[(b * kinds + k) * steps + t], 1.0f);
+          for (int64_t d = 0; d < dim; ++d) {
+            e[d] = own[(b * steps + t) * dim + d];
+            const float v = np_[((b * kinds + k) * steps + t) * dim + d] / scale[d];
+            e[dim + d] = mean ? v / count : v;
+          }
+        }
+      const ScaledLstm edge_lstm(tw[4], tw[5], tw[6], tw[7], k);
+      edge_lstm.run(edge_in.data(), own_mask, n, steps, h.data(), c.data());
+      for (int64_t b = 0; b < n; ++b) std::copy(h.data() + b * he, h.data() + (b + 1) * he, &encoded[(b * kinds + k) * he]);
+    }
+    const bool* present = em.data_ptr<bool>() + first * kinds;
+    if (influence == 0) {  // bidirectional LSTM over the edge types
+      std::vector<float> reversed(encoded.size());
+      std::vector<char> reversed_mask(static_cast<size_t>(n * kinds));
+      for (int64_t b = 0; b < n; ++b)
+        for (int64_t k = 0; k < kinds; ++k) {
+          std::copy(&encoded[(b * kinds + k) * he], &encoded[(b * kinds + k) * he] + he,
+                    &reversed[(b * kinds + kinds - 1 - k) * he]);
+          reversed_mask[b * kinds + kinds - 1 - k] = present[b * kinds + k];
+        }
+      std::vector<float> fh(static_cast<size_t>(n * hi)), fc(fh.size()), bh(fh.size()), bc(fh.size());
+      const ScaledLstm forward(tw[8], tw[9], tw[10], tw[11], 0), backward(tw[12], tw[13], tw[14], tw[15], 0);
+      forward.run(encoded.data(), present, n, kinds, fh.data(), fc.data());
+      backward.run(reversed.data(), reinterpret_cast<const bool*>(reversed_mask.data()), n, kinds, bh.data(), bc.data());
+      for (int64_t b = 0; b < n; ++b) {
+        float* out = xp + (first + b) * x_dim + history_hidden;
+        for (const std::vector<float>* part : {&fh, &bh, &fc, &bc}) {
+          std::copy(part->data() + b * hi, part->data() + (b + 1) * hi, out);
+          out += hi;
+        }
+      }
+    } else {  // sum, or max (zero without edges), over the present edge types
+      for (int64_t b = 0; b < n; ++b) {
+        float* out = xp + (first + b) * x_dim + history_hidden;
+        bool any = false;
+        for (int64_t k = 0; k < kinds; ++k) any = any || present[b * kinds + k];
+        for (int64_t j = 0; j < he; ++j) {
+          float acc = influence == 1 ? 0.0f : -1e9f;
+          for (int64_t k = 0; k < kinds; ++k) {
+            const float v = encoded[(b * kinds + k) * he + j];
+            if (influence == 1)
+              acc += present[b * kinds + k] ? v : 0.0f;
+            else if (present[b * kinds + k])
+              acc = std::max(acc, v);
+          }
+          out[j] = influence == 2 && !any ? 0.0f : acc;
+        }
+      }
+    }
+    // p(z|x) of the type's rows.
+    const float* xt = xp + first * x_dim;
+    std::vector<float> hidden(static_cast<size_t>(n * prior_hidden));
+    linear_rows(xt, n, x_dim, transposed(tw[16]).data(), tw[17].data_ptr<float>(), prior_hidden, hidden.data(), true);
+    linear_rows(hidden.data(), n, prior_hidden, transposed(tw[18]).data(), tw[19].data_ptr<float>(), z,
+                logits.data_ptr<float>() + first * z, false);
+    // The decoder's start from x: input gates (4H, n) and initial state (H, n).
+    for (int i = 0; i < 2; ++i) {
+      const at::Tensor &wt = tw[20 + 2 * i], &bias = tw[21 + 2 * i];
+      if (wt.numel() == 0) {
+        starts.push_back(at::empty({0}, history.options()));
+        continue;
+      }
+      TORCH_CHECK(wt.dim() == 2 && wt.size(0) == x_dim && bias.numel() == wt.size(1), op,
+                  ": decoder start weights must be (X, O) with O biases");
+      const int64_t outs = wt.size(1);
+      std::vector<float> rowwise(static_cast<size_t>(n * outs));
+      linear_rows(xt, n, x_dim, wt.data_ptr<float>(), bias.data_ptr<float>(), outs, rowwise.data(), false);
+      at::Tensor start = at::empty({outs, n}, history.options());
+      float* sp = start.data_ptr<float>();
+      for (int64_t b = 0; b < n; ++b)
+        for (int64_t o = 0; o < outs; ++o) sp[o * n + b] = rowwise[b * outs + o];
+      starts.push_back(start);
+    }
+    first += n;
+  }
+  std::vector<at::Tensor> out{x, logits};
+  out.insert(out.end(), starts.begin(), starts.end());
+  return out;
+}
+
+// z ~ p(z|x) by Gumbel-max for each sample: logits (B, N_K, K_z), sample_row (R) the row
+// each sample draws for, noise (R, N_K, K_z) Gumbel, digits (N_K) each variable's place
+// value -> the joint latent value (R). Each variable's log-softmax as torch computes it
+// (max, sum of exponentials, log), then the first largest of log p + noise.
+at::Tensor gumbel_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& noise,
+                         const at::Tensor& digits) {
+  TORCH_CHECK(logits.dim() == 3 && noise.dim() == 3 && sample_row.dim() == 1 && digits.dim() == 1,
+              "gumbel_latent: logits (B, N_K, K_z), sample_row (R), noise (R, N_K, K_z), digits (N_K)");
+  const int64_t rows = logits.size(0), nk = logits.size(1), kz = logits.size(2), samples = sample_row.size(0);
+  TORCH_CHECK(noise.size(0) == samples && noise.size(1) == nk && noise.size(2) == kz && digits.size(0) == nk,
+              "gumbel_latent: sizes do not match");
+  TORCH_CHECK(logits.scalar_type() == at::kFloat && noise.scalar_type() == at::kFloat &&
+                  sample_row.scalar_type() == at::kLong && digits.scalar_type() == at::kLong,
+              "gumbel_latent: float32 logits and noise, int64 rows and digits");
+  const at::Tensor lg = logits.contiguous(), nz = noise.contiguous(), sr = sample_row.contiguous();
+  const at::Tensor dg = digits.contiguous();
+  std::vector<float> log_p(static_cast<size_t>(rows * nk * kz));
+  const float* lp = lg.data_ptr<float>();
+  for (int64_t v = 0; v < rows * nk; ++v) {
+    const float* l = lp + v * kz;
+    float top = l[0];
+    for (int64_t j = 1; j < kz; ++j) top = std::max(top, l[j]);
+    float sum = 0.0f;
+    for (int64_t j = 0; j < kz; ++j) sum += std::exp(l[j] - top);
+    const float shift = std::log(sum);
+    for (int64_t j = 0; j < kz; ++j) log_p[v * kz + j] = l[j] - top - shift;
+  }
+  at::Tensor latent = at::empty({samples}, sr.options());
+  int64_t* out = latent.data_ptr<int64_t>();
+  const int64_t* rowp = sr.data_ptr<int64_t>();
+  const int64_t* dp = dg.data_ptr<int64_t>();
+  const float* gp = nz.data_ptr<float>();
+  for (int64_t r = 0; r < samples; ++r) {
+    const int64_t b = rowp[r];
+    TORCH_CHECK(b >= 0 && b < rows, "gumbel_latent: sample ", r, " draws for a row outside the logits");
+    int64_t value = 0;
+    for (int64_t k = 0; k < nk; ++k) {
+      const float* p = log_p.data() + (b * nk + k) * kz;
+      const float* g = gp + (r * nk + k) * kz;
+      int64_t best = 0;
+      float top = p[0] + g[0];
+      for (int64_t j = 1; j < kz; ++j) {
+        const float v = p[j] + g[j];
+        if (v > top || std::isnan(v)) top = v, best = j;
+        if (std::isnan(v)) break;
+      }
+      value += best * dp[k];
+    }
+    out[r] = value;
+  }
+  return latent;
 }
 
 }  // namespace
@@ -916,4 +1247,9 @@ TORCH_LIBRARY(nhuman, lib) {
       "masked_lstm(Tensor x, Tensor mask, Tensor weight_ih, Tensor weight_hh, Tensor bias, Tensor gate_scale) "
       "-> (Tensor, Tensor)",
       &masked_lstm);
+  lib.def(
+      "encode_rows(Tensor history, Tensor history_mask, Tensor neighbors, Tensor neighbor_count, Tensor edge_mask, "
+      "Tensor plan, Tensor plan_mask, Tensor state_scale, int[] counts, int[] flags, Tensor[] weights) -> Tensor[]",
+      &encode_rows);
+  lib.def("gumbel_latent(Tensor logits, Tensor sample_row, Tensor noise, Tensor digits) -> Tensor", &gumbel_latent);
 }
