@@ -820,6 +820,41 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
   return shared->d.out;
 }
 
+// out (width) = bias + the sum over k of v1[k] w1[k, :] (k < k1), then of v2[k] w2[k, :]
+// (k < k2), rows of w1 and w2 `width` apart: each output one sequence of FMAs in that
+// order (a plain loop's), four vectors of outputs at a time kept in registers.
+void accumulate_rows(const float* bias, const float* v1, const float* w1, int64_t k1, const float* v2,
+                     const float* w2, int64_t k2, int64_t width, float* out) {
+  int64_t n = 0;
+  for (; n + 4 * kLanes <= width; n += 4 * kLanes) {
+    vf a[4];
+    for (int q = 0; q < 4; ++q) a[q] = vload(bias + n + q * kLanes);
+    for (int64_t k = 0; k < k1; ++k) {
+      const vf b = vset(v1[k]);
+      const float* w = w1 + k * width + n;
+      for (int q = 0; q < 4; ++q) a[q] = vfma(b, vload(w + q * kLanes), a[q]);
+    }
+    for (int64_t k = 0; k < k2; ++k) {
+      const vf b = vset(v2[k]);
+      const float* w = w2 + k * width + n;
+      for (int q = 0; q < 4; ++q) a[q] = vfma(b, vload(w + q * kLanes), a[q]);
+    }
+    for (int q = 0; q < 4; ++q) vstore(out + n + q * kLanes, a[q]);
+  }
+  for (; n + kLanes <= width; n += kLanes) {
+    vf a = vload(bias + n);
+    for (int64_t k = 0; k < k1; ++k) a = vfma(vset(v1[k]), vload(w1 + k * width + n), a);
+    for (int64_t k = 0; k < k2; ++k) a = vfma(vset(v2[k]), vload(w2 + k * width + n), a);
+    vstore(out + n, a);
+  }
+  for (; n < width; ++n) {
+    float a = bias[n];
+    for (int64_t k = 0; k < k1; ++k) a = std::fma(v1[k], w1[k * width + n], a);
+    for (int64_t k = 0; k < k2; ++k) a = std::fma(v2[k], w2[k * width + n], a);
+    out[n] = a;
+  }
+}
+
 // An LSTM's weights as its loop reads them: group g of (G, In, 4H), (G, H, 4H) and
 // (G, 1, 4H) weights, each multiplied by the (4H) gate scale that doubles the cell part.
 struct ScaledLstm {
@@ -837,15 +872,17 @@ struct ScaledLstm {
     w_in.resize(static_cast<size_t>(in * width));
     w_rec.resize(static_cast<size_t>(hidden * width));
     b_in.resize(static_cast<size_t>(width));
-    for (int64_t k = 0; k < in * width; ++k) w_in[k] = wig[k] * scale[k % width];
-    for (int64_t k = 0; k < hidden * width; ++k) w_rec[k] = whg[k] * scale[k % width];
+    for (int64_t k = 0; k < in; ++k)
+      for (int64_t n = 0; n < width; ++n) w_in[k * width + n] = wig[k * width + n] * scale[n];
+    for (int64_t k = 0; k < hidden; ++k)
+      for (int64_t n = 0; n < width; ++n) w_rec[k * width + n] = whg[k * width + n] * scale[n];
     for (int64_t n = 0; n < width; ++n) b_in[n] = bg[n] * scale[n];
   }
 
   // Final (h, c) (rows, H) of `rows` sequences x (rows, steps, In), from a zero state, the
   // state carried over unchanged where mask (rows, steps) is false. Row by row: each input
-  // or state value adds one contiguous row of 4H to the gates (vectorized), then the cell
-  // as in `lstm_cell`.
+  // or state value adds one contiguous row of 4H to the gates (`accumulate_rows`), then
+  // the cell as in `lstm_cell`.
   void run(const float* x, const bool* mask, int64_t rows, int64_t steps, float* h, float* c) const {
     const int64_t width = 4 * hidden;
     std::fill(h, h + rows * hidden, 0.0f);
@@ -856,19 +893,9 @@ struct ScaledLstm {
       float* __restrict cr = c + b * hidden;
       for (int64_t t = 0; t < steps; ++t) {
         if (!mask[b * steps + t]) continue;
-        const float* xt = x + (b * steps + t) * in;
-        float* __restrict gt = gates.data();
-        for (int64_t n = 0; n < width; ++n) gt[n] = b_in[n];
-        for (int64_t k = 0; k < in; ++k) {
-          const float v = xt[k];
-          const float* __restrict w = w_in.data() + k * width;
-          for (int64_t n = 0; n < width; ++n) gt[n] = std::fma(v, w[n], gt[n]);
-        }
-        for (int64_t k = 0; k < hidden; ++k) {
-          const float v = hr[k];
-          const float* __restrict w = w_rec.data() + k * width;
-          for (int64_t n = 0; n < width; ++n) gt[n] = std::fma(v, w[n], gt[n]);
-        }
+        const float* __restrict gt = gates.data();
+        accumulate_rows(b_in.data(), x + (b * steps + t) * in, w_in.data(), in, hr, w_rec.data(), hidden, width,
+                        gates.data());
         for (int64_t j = 0; j < hidden; ++j) {
           const float i = sigmoid(gt[j]);
           const float f = sigmoid(gt[hidden + j]);
@@ -927,19 +954,40 @@ std::tuple<at::Tensor, at::Tensor> masked_lstm(const at::Tensor& x,          // 
   return {h, c};
 }
 
-// out (rows, O) = in (rows, I) w^T + b for w (O, I): per row, each input adds one row of
-// the transposed weights (I, O) to the outputs (vectorized along them).
+// out (rows, O) = in (rows, I) w^T + b for w (O, I), given transposed (I, O): per row, each
+// input adds one row of it to the outputs (`accumulate_rows`).
 void linear_rows(const float* in, int64_t rows, int64_t inputs, const float* wt, const float* b, int64_t outputs,
                  float* out, bool relu) {
-  for (int64_t r = 0; r < rows; ++r) {
-    float* __restrict o = out + r * outputs;
-    const float* x = in + r * inputs;
-    for (int64_t n = 0; n < outputs; ++n) o[n] = b[n];
-    for (int64_t k = 0; k < inputs; ++k) {
-      const float v = x[k];
-      const float* __restrict w = wt + k * outputs;
-      for (int64_t n = 0; n < outputs; ++n) o[n] = std::fma(v, w[n], o[n]);
+  int64_t r = 0;
+  // Four rows at a time where the outputs fill whole blocks: each weight vector is read once
+  // for the four (wide weights come from L2), the sums in the same order as one row's.
+  if (outputs % (4 * kLanes) == 0) {
+    for (; r + 4 <= rows; r += 4) {
+      for (int64_t n = 0; n < outputs; n += 4 * kLanes) {
+        vf a[4][4];
+        for (int i = 0; i < 4; ++i)
+          for (int q = 0; q < 4; ++q) a[i][q] = vload(b + n + q * kLanes);
+        for (int64_t k = 0; k < inputs; ++k) {
+          const float* w = wt + k * outputs + n;
+          const vf w0 = vload(w), w1 = vload(w + kLanes), w2 = vload(w + 2 * kLanes), w3 = vload(w + 3 * kLanes);
+          for (int i = 0; i < 4; ++i) {
+            const vf v = vset(in[(r + i) * inputs + k]);
+            a[i][0] = vfma(v, w0, a[i][0]);
+            a[i][1] = vfma(v, w1, a[i][1]);
+            a[i][2] = vfma(v, w2, a[i][2]);
+            a[i][3] = vfma(v, w3, a[i][3]);
+          }
+        }
+        for (int i = 0; i < 4; ++i)
+          for (int q = 0; q < 4; ++q) vstore(out + (r + i) * outputs + n + q * kLanes, a[i][q]);
+      }
+      if (relu)
+        for (int64_t i = r * outputs; i < (r + 4) * outputs; ++i) out[i] = out[i] > 0.0f ? out[i] : 0.0f;
     }
+  }
+  for (; r < rows; ++r) {
+    float* __restrict o = out + r * outputs;
+    accumulate_rows(b, in + r * inputs, wt, inputs, nullptr, nullptr, 0, outputs, o);
     if (relu)
       for (int64_t n = 0; n < outputs; ++n) o[n] = o[n] > 0.0f ? o[n] : 0.0f;
   }
