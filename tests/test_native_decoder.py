@@ -583,3 +583,16 @@ def test_the_library_is_found_or_built_where_it_can_be(monkeypatch, tmp_path) ->
     assert native.library_path() == target  # found, though the package's folder is writable now
     monkeypatch.setenv("NHUMAN_NATIVE_DIR", str(tmp_path / "mine"))
     assert native.library_path().parent == tmp_path / "mine"
+
+
+@needs_native
+def test_integrate_is_torchs_cumulative_sum_of_the_scaled_actions_bit_for_bit() -> None:
+    torch.manual_seed(4)
+    parts = [torch.randn(12, 2, 7) * 3, torch.randn(12, 2, 1), torch.randn(12, 2, 0)]
+    got = torch.ops.nhuman.integrate(parts, 1.7, 0.4)
+    actions = torch.cat([p.permute(2, 0, 1) for p in parts]) * 1.7
+    assert torch.equal(got, torch.cumsum(actions * 0.4, dim=1))
+    with pytest.raises(RuntimeError, match="the parts' horizons differ"):
+        torch.ops.nhuman.integrate([torch.zeros(12, 2, 3), torch.zeros(11, 2, 3)], 1.0, 0.4)
+    with pytest.raises(RuntimeError, match=r"each part must be float32 \(S, 2, m\)"):
+        torch.ops.nhuman.integrate([torch.zeros(12, 3, 3)], 1.0, 0.4)

@@ -207,10 +207,9 @@ class NativeDecoder:
         """The network's `decode_samples`: samples (rows sorted by type) -> positions (R, S, 2),
         on up to ``threads`` threads (`decoder_parts`; the answer does not depend on them).
         ``starts``: the decoder's per-node start that `encode_latent` made from this x."""
-        actions = self._decode(
+        return self._decode(
             x, row_type, sample_row, latent, start_action, component_noise, gaussian_noise, False, threads, starts
         )
-        return torch.cumsum(actions * self.network.dt, dim=1)
 
     @torch.inference_mode()
     def most_likely(self, *inputs: torch.Tensor, horizon: int, threads: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
@@ -225,7 +224,7 @@ class NativeDecoder:
         expected = net.expected_most_likely
         rows, values = mode_rows(x.shape[0], net.latent_onehots.shape[0], latent, expected)
         unused = x.new_zeros(rows.shape[0], horizon)  # the mode takes no noise
-        actions = self._decode(
+        positions = self._decode(
             x,
             row_type,
             rows,
@@ -237,7 +236,6 @@ class NativeDecoder:
             threads,
             starts,
         )
-        positions = torch.cumsum(actions * net.dt, dim=1)
         if expected:
             positions = expected_future(positions, net.joint_log_prior(logits))
         return positions, latent
@@ -313,7 +311,8 @@ class NativeDecoder:
         threads: int = 1,
         starts: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
-        """Decoder rows (sorted by type) through their type's C++ loop -> actions (R, S, 2) in m/s.
+        """Decoder rows (sorted by type) through their type's C++ loop -> positions (R, S, 2)
+        relative to the present (the actions' cumulative sum, `integrate`).
 
         One call per node type (`nhuman::decode_rows`), which decodes the type's rows in parts
         of at most `MAX_PART_ROWS` on up to ``threads`` threads of its own, without the GIL.
@@ -371,8 +370,8 @@ class NativeDecoder:
                 used,
                 d.packed,
             )  # (S, 2, m)
-            parts.append(actions.permute(2, 0, 1))
-        return torch.cat(parts, dim=0) * velocity_scale  # (R, S, 2)
+            parts.append(actions)
+        return torch.ops.nhuman.integrate(parts, velocity_scale, w.dt)
 
 
 # A decoder call's rows are cut into parts, taken one at a time by the decoder's threads
@@ -436,6 +435,7 @@ class _Weights(NamedTuple):
     spans: Callable[[torch.Tensor], list[tuple[int, int]]]
     state_scale: torch.Tensor
     velocity_scale: float
+    dt: float
     min_decoder_rows: int
     latent_digits: torch.Tensor
     latent_shape: tuple[int, int]  # (N_K, K_z)
@@ -537,6 +537,7 @@ def _read_weights(
         spans=functools.partial(_type_spans, types=len(node_models)),
         state_scale=net.state_scale,
         velocity_scale=net._velocity_scale(),
+        dt=float(net.dt),
         min_decoder_rows=net.min_decoder_rows,
         latent_digits=net.latent_digits,
         latent_shape=(node_models[0].latent_variables, node_models[0].latent_values),

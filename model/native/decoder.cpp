@@ -1222,6 +1222,39 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
   return out;
 }
 
+// Positions from the decoder's actions: each node type's (S, 2, m) actions, scaled like
+// action0, in row order -> (R, S, 2) metres, each row's cumulative sum of action x scale x
+// dt, as torch computes `cumsum(actions * scale * dt, dim=1)` (products in float32, sums
+// in double).
+at::Tensor integrate(const std::vector<at::Tensor>& parts, double scale, double dt) {
+  int64_t total = 0, steps = -1;
+  for (const at::Tensor& a : parts) {
+    TORCH_CHECK(a.dim() == 3 && a.size(1) == 2 && a.scalar_type() == at::kFloat && a.device().is_cpu(),
+                "integrate: each part must be float32 (S, 2, m)");
+    TORCH_CHECK(steps < 0 || a.size(0) == steps, "integrate: the parts' horizons differ");
+    steps = a.size(0);
+    total += a.size(2);
+  }
+  at::Tensor out = at::empty({total, std::max<int64_t>(steps, 0), 2}, at::kFloat);
+  float* op = out.data_ptr<float>();
+  const float fs = static_cast<float>(scale), fdt = static_cast<float>(dt);
+  int64_t row = 0;
+  for (const at::Tensor& part : parts) {
+    const at::Tensor a = part.contiguous();
+    const float* ap = a.data_ptr<float>();
+    const int64_t m = a.size(2);
+    for (int64_t r = 0; r < m; ++r, ++row) {
+      double sum[2] = {0.0, 0.0};
+      for (int64_t t = 0; t < steps; ++t)
+        for (int d = 0; d < 2; ++d) {
+          sum[d] += static_cast<double>((ap[(t * 2 + d) * m + r] * fs) * fdt);
+          op[(row * steps + t) * 2 + d] = static_cast<float>(sum[d]);
+        }
+    }
+  }
+  return out;
+}
+
 // z ~ p(z|x) by Gumbel-max for each sample: logits (B, N_K, K_z), sample_row (R) the row
 // each sample draws for, noise (R, N_K, K_z) Gumbel, digits (N_K) each variable's place
 // value -> the joint latent value (R). Each variable's log-softmax as torch computes it
@@ -1299,5 +1332,6 @@ TORCH_LIBRARY(nhuman, lib) {
       "encode_rows(Tensor history, Tensor history_mask, Tensor neighbors, Tensor neighbor_count, Tensor edge_mask, "
       "Tensor plan, Tensor plan_mask, Tensor state_scale, int[] counts, int[] flags, Tensor[] weights) -> Tensor[]",
       &encode_rows);
+  lib.def("integrate(Tensor[] parts, float scale, float dt) -> Tensor", &integrate);
   lib.def("gumbel_latent(Tensor logits, Tensor sample_row, Tensor noise, Tensor digits) -> Tensor", &gumbel_latent);
 }
