@@ -265,7 +265,7 @@ def write_markdown(s: dict) -> None:
             if f["native_bf16_decoder_ms_one_core"] is not None
             else "(not measured: this CPU has no bfloat16 arithmetic)."
         )
-        + " The encoders' masked LSTMs run row by row in C++ too.",
+        + " The encoders, the prior and the latent's draw run row by row in C++ too, in one call.",
         "",
         "## Narrow calls padded to 16 rows (one sample per person)",
         "",

@@ -377,8 +377,8 @@ def write_markdown(s: dict) -> None:
         f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
         "",
         "The C++ code (model/native/, `NHUMAN_DECODER`) reads the TorchScript network's weights. It "
-        "runs the encoders' masked LSTMs (history, edges, edge influence) row by row in one call "
-        "each instead of ~15 small operations per step, and the decoder's loop in one fused loop per "
+        "runs the whole encoding (the masked LSTMs and the glue between them), the prior and the "
+        "decoder's start in one call, row by row, and the decoder's loop in one fused loop per "
         "few dozen samples (in float32: the gates in vector registers through the cell, and only the "
         "mixture head's logits and the chosen component's parameters); its answers are the TorchScript "
         "code's to float rounding "
