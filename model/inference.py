@@ -120,8 +120,8 @@ class ScenePredictor:
 
     def set_decoder(self, decoder: str) -> None:
         """Which code runs the decoder's loop, for samples and for `most_likely`: "native"
-        (C++, `model.native`, with the encoders' LSTMs: about 25% less time per scene in
-        float32, and its own bfloat16 kernel, about 45% less), "torchscript" (the network's
+        (C++, `model.native`, with the encoders and the prior, and its own bfloat16 kernel;
+        benchmarks/results/*/floor.md times both), "torchscript" (the network's
         own code) or "auto" (native where it builds, and for bfloat16 where the CPU has
         AVX-512 BF16). In float32 the two give the same answer to float rounding; a
         predictor always uses one, so a request replays exactly. Raises (and changes
