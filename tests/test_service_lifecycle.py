@@ -133,9 +133,9 @@ def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifa
             if httpx.get(f"{http}/readyz").status_code == 200:
                 break
             time.sleep(0.05)
-        # 10,000 rows: 0.2-0.5 s of model time each, so that all five are still in flight when the
-        # last arrives (at 4000 rows the first could finish before the gRPC call came).
-        heavy = scene_body(agents=10, plans=1, num_samples=1000)
+        # 20,000 rows each (two model calls at once share the cores), so that all five are still in
+        # flight when the last arrives (at 10,000 rows the first two could finish first on a fast CPU).
+        heavy = scene_body(agents=20, plans=1, num_samples=1000)
         results: list[int] = []
 
         def send() -> None:
