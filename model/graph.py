@@ -436,7 +436,9 @@ def build_batch(
         return array if order is None else array[order]
 
     def tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(sort(array))).to(dtype)
+        # float64 -> float32 in numpy (the same rounding as torch's, without a torch call per array).
+        array = sort(array).astype(np.float32) if dtype == torch.float32 else np.ascontiguousarray(sort(array))
+        return torch.from_numpy(np.ascontiguousarray(array)).to(dtype)
 
     has_future = futures is not None
     return GraphBatch(
