@@ -212,7 +212,7 @@ def _usable_histories(scene: Scene, config: ModelConfig) -> bool:
         return False
     try:
         arrays = [np.asarray(a.history, dtype=np.float64) for a in agents]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return False
     if any(a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1 for a in arrays):
         return False

@@ -220,3 +220,13 @@ def test_unusable_scenes_raise_an_error_naming_the_field(scene, field):
         build_batch([scene], CFG)
     assert info.value.field == field
     assert str(info.value).startswith(f"{field}: ")
+
+
+def test_the_first_bad_history_is_named_whatever_the_later_ones_hold() -> None:
+    """The all-at-once check falls back to the field-by-field one, which names agents[0]'s
+    shape even when a later history overflows float64 or is not numeric at all."""
+    for later in ([[10**400, 0.0]], [["x", 1.0]], [[1.0, 2.0], [3.0]]):
+        scene = Scene((Agent("a", "PEDESTRIAN", np.zeros(4)), Agent("b", "PEDESTRIAN", later)))
+        with pytest.raises(SceneError) as caught:
+            build_batch([scene], CFG)
+        assert caught.value.field == "agents[0].history"

@@ -168,6 +168,8 @@ def test_the_encoders_call_refuses_inputs_that_do_not_fit() -> None:
         torch.ops.nhuman.encode_rows(*args, [batch.num_rows], w.flags, w.encoder_alone[:-1])
     with pytest.raises(RuntimeError, match="the inputs' sizes do not match"):
         torch.ops.nhuman.encode_rows(inputs[0][:, 1:], *args[1:], [batch.num_rows], w.flags, w.encoder_alone)
+    with pytest.raises(RuntimeError, match="at least one node type"):
+        torch.ops.nhuman.encode_rows(*args, [], [], w.encoder_alone[-4:])
     logits = torch.zeros(2, 2, 5)
     with pytest.raises(RuntimeError, match="draws for a row outside the logits"):
         torch.ops.nhuman.gumbel_latent(logits, torch.tensor([0, 2]), torch.zeros(2, 2, 5), w.latent_digits)
@@ -589,10 +591,11 @@ def test_the_library_is_found_or_built_where_it_can_be(monkeypatch, tmp_path) ->
 def test_integrate_is_torchs_cumulative_sum_of_the_scaled_actions_bit_for_bit() -> None:
     torch.manual_seed(4)
     parts = [torch.randn(12, 2, 7) * 3, torch.randn(12, 2, 1), torch.randn(12, 2, 0)]
-    got = torch.ops.nhuman.integrate(parts, 1.7, 0.4)
+    got = torch.ops.nhuman.integrate(parts, 12, 1.7, 0.4)
     actions = torch.cat([p.permute(2, 0, 1) for p in parts]) * 1.7
     assert torch.equal(got, torch.cumsum(actions * 0.4, dim=1))
-    with pytest.raises(RuntimeError, match="the parts' horizons differ"):
-        torch.ops.nhuman.integrate([torch.zeros(12, 2, 3), torch.zeros(11, 2, 3)], 1.0, 0.4)
+    assert torch.ops.nhuman.integrate([], 12, 1.0, 0.4).shape == (0, 12, 2)  # no rows: the horizon kept
+    with pytest.raises(RuntimeError, match="a part's horizon is not steps"):
+        torch.ops.nhuman.integrate([torch.zeros(12, 2, 3), torch.zeros(11, 2, 3)], 12, 1.0, 0.4)
     with pytest.raises(RuntimeError, match=r"each part must be float32 \(S, 2, m\)"):
-        torch.ops.nhuman.integrate([torch.zeros(12, 3, 3)], 1.0, 0.4)
+        torch.ops.nhuman.integrate([torch.zeros(12, 3, 3)], 12, 1.0, 0.4)

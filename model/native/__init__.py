@@ -371,7 +371,7 @@ class NativeDecoder:
                 d.packed,
             )  # (S, 2, m)
             parts.append(actions)
-        return torch.ops.nhuman.integrate(parts, velocity_scale, w.dt)
+        return torch.ops.nhuman.integrate(parts, gaussian_noise.shape[1], velocity_scale, w.dt)
 
 
 # A decoder call's rows are cut into parts, taken one at a time by the decoder's threads

@@ -893,7 +893,7 @@ struct ScaledLstm {
       float* __restrict cr = c + b * hidden;
       for (int64_t t = 0; t < steps; ++t) {
         if (!mask[b * steps + t]) continue;
-        const float* __restrict gt = gates.data();
+        const float* gt = gates.data();
         accumulate_rows(b_in.data(), x + (b * steps + t) * in, w_in.data(), in, hr, w_rec.data(), hidden, width,
                         gates.data());
         for (int64_t j = 0; j < hidden; ++j) {
@@ -1039,8 +1039,9 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
     TORCH_CHECK(t->scalar_type() == at::kFloat && t->device().is_cpu(), op, ": float32 CPU tensors only");
   }
   for (const at::Tensor* t : {&history_mask, &edge_mask, &plan_mask}) {
-    TORCH_CHECK(t->scalar_type() == at::kBool, op, ": masks must be bool");
+    TORCH_CHECK(t->scalar_type() == at::kBool && t->device().is_cpu(), op, ": masks must be bool CPU tensors");
   }
+  TORCH_CHECK(types >= 1, op, ": at least one node type");
   TORCH_CHECK(static_cast<int64_t>(flags.size()) == 2 * types, op, ": two flags per node type");
   TORCH_CHECK(static_cast<int64_t>(weights.size()) == kNodeWeights * types + 4, op, ": ", kNodeWeights,
               " weights per node type and 4 for the plan");
@@ -1078,7 +1079,9 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
     const float* pp = pl.data_ptr<float>();
     const bool* pmp = pm.data_ptr<bool>();
     std::vector<float> seq(static_cast<size_t>(2 * plan_steps * dim)), h(2 * plan_hidden), c(2 * plan_hidden);
-    const std::vector<char> ones(static_cast<size_t>(std::max<int64_t>(plan_steps, 1)), 1);
+    const int64_t ones_size = std::max<int64_t>(plan_steps, 1);
+    const std::unique_ptr<bool[]> ones(new bool[static_cast<size_t>(ones_size)]);
+    std::fill(ones.get(), ones.get() + ones_size, true);
     for (int64_t b = 0; b < rows && plan_steps > 0; ++b) {
       if (!pmp[b]) continue;
       for (int64_t t = 0; t < plan_steps; ++t)
@@ -1087,7 +1090,7 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
           seq[t * dim + d] = v;                                     // forward
           seq[(plan_steps + plan_steps - 1 - t) * dim + d] = v;     // backward: time reversed
         }
-      const bool* mask = reinterpret_cast<const bool*>(ones.data());
+      const bool* mask = ones.get();
       forward.run(seq.data(), mask, 1, plan_steps, h.data(), c.data());
       backward.run(seq.data() + plan_steps * dim, mask, 1, plan_steps, h.data() + plan_hidden, c.data());
       float* out = xp + b * x_dim + history_hidden + edge_out;
@@ -1155,7 +1158,7 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
     const bool* present = em.data_ptr<bool>() + first * kinds;
     if (influence == 0) {  // bidirectional LSTM over the edge types
       std::vector<float> reversed(encoded.size());
-      std::vector<char> reversed_mask(static_cast<size_t>(n * kinds));
+      const std::unique_ptr<bool[]> reversed_mask(new bool[static_cast<size_t>(n * kinds)]);
       for (int64_t b = 0; b < n; ++b)
         for (int64_t k = 0; k < kinds; ++k) {
           std::copy(&encoded[(b * kinds + k) * he], &encoded[(b * kinds + k) * he] + he,
@@ -1165,7 +1168,7 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
       std::vector<float> fh(static_cast<size_t>(n * hi)), fc(fh.size()), bh(fh.size()), bc(fh.size());
       const ScaledLstm forward(tw[8], tw[9], tw[10], tw[11], 0), backward(tw[12], tw[13], tw[14], tw[15], 0);
       forward.run(encoded.data(), present, n, kinds, fh.data(), fc.data());
-      backward.run(reversed.data(), reinterpret_cast<const bool*>(reversed_mask.data()), n, kinds, bh.data(), bc.data());
+      backward.run(reversed.data(), reversed_mask.get(), n, kinds, bh.data(), bc.data());
       for (int64_t b = 0; b < n; ++b) {
         float* out = xp + (first + b) * x_dim + history_hidden;
         for (const std::vector<float>* part : {&fh, &bh, &fc, &bc}) {
@@ -1222,20 +1225,20 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
   return out;
 }
 
-// Positions from the decoder's actions: each node type's (S, 2, m) actions, scaled like
-// action0, in row order -> (R, S, 2) metres, each row's cumulative sum of action x scale x
+// Positions from the decoder's actions: each node type's (S, 2, m) actions (S = steps),
+// scaled like action0, in row order -> (R, S, 2) metres, each row's cumulative sum of action x scale x
 // dt, as torch computes `cumsum(actions * scale * dt, dim=1)` (products in float32, sums
 // in double).
-at::Tensor integrate(const std::vector<at::Tensor>& parts, double scale, double dt) {
-  int64_t total = 0, steps = -1;
+at::Tensor integrate(const std::vector<at::Tensor>& parts, int64_t steps, double scale, double dt) {
+  TORCH_CHECK(steps >= 0, "integrate: steps must not be negative");
+  int64_t total = 0;
   for (const at::Tensor& a : parts) {
     TORCH_CHECK(a.dim() == 3 && a.size(1) == 2 && a.scalar_type() == at::kFloat && a.device().is_cpu(),
                 "integrate: each part must be float32 (S, 2, m)");
-    TORCH_CHECK(steps < 0 || a.size(0) == steps, "integrate: the parts' horizons differ");
-    steps = a.size(0);
+    TORCH_CHECK(a.size(0) == steps, "integrate: a part's horizon is not steps");
     total += a.size(2);
   }
-  at::Tensor out = at::empty({total, std::max<int64_t>(steps, 0), 2}, at::kFloat);
+  at::Tensor out = at::empty({total, steps, 2}, at::kFloat);
   float* op = out.data_ptr<float>();
   const float fs = static_cast<float>(scale), fdt = static_cast<float>(dt);
   int64_t row = 0;
@@ -1257,8 +1260,9 @@ at::Tensor integrate(const std::vector<at::Tensor>& parts, double scale, double 
 
 // z ~ p(z|x) by Gumbel-max for each sample: logits (B, N_K, K_z), sample_row (R) the row
 // each sample draws for, noise (R, N_K, K_z) Gumbel, digits (N_K) each variable's place
-// value -> the joint latent value (R). Each variable's log-softmax as torch computes it
-// (max, sum of exponentials, log), then the first largest of log p + noise.
+// value -> the joint latent value (R). Each variable's log-softmax (max, sum of
+// exponentials, log: torch's vectorized one rounds otherwise, so on a near-tie of log p +
+// noise the TorchScript code can draw the other value), then the first largest.
 at::Tensor gumbel_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& noise,
                          const at::Tensor& digits) {
   TORCH_CHECK(logits.dim() == 3 && noise.dim() == 3 && sample_row.dim() == 1 && digits.dim() == 1,
@@ -1269,6 +1273,10 @@ at::Tensor gumbel_latent(const at::Tensor& logits, const at::Tensor& sample_row,
   TORCH_CHECK(logits.scalar_type() == at::kFloat && noise.scalar_type() == at::kFloat &&
                   sample_row.scalar_type() == at::kLong && digits.scalar_type() == at::kLong,
               "gumbel_latent: float32 logits and noise, int64 rows and digits");
+  for (const at::Tensor* t : {&logits, &sample_row, &noise, &digits}) {
+    TORCH_CHECK(t->device().is_cpu(), "gumbel_latent: CPU tensors only");
+  }
+  TORCH_CHECK(kz >= 1, "gumbel_latent: each latent variable needs at least one value");
   const at::Tensor lg = logits.contiguous(), nz = noise.contiguous(), sr = sample_row.contiguous();
   const at::Tensor dg = digits.contiguous();
   std::vector<float> log_p(static_cast<size_t>(rows * nk * kz));
@@ -1332,6 +1340,6 @@ TORCH_LIBRARY(nhuman, lib) {
       "encode_rows(Tensor history, Tensor history_mask, Tensor neighbors, Tensor neighbor_count, Tensor edge_mask, "
       "Tensor plan, Tensor plan_mask, Tensor state_scale, int[] counts, int[] flags, Tensor[] weights) -> Tensor[]",
       &encode_rows);
-  lib.def("integrate(Tensor[] parts, float scale, float dt) -> Tensor", &integrate);
+  lib.def("integrate(Tensor[] parts, int steps, float scale, float dt) -> Tensor", &integrate);
   lib.def("gumbel_latent(Tensor logits, Tensor sample_row, Tensor noise, Tensor digits) -> Tensor", &gumbel_latent);
 }
