@@ -437,8 +437,9 @@ def build_batch(
 
     def tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         # float64 -> float32 in numpy (the same rounding as torch's, without a torch call per array).
-        array = sort(array).astype(np.float32) if dtype == torch.float32 else np.ascontiguousarray(sort(array))
-        return torch.from_numpy(np.ascontiguousarray(array)).to(dtype)
+        array = sort(array)
+        array = array.astype(np.float32, order="C") if dtype == torch.float32 else np.ascontiguousarray(array)
+        return torch.from_numpy(array).to(dtype)
 
     has_future = futures is not None
     return GraphBatch(

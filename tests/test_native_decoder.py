@@ -146,8 +146,7 @@ def test_the_encoders_call_makes_the_decoders_start_and_draws_the_latent_as_the_
         w = fast._weights(decoder=True)
         spans = w.spans(batch.row_type)
         assert len(starts) == len(spans) == 2 and all(n > 0 for _, n in spans)
-        for node, (first, n), (gx, hx) in zip(w.nodes, spans, starts, strict=True):
-            d = node.decoder
+        for d, (first, n), (gx, hx) in zip(w.decoders, spans, starts, strict=True):
             rows = x[first : first + n]
             want_gx, want_hx = native.decoder_start_nodes(d.w_in, d.b_in, d.w_init, d.b_init, d.x_dim, rows)
             torch.testing.assert_close(gx, want_gx, rtol=0, atol=1e-5)

@@ -289,7 +289,7 @@ class NativeDecoder:
         """One `encode_rows` call: x (B, X), the prior's logits (B, N_K, K_z), and (with
         ``starts``, the decoders' weights read) each node type's decoder start."""
         history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask = inputs
-        counts = torch.bincount(row_type, minlength=len(w.nodes)).tolist()
+        counts = [n for _, n in w.spans(row_type)]
         weights = w.encoder if starts else w.encoder_alone
         out = torch.ops.nhuman.encode_rows(
             history, history_mask, neighbors, neighbor_count, edge_mask, plan, plan_mask, w.state_scale, counts,
@@ -332,10 +332,9 @@ class NativeDecoder:
         velocity_scale = w.velocity_scale
         parts: list[torch.Tensor] = []
         spans = zip(w.spans(row_type), w.spans(row_type[rows_of]), strict=True)
-        for t, (node, ((start, _), (dstart, m))) in enumerate(zip(w.nodes, spans, strict=True)):
+        for t, (d, ((start, _), (dstart, m))) in enumerate(zip(w.decoders, spans, strict=True)):
             if m == 0:
                 continue
-            d = node.decoder
             part = slice(dstart, dstart + m)
             rows = rows_of[part] - start
             if starts is not None:
@@ -421,17 +420,8 @@ class _DecoderWeights(NamedTuple):
     packed: list[torch.Tensor]  # w_rec and the head as the C++ loop reads them ([]: it packs them)
 
 
-class _Node(NamedTuple):
-    """What the C++ calls read of one node type: its encoders' and prior's weights in
-    `encode_rows`' order, its flags there, its decoder (None where not read)."""
-
-    encoder: list[torch.Tensor]
-    flags: list[int]
-    decoder: _DecoderWeights | None
-
-
 class _Weights(NamedTuple):
-    nodes: list[_Node]
+    decoders: list[_DecoderWeights | None]  # per node type (None where not read)
     spans: Callable[[torch.Tensor], list[tuple[int, int]]]
     state_scale: torch.Tensor
     velocity_scale: float
@@ -459,17 +449,17 @@ _INFLUENCE_FLAGS = {"bilstm": 0, "sum": 1, "max": 2}
 
 def _node_encoder(nm: torch.nn.Module) -> tuple[list[torch.Tensor], list[int]]:
     """A node model's history, edge and edge-influence LSTMs (`masked_lstm`'s order each)
-    and its prior MLP (Linear-ReLU-Linear: w1, b1, w2, b2) as `encode_rows` takes them,
-    and its two flags there (mean combination; edge influence)."""
+    and its prior MLP (Linear-ReLU-Linear: w1 transposed, b1, w2 transposed, b2) as
+    `encode_rows` takes them, and its two flags there (mean combination; edge influence)."""
     p = dict(nm.prior.named_parameters())
     weights = [
         *_lstm_weights(nm.history_encoder),
         *_lstm_weights(nm.edge_encoders),
         *_lstm_weights(nm.edge_influence_forward),
         *_lstm_weights(nm.edge_influence_backward),
-        p["0.weight"],
+        p["0.weight"].t(),
         p["0.bias"],
-        p["2.weight"],
+        p["2.weight"].t(),
         p["2.bias"],
     ]
     return [t.contiguous() for t in weights], [int(nm.edge_combine_mean), _INFLUENCE_FLAGS[nm.edge_influence]]
@@ -527,13 +517,11 @@ def _read_weights(
     """Everything the C++ calls read of the network, from its weights as they are now (the
     decoders' only with ``decoder``; ``pack``: see `_decoder_weights`)."""
     onehots = net.latent_onehots if decoder else None
-    nodes = []
-    for nm in node_models:
-        encoder, flags = _node_encoder(nm)
-        nodes.append(_Node(encoder, flags, _decoder_weights(nm, onehots, pack) if decoder else None))
+    encoders = [_node_encoder(nm) for nm in node_models]
+    decoders = [_decoder_weights(nm, onehots, pack) if decoder else None for nm in node_models]
     plan = [t.contiguous() for t in _plan_weights(net.plan_encoder)]
     return _Weights(
-        nodes=nodes,
+        decoders=decoders,
         spans=functools.partial(_type_spans, types=len(node_models)),
         state_scale=net.state_scale,
         velocity_scale=net._velocity_scale(),
@@ -541,9 +529,9 @@ def _read_weights(
         min_decoder_rows=net.min_decoder_rows,
         latent_digits=net.latent_digits,
         latent_shape=(node_models[0].latent_variables, node_models[0].latent_values),
-        encoder=[t for n in nodes for t in (*n.encoder, *_decoder_start(n.decoder))] + plan,
-        encoder_alone=[t for n in nodes for t in (*n.encoder, *_decoder_start(None))] + plan,
-        flags=[f for n in nodes for f in n.flags],
+        encoder=[t for (e, _), d in zip(encoders, decoders, strict=True) for t in (*e, *_decoder_start(d))] + plan,
+        encoder_alone=[t for e, _ in encoders for t in (*e, *_decoder_start(None))] + plan,
+        flags=[f for _, flags in encoders for f in flags],
     )
 
 

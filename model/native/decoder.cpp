@@ -993,15 +993,6 @@ void linear_rows(const float* in, int64_t rows, int64_t inputs, const float* wt,
   }
 }
 
-std::vector<float> transposed(const at::Tensor& w) {  // (O, I) -> (I, O), row-major
-  const int64_t o = w.size(0), i = w.size(1);
-  const float* p = w.data_ptr<float>();
-  std::vector<float> t(static_cast<size_t>(o * i));
-  for (int64_t a = 0; a < o; ++a)
-    for (int64_t k = 0; k < i; ++k) t[k * o + a] = p[a * i + k];
-  return t;
-}
-
 constexpr int64_t kNodeWeights = 24;  // per node type in `encode_rows`' weights
 
 // The encoders, p(z|x) and the decoder's per-node start of every row in one call, the
@@ -1012,9 +1003,9 @@ constexpr int64_t kNodeWeights = 24;  // per node type in `encode_rows`' weights
 // weights are not given). Every output is a function of its own row alone.
 //
 // weights, per type: history LSTM (4: `masked_lstm`'s), edge LSTMs (4, one group per edge
-// type), edge-influence forward and backward LSTMs (4 + 4), the prior (w1, b1, w2, b2), the
-// decoder start (its input and initial-state weights' x part TRANSPOSED, (X, 4H) and
-// (X, H), and their biases); then the plan encoder's two directions (4: two groups).
+// type), edge-influence forward and backward LSTMs (4 + 4), the prior's two layers TRANSPOSED
+// with their biases ((X, Hp), (Hp), (Hp, Z), (Z)), the decoder start (its input and
+// initial-state weights' x part TRANSPOSED, (X, 4H) and (X, H), and their biases); then the plan encoder's two directions (4: two groups).
 // flags, per type: combine the neighbours by mean (1) or sum (0); edge influence by
 // bidirectional LSTM (0), sum (1) or max (2).
 std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor& history_mask,
@@ -1114,10 +1105,10 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
     check_lstm(tw[12], tw[13], tw[14], tw[15], 1, he, op);
     TORCH_CHECK(tw[1].size(1) == history_hidden && (influence == 0 ? 4 * hi : he) == edge_out, op,
                 ": every node type's encoders must have the same widths");
-    const int64_t prior_hidden = tw[16].size(0), z = tw[18].size(0);
-    TORCH_CHECK(tw[16].dim() == 2 && tw[16].size(1) == x_dim && tw[17].numel() == prior_hidden &&
-                    tw[18].dim() == 2 && tw[18].size(1) == prior_hidden && tw[19].numel() == z,
-                op, ": prior weights must be (Hp, X), (Hp), (Z, Hp), (Z)");
+    const int64_t prior_hidden = tw[16].size(1), z = tw[18].size(1);
+    TORCH_CHECK(tw[16].dim() == 2 && tw[16].size(0) == x_dim && tw[17].numel() == prior_hidden &&
+                    tw[18].dim() == 2 && tw[18].size(0) == prior_hidden && tw[19].numel() == z,
+                op, ": prior weights must be (X, Hp), (Hp), (Hp, Z), (Z)");
     if (type == 0) logits = at::empty({rows, z}, history.options());
     TORCH_CHECK(logits.size(1) == z, op, ": every node type's prior must have the same number of logits");
     if (n == 0) {
@@ -1197,8 +1188,8 @@ std::vector<at::Tensor> encode_rows(const at::Tensor& history, const at::Tensor&
     // p(z|x) of the type's rows.
     const float* xt = xp + first * x_dim;
     std::vector<float> hidden(static_cast<size_t>(n * prior_hidden));
-    linear_rows(xt, n, x_dim, transposed(tw[16]).data(), tw[17].data_ptr<float>(), prior_hidden, hidden.data(), true);
-    linear_rows(hidden.data(), n, prior_hidden, transposed(tw[18]).data(), tw[19].data_ptr<float>(), z,
+    linear_rows(xt, n, x_dim, tw[16].data_ptr<float>(), tw[17].data_ptr<float>(), prior_hidden, hidden.data(), true);
+    linear_rows(hidden.data(), n, prior_hidden, tw[18].data_ptr<float>(), tw[19].data_ptr<float>(), z,
                 logits.data_ptr<float>() + first * z, false);
     // The decoder's start from x: input gates (4H, n) and initial state (H, n).
     for (int i = 0; i < 2; ++i) {
