@@ -250,12 +250,22 @@ class Batcher(Generic[T, R]):
                 batch = await self._gather()
                 batch = [p for p in batch if not p.future.done()]
                 if batch:
-                    # Running from now on, before its task first runs: a drain waits for it.
-                    self._running.update(batch)
-                    call = loop.create_task(self._execute(loop, batch))
+                    # Into the executor now, not from the call's task: that task's first step
+                    # would wait behind every handler the event loop has ready (the answers of
+                    # the call that just ended), and the model thread would sit idle meanwhile.
+                    submitted = time.monotonic()
+                    try:
+                        work = self._executor.submit(self._run, [p.item for p in batch])
+                    except RuntimeError as exc:  # the executor is shut down
+                        self._fail(batch, ModelFailure(f"model call failed: {exc}"))
+                        continue
+                    started = True
+                    # The slot is free once the model thread is, before the answers are fanned out.
+                    work.add_done_callback(lambda _: self._release_from(loop))
+                    self._running.update(batch)  # a drain waits for it from now on
+                    call = loop.create_task(self._execute(asyncio.wrap_future(work, loop=loop), batch, submitted))
                     self._calls[call] = batch
                     call.add_done_callback(self._call_done)
-                    started = True
             except Exception:  # a bug here must not stop the batcher for good
                 log.exception("batcher loop error")
                 await asyncio.sleep(0.01)
@@ -264,13 +274,19 @@ class Batcher(Generic[T, R]):
                     self._slots.release()
                     self._check_idle()
 
+    def _release_from(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Free a slot from the model thread (or this one) that ended or cancelled a call."""
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody needs the slot
+            loop.call_soon_threadsafe(self._slots.release)
+
     def _check_idle(self) -> None:
         if not self._queue and not self._running:
             self._idle.set()
 
     def _call_done(self, call: asyncio.Task) -> None:
         """A call's task has ended, however (cancelled by `stop`, even before it first ran):
-        its items leave the running set, any still unanswered get an error, its slot is free."""
+        its items leave the running set and any still unanswered get an error. (Its slot was
+        freed when the model thread finished, or cancelled, the call.)"""
         batch = self._calls.pop(call, [])
         self._running.difference_update(batch)
         if call.cancelled():
@@ -280,25 +296,25 @@ class Batcher(Generic[T, R]):
             if failure is not None:  # _execute answers every error itself: this is a bug
                 log.error("batcher call error", exc_info=failure)
             error = ModelFailure(f"model call failed: {type(failure).__name__}")
+        self._fail(batch, error)
+        self._check_idle()
+
+    @staticmethod
+    def _fail(batch: list[_Pending[T]], error: Exception) -> None:
         for p in batch:
             if not p.future.done():
                 p.future.set_exception(error)
-        self._slots.release()
-        self._check_idle()
 
-    async def _execute(self, loop: asyncio.AbstractEventLoop, batch: list[_Pending[T]]) -> None:
+    async def _execute(self, work: asyncio.Future, batch: list[_Pending[T]], started: float) -> None:
+        """Wait for the model call ``work`` (in the executor since ``started``) and fan out its results."""
         rows = sum(p.cost for p in batch)
-        started = time.monotonic()
         try:
-            results: Any = await loop.run_in_executor(self._executor, self._run, [p.item for p in batch])
+            results: Any = await work
             if len(results) != len(batch):
                 raise RuntimeError(f"model returned {len(results)} results for {len(batch)} requests")
         except Exception as exc:
             log.exception("model call of %d request(s) failed", len(batch))
-            error = ModelFailure(f"model call failed: {type(exc).__name__}: {exc}")
-            for p in batch:
-                if not p.future.done():
-                    p.future.set_exception(error)
+            self._fail(batch, ModelFailure(f"model call failed: {type(exc).__name__}: {exc}"))
             return
         model_s = time.monotonic() - started
         if self._metrics is not None:

@@ -326,23 +326,15 @@ def test_stop_fails_every_running_call_and_concurrency_must_be_positive() -> Non
 
 
 def test_a_call_counts_as_running_from_its_start_and_stop_answers_it_whenever_it_comes() -> None:
-    """A batch is running (a drain waits for it) from the moment its call is made, before the
-    call's task first runs; `stop` then answers its items and frees the slot, whether the
-    call is inside the model or has not reached it yet."""
+    """A batch is running (a drain waits for it) from the moment its call is handed to the
+    executor, before a model thread takes it; `stop` then answers its items, whether the
+    call is inside the model or still waiting for a thread, and each slot is free once its
+    thread is (or the waiting call is cancelled)."""
     model = SlotModel()
-    held = asyncio.Event()
 
     async def main() -> None:
-        executor = ThreadPoolExecutor(2)
+        executor = ThreadPoolExecutor(1)  # the second call waits for the first's thread
         batcher = Batcher(model, executor, max_rows=1, max_wait_s=0.0, max_queue=100, concurrency=2)
-        execute = batcher._execute
-
-        async def slow_start(loop, batch):  # the second call has not reached the model yet
-            if batch[0].item == 1:
-                await held.wait()
-            await execute(loop, batch)
-
-        batcher._execute = slow_start
         batcher.start()
         items = [asyncio.ensure_future(batcher.submit(i, key="k", cost=1, timeout=10)) for i in range(2)]
         while model.inside < 1 or len(batcher._calls) < 2:
@@ -353,9 +345,39 @@ def test_a_call_counts_as_running_from_its_start_and_stop_answers_it_whenever_it
         for item in items:
             with pytest.raises(ShuttingDown):
                 await item
-        assert batcher._slots._value == 2 and not batcher._calls and not batcher._running
+        assert not batcher._calls and not batcher._running
+        await asyncio.sleep(0.01)
+        assert batcher._slots._value == 1  # the cancelled call's slot; the other thread is still busy
         model.gate.set()
+        for _ in range(500):
+            if batcher._slots._value == 2:
+                break
+            await asyncio.sleep(0.001)
+        assert batcher._slots._value == 2
         executor.shutdown()
 
     run(main())
     assert model.calls == [[0]]  # item 1 never reached the model
+
+
+def test_the_next_call_starts_before_the_answers_of_the_last_are_handed_out() -> None:
+    """A model thread that ends a call takes the next batch at once: the next call is in the
+    executor before the first caller of the ended call runs again (under load, that caller
+    and its companions' handlers would otherwise all run first while the thread waits)."""
+    seen: list[bool] = []
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(1)
+        batcher = Batcher(lambda items: items, executor, max_rows=1, max_wait_s=0.0, max_queue=10, concurrency=1)
+        batcher.start()
+
+        async def first() -> None:
+            await batcher.submit(0, key="k", cost=1, timeout=10)
+            seen.append(any(batch[0].item == 1 for batch in batcher._calls.values()))
+
+        await asyncio.gather(first(), batcher.submit(1, key="k", cost=1, timeout=10))
+        await batcher.stop()
+        executor.shutdown()
+
+    run(main())
+    assert seen == [True]
