@@ -9,8 +9,8 @@ Served: ``nhuman serve`` with its default settings, loaded by generators that ta
 no CPU from the server on a 2-core machine: `wrk` (HTTP/1.1, ``--clients`` keep-alive
 connections) and `h2load` from nghttp2 (gRPC unary calls: HTTP/2 POSTs of the
 length-prefixed protobuf, ``--clients`` connections with one call in flight each). Each
-generator's CPU time is reported, and the server's. Goal: served >= 90% of in process over
-both transports.
+generator's CPU time is reported, the server's, and how busy its model threads were. Goal:
+served >= 90% of in process over both transports.
 
 Where the difference goes, measured in the same run: the same scenes through the predictor's
 batcher and worker threads from 32 coroutines in this process (no transport), and each
@@ -228,10 +228,15 @@ def _cpu_ticks() -> list[int]:
 _OUTCOME = re.compile(r'^nhuman_requests_total\{code="(\w+)",transport="(\w+)"\} ([\d.e+]+)$', re.M)
 
 
-def _outcomes(server: ServerProcess) -> dict[str, float]:
-    """The server's request counts by outcome ("transport code"), from ``GET /metrics``."""
+_CALLS = re.compile(r"^nhuman_(model_seconds_sum|model_seconds_count|batch_size_sum) ([\d.e+]+)$", re.M)
+
+
+def _outcomes(server: ServerProcess) -> tuple[dict[str, float], dict[str, float]]:
+    """From ``GET /metrics``: the server's request counts by outcome ("transport code"), and
+    its model calls' count, summed duration and summed size."""
     text = httpx.get(f"{server.http}/metrics", timeout=10).text
-    return {f"{transport} {code}": float(n) for code, transport, n in _OUTCOME.findall(text)}
+    counts = {f"{transport} {code}": float(n) for code, transport, n in _OUTCOME.findall(text)}
+    return counts, {name: float(n) for name, n in _CALLS.findall(text)}
 
 
 def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> dict:
@@ -239,11 +244,15 @@ def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> di
     requests it answered with an error: h2load counts HTTP statuses only, and a gRPC error
     comes in an HTTP 200 (its code is in the trailers), so the server's own counts are read.
     Calls still open when the generator stops (gRPC CANCELLED, HTTP 499) are not errors."""
-    before = _outcomes(server)
+    before, calls = _outcomes(server)
     cpu, started, ticks = server.cpu_seconds(), time.perf_counter(), _cpu_ticks()
     result = run(server)
     cpu, wall = server.cpu_seconds() - cpu, time.perf_counter() - started
-    after = _outcomes(server)
+    after, calls_after = _outcomes(server)
+    calls = {k: calls_after[k] - calls.get(k, 0.0) for k in calls_after}
+    # Model calls running on average (of model_concurrency) and requests per call.
+    result["model_calls_running"] = calls.get("model_seconds_sum", 0.0) / wall
+    result["mean_batch"] = calls.get("batch_size_sum", 0.0) / max(1.0, calls.get("model_seconds_count", 0.0))
     result["server_errors"] = {
         k: int(v - before.get(k, 0.0))
         for k, v in after.items()
@@ -269,8 +278,9 @@ def write_markdown(s: dict) -> None:
         "each served run against the mean of the two around it.",
         "",
         "| transport (generator) | served scenes/s | in process scenes/s | served / in process | errors | "
-        "generator CPU (cores) | server CPU (cores) | machine idle | VM steal | goal |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "generator CPU (cores) | server CPU (cores) | machine idle | VM steal | model calls running | "
+        "requests per call | goal |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0) + sum(r.get("server_errors", {}).values())
@@ -278,10 +288,14 @@ def write_markdown(s: dict) -> None:
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
             f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | {r['machine_idle_share']:.0%} | "
-            f"{r['machine_steal_share']:.0%} | >= {s['goal_ratio']:.0%}: {met} |"
+            f"{r['machine_steal_share']:.0%} | {r['model_calls_running']:.2f} | {r['mean_batch']:.1f} | "
+            f">= {s['goal_ratio']:.0%}: {met} |"
         )
     b = s["through_batcher"]
     lines += [
+        "",
+        "Model calls running: the server's model threads busy with a call, on average (the default "
+        "`model_concurrency` is 2); requests per call: the batches they got (the server's `/metrics`).",
         "",
         "Where the difference goes:",
         "",

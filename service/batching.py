@@ -26,7 +26,7 @@ from collections import deque
 from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Generic, TypeVar
 
 from service.errors import DeadlineExceeded, ModelFailure, Overloaded, ShuttingDown
 from service.metrics import Metrics
@@ -255,7 +255,7 @@ class Batcher(Generic[T, R]):
                     # the call that just ended), and the model thread would sit idle meanwhile.
                     submitted = time.monotonic()
                     try:
-                        work = self._executor.submit(self._run, [p.item for p in batch])
+                        work = self._executor.submit(self._timed, [p.item for p in batch])
                     except RuntimeError as exc:  # the executor is shut down
                         self._fail(batch, ModelFailure(f"model call failed: {exc}"))
                         continue
@@ -299,6 +299,11 @@ class Batcher(Generic[T, R]):
         self._fail(batch, error)
         self._check_idle()
 
+    def _timed(self, items: list[T]) -> tuple[Sequence[R], float]:
+        """In the model thread: the results, and when the call ended (monotonic)."""
+        results = self._run(items)
+        return results, time.monotonic()
+
     @staticmethod
     def _fail(batch: list[_Pending[T]], error: Exception) -> None:
         for p in batch:
@@ -309,14 +314,14 @@ class Batcher(Generic[T, R]):
         """Wait for the model call ``work`` (in the executor since ``started``) and fan out its results."""
         rows = sum(p.cost for p in batch)
         try:
-            results: Any = await work
+            results, ended = await work
             if len(results) != len(batch):
                 raise RuntimeError(f"model returned {len(results)} results for {len(batch)} requests")
         except Exception as exc:
             log.exception("model call of %d request(s) failed", len(batch))
             self._fail(batch, ModelFailure(f"model call failed: {type(exc).__name__}: {exc}"))
             return
-        model_s = time.monotonic() - started
+        model_s = ended - started  # the model thread's time, not the wait to fan out after it
         if self._metrics is not None:
             self._metrics.batch_size.observe(len(batch))
             self._metrics.batch_rows.observe(rows)

@@ -381,3 +381,30 @@ def test_the_next_call_starts_before_the_answers_of_the_last_are_handed_out() ->
 
     run(main())
     assert seen == [True]
+
+
+def test_model_time_is_the_model_threads_not_the_wait_for_the_event_loop_after_it() -> None:
+    """BatchInfo.model_s (and the model_seconds metric) times the call in its thread: an event
+    loop that is busy when the call ends adds to the caller's wait, not to the model's time."""
+    import time
+
+    def model(items: list[int]) -> list[int]:
+        time.sleep(0.02)
+        return items
+
+    async def main() -> tuple[float, float]:
+        executor = ThreadPoolExecutor(1)
+        batcher = Batcher(model, executor, max_rows=1, max_wait_s=0.0, max_queue=10)
+        batcher.start()
+        started = time.monotonic()
+        pending = asyncio.ensure_future(batcher.submit(1, key="k", cost=1, timeout=10))
+        await asyncio.sleep(0.005)  # the call is in the model thread
+        time.sleep(0.2)  # the event loop blocked past the call's end
+        _, info = await pending
+        waited = time.monotonic() - started
+        await batcher.stop()
+        executor.shutdown()
+        return info.model_s, waited
+
+    model_s, waited = run(main())
+    assert 0.015 < model_s < 0.1 and waited >= 0.2
