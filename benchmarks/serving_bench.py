@@ -225,10 +225,10 @@ def _cpu_ticks() -> list[int]:
     return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
 
 
-_OUTCOME = re.compile(r'^nhuman_requests_total\{code="(\w+)",transport="(\w+)"\} ([\d.e+]+)$', re.M)
+_OUTCOME = re.compile(r'^nhuman_requests_total\{code="(\w+)",transport="(\w+)"\} ([-\d.e+]+)$', re.M)
 
 
-_CALLS = re.compile(r"^nhuman_(model_seconds_sum|model_seconds_count|batch_size_sum) ([\d.e+]+)$", re.M)
+_CALLS = re.compile(r"^nhuman_(model_seconds_sum|model_seconds_count|batch_size_sum) ([-\d.e+]+)$", re.M)
 
 
 def _outcomes(server: ServerProcess) -> tuple[dict[str, float], dict[str, float]]:

@@ -24,7 +24,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable, Hashable, Sequence
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -88,7 +88,8 @@ class Batcher(Generic[T, R]):
         self._idle.set()
         self._running: set[_Pending[T]] = set()  # items in a model call now
         self._slots = asyncio.Semaphore(concurrency)  # model calls that may start
-        self._calls: dict[asyncio.Task, list[_Pending[T]]] = {}  # each call's task and its batch
+        # Each call's task, its batch and its work in the executor.
+        self._calls: dict[asyncio.Task, tuple[list[_Pending[T]], Future]] = {}
         self._accepting = True
         self._task: asyncio.Task | None = None
         self._last_arrival = -float("inf")
@@ -253,18 +254,18 @@ class Batcher(Generic[T, R]):
                     # Into the executor now, not from the call's task: that task's first step
                     # would wait behind every handler the event loop has ready (the answers of
                     # the call that just ended), and the model thread would sit idle meanwhile.
-                    submitted = time.monotonic()
                     try:
                         work = self._executor.submit(self._timed, [p.item for p in batch])
-                    except RuntimeError as exc:  # the executor is shut down
-                        self._fail(batch, ModelFailure(f"model call failed: {exc}"))
+                    except Exception as exc:  # the executor is shut down (RuntimeError), or worse
+                        log.exception("model call of %d request(s) could not start", len(batch))
+                        self._fail(batch, ModelFailure(f"model call failed: {type(exc).__name__}: {exc}"))
                         continue
                     started = True
                     # The slot is free once the model thread is, before the answers are fanned out.
                     work.add_done_callback(lambda _: self._release_from(loop))
                     self._running.update(batch)  # a drain waits for it from now on
-                    call = loop.create_task(self._execute(asyncio.wrap_future(work, loop=loop), batch, submitted))
-                    self._calls[call] = batch
+                    call = loop.create_task(self._execute(asyncio.wrap_future(work, loop=loop), batch))
+                    self._calls[call] = (batch, work)
                     call.add_done_callback(self._call_done)
             except Exception:  # a bug here must not stop the batcher for good
                 log.exception("batcher loop error")
@@ -287,7 +288,9 @@ class Batcher(Generic[T, R]):
         """A call's task has ended, however (cancelled by `stop`, even before it first ran):
         its items leave the running set and any still unanswered get an error. (Its slot was
         freed when the model thread finished, or cancelled, the call.)"""
-        batch = self._calls.pop(call, [])
+        batch, work = self._calls.pop(call, ([], None))
+        if work is not None:
+            work.cancel()  # a call cancelled before its task first ran: it must not reach the model
         self._running.difference_update(batch)
         if call.cancelled():
             error: Exception = ShuttingDown("server is shutting down")
@@ -299,10 +302,11 @@ class Batcher(Generic[T, R]):
         self._fail(batch, error)
         self._check_idle()
 
-    def _timed(self, items: list[T]) -> tuple[Sequence[R], float]:
-        """In the model thread: the results, and when the call ended (monotonic)."""
+    def _timed(self, items: list[T]) -> tuple[Sequence[R], float, float]:
+        """In the model thread: the results, and when the call started and ended (monotonic)."""
+        started = time.monotonic()
         results = self._run(items)
-        return results, time.monotonic()
+        return results, started, time.monotonic()
 
     @staticmethod
     def _fail(batch: list[_Pending[T]], error: Exception) -> None:
@@ -310,18 +314,18 @@ class Batcher(Generic[T, R]):
             if not p.future.done():
                 p.future.set_exception(error)
 
-    async def _execute(self, work: asyncio.Future, batch: list[_Pending[T]], started: float) -> None:
-        """Wait for the model call ``work`` (in the executor since ``started``) and fan out its results."""
+    async def _execute(self, work: asyncio.Future, batch: list[_Pending[T]]) -> None:
+        """Wait for the model call ``work`` (already in the executor) and fan out its results."""
         rows = sum(p.cost for p in batch)
         try:
-            results, ended = await work
+            results, started, ended = await work
             if len(results) != len(batch):
                 raise RuntimeError(f"model returned {len(results)} results for {len(batch)} requests")
         except Exception as exc:
             log.exception("model call of %d request(s) failed", len(batch))
             self._fail(batch, ModelFailure(f"model call failed: {type(exc).__name__}: {exc}"))
             return
-        model_s = ended - started  # the model thread's time, not the wait to fan out after it
+        model_s = ended - started  # in the model thread: not the wait for a thread, nor to fan out after
         if self._metrics is not None:
             self._metrics.batch_size.observe(len(batch))
             self._metrics.batch_rows.observe(rows)

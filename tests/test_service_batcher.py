@@ -373,7 +373,7 @@ def test_the_next_call_starts_before_the_answers_of_the_last_are_handed_out() ->
 
         async def first() -> None:
             await batcher.submit(0, key="k", cost=1, timeout=10)
-            seen.append(any(batch[0].item == 1 for batch in batcher._calls.values()))
+            seen.append(any(batch[0].item == 1 for batch, _ in batcher._calls.values()))
 
         await asyncio.gather(first(), batcher.submit(1, key="k", cost=1, timeout=10))
         await batcher.stop()
@@ -408,3 +408,21 @@ def test_model_time_is_the_model_threads_not_the_wait_for_the_event_loop_after_i
 
     model_s, waited = run(main())
     assert 0.015 < model_s < 0.1 and waited >= 0.2
+
+
+def test_a_call_that_cannot_start_fails_its_items_and_frees_its_slot() -> None:
+    """The executor refuses the call (shut down): its items get ModelFailure at once, the slot
+    is free again and the batcher goes on (idle, nothing left waiting)."""
+
+    async def main() -> None:
+        executor = ThreadPoolExecutor(1)
+        executor.shutdown()
+        batcher = Batcher(lambda items: items, executor, max_rows=1, max_wait_s=0.0, max_queue=10, concurrency=1)
+        batcher.start()
+        with pytest.raises(ModelFailure, match="model call failed: RuntimeError"):
+            await batcher.submit(1, key="k", cost=1, timeout=10)
+        assert await batcher.wait_idle(1.0)
+        assert batcher._slots._value == 1 and not batcher._calls and not batcher._running
+        await batcher.stop()
+
+    run(main())
