@@ -244,12 +244,12 @@ def _with_cpu(server: ServerProcess, run: Callable[[ServerProcess], dict]) -> di
     requests it answered with an error: h2load counts HTTP statuses only, and a gRPC error
     comes in an HTTP 200 (its code is in the trailers), so the server's own counts are read.
     Calls still open when the generator stops (gRPC CANCELLED, HTTP 499) are not errors."""
-    before, calls = _outcomes(server)
+    before, calls_before = _outcomes(server)
     cpu, started, ticks = server.cpu_seconds(), time.perf_counter(), _cpu_ticks()
     result = run(server)
     cpu, wall = server.cpu_seconds() - cpu, time.perf_counter() - started
     after, calls_after = _outcomes(server)
-    calls = {k: calls_after[k] - calls.get(k, 0.0) for k in calls_after}
+    calls = {k: v - calls_before.get(k, 0.0) for k, v in calls_after.items()}
     # Model calls running on average (of model_concurrency) and requests per call.
     result["model_calls_running"] = calls.get("model_seconds_sum", 0.0) / wall
     result["mean_batch"] = calls.get("batch_size_sum", 0.0) / max(1.0, calls.get("model_seconds_count", 0.0))
