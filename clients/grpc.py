@@ -132,6 +132,7 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
         precision=info.precision,
         decoder=info.decoder,
         most_likely=info.most_likely,
+        latent_sampling=info.latent_sampling,
         limits=Limits(
             lim.max_agents,
             lim.max_plans,

@@ -151,6 +151,7 @@ class ModelInfo:
     limits: Limits
     decoder: str = ""  # the code running the decoder's loop: "native" or "torchscript" ("": an older server)
     most_likely: str = ""  # what output "most_likely" returns: "expected" or "argmax" ("": an older server)
+    latent_sampling: str = ""  # how samples draw z: "stratified" or "independent" ("": an older server)
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any]) -> ModelInfo:

@@ -127,18 +127,26 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
     )
 
 
-def rebuild(source: str | Path, out: str | Path) -> dict:
-    """Re-export an artifact under the current code: the same weights and metadata.
+def rebuild(source: str | Path, out: str | Path, *, extra: dict[str, Any] | None = None) -> dict:
+    """Re-export an artifact under the current code: the same weights and metadata (``extra``:
+    this instead of its extra metadata, e.g. metrics rescored).
 
     TorchScript stores the network's code in the file, so a faster (or fixed) network
     reaches a shipped model only through this; the outputs agree to float rounding.
     """
-    predictor = load(source)
-    meta = predictor.metadata
+    model, meta = network_from_artifact(source)
+    extra = meta.get("extra") if extra is None else extra
+    return export(model, out, name=meta["name"], version=meta["version"], extra=extra)
+
+
+def network_from_artifact(path: str | Path) -> tuple[NHumanModel, dict]:
+    """An artifact's weights in the current code's eager network (evaluation, re-export),
+    and the artifact's metadata."""
+    predictor = load(path, decoder="torchscript")
     model = NHumanModel(predictor.config)
     wanted = model.state_dict().keys()  # a scripted state dict also holds non-persistent buffers
     model.load_state_dict({k: v for k, v in predictor.network.state_dict().items() if k in wanted})
-    return export(model, out, name=meta["name"], version=meta["version"], extra=meta.get("extra"))
+    return model.eval(), predictor.metadata
 
 
 def checkpoint_dict(model: NHumanModel, **extra: Any) -> dict[str, Any]:

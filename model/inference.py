@@ -27,9 +27,16 @@ from model.graph import GraphBatch, Scene, build_batch
 from model.native import MAX_PART_ROWS as MAX_PART_ROWS  # the decoder's split, shared by both loops
 from model.native import MIN_PART_ROWS as MIN_PART_ROWS
 from model.native import NativeDecoder, decoder_parts
+from model.network import latent_from_uniform
 
 PRECISIONS = ("float32", "bfloat16")
 DECODERS = ("auto", "native", "torchscript", "compiled")
+# How the N samples of one agent draw z ~ p(z|x) (each by the inverse CDF of a uniform):
+# "stratified" (the default): one uniform in each 1/N of [0, 1), in a random order, so every
+# sample is still a draw from the model and the set holds each latent value in proportion to
+# p(z|x) (to within one sample), not by chance; "independent": N independent uniforms (the
+# paper's sampling).
+LATENT_SAMPLINGS = ("stratified", "independent")
 
 
 def native_bfloat16() -> bool:
@@ -102,9 +109,14 @@ class ScenePredictor:
         decoder: str = "auto",
         compiled=None,
         frozen_weights: bool = False,
+        latent_sampling: str = "stratified",
     ) -> None:
         """``frozen_weights``: the network's weights never change (a loaded artifact), so the
-        C++ code reads them once, not on every call (an eager network in training: False)."""
+        C++ code reads them once, not on every call (an eager network in training: False).
+        ``latent_sampling``: how an agent's samples draw z, see `LATENT_SAMPLINGS`."""
+        if latent_sampling not in LATENT_SAMPLINGS:
+            raise ValueError(f"latent_sampling: {latent_sampling!r} is not one of {LATENT_SAMPLINGS}")
+        self.latent_sampling = latent_sampling
         self.network = network
         self._frozen_weights = frozen_weights
         self._compiled = compiled  # a model.compiled.CompiledDecoder (a .pt2 artifact's), or None
@@ -263,11 +275,14 @@ class ScenePredictor:
             return positions, latent
         total = sample_row.shape[0]
         threads, parts = decoder_parts(total, threads if self._pool is not None else 1)
-        use_compiled = self._use_compiled
-        if not use_compiled and (not hasattr(self.network, "decode_samples") or parts <= 1):
-            return self.network(*inputs, *noise)  # one call (older artifacts have no other)
-        decode = self._compiled.decode_samples if use_compiled else self.network.decode_samples
-        x, latent, start = self.network.sample_latent(*inputs, sample_row, latent_noise)
+        decode = self._compiled.decode_samples if self._use_compiled else self.network.decode_samples
+        # The artifact's encoders and prior, and this code's draw of z: the sampler is the
+        # predictor's, whichever code an artifact carries.
+        net = self.network
+        x = net.encode(*inputs)
+        log_p = torch.log_softmax(net.prior_logits(x, row_type), dim=-1)
+        latent = latent_from_uniform(log_p, sample_row, latent_noise, net.latent_digits)
+        start = inputs[0][:, -1, 2:4][sample_row]
         if parts <= 1:
             return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent
         bounds = [total * i // parts for i in range(parts + 1)]
@@ -315,15 +330,13 @@ class ScenePredictor:
         self, requests: Sequence[Request], batch: GraphBatch, per_row: np.ndarray, horizon: int
     ) -> tuple[torch.Tensor, ...]:
         """Per-scene seeded noise, laid out in the batch's row order."""
-        cfg = self.config
-        nk, kz = cfg.latent_variables, cfg.latent_values
-        lw = nk * kz
+        stratified = self.latent_sampling == "stratified"
         # Each modeled agent once, sorted by scene, then agent: the order its noise is drawn in.
         base = int(batch.row_agent.max(initial=0)) + 1
         row_keys = batch.row_scene * base + batch.row_agent
         keys = np.unique(row_keys)
         agents_of_scene = np.bincount(keys // base, minlength=len(requests)).tolist()
-        gumbels: list[torch.Tensor] = []
+        latents: list[torch.Tensor] = []
         components: list[torch.Tensor] = []
         gaussians: list[torch.Tensor] = []
         samples_of_key: list[int] = []
@@ -331,12 +344,16 @@ class ScenePredictor:
             seed = secrets.randbits(63) if request.seed is None else request.seed
             gen = torch.Generator().manual_seed(int(seed))
             agents, n = agents_of_scene[s], request.num_samples
-            # Gumbel for the latent, uniform for mixture components, normal for the rest: drawn
-            # and transformed scene by scene (an element's rounding must not depend on the batch).
-            uniform = torch.rand(agents * n, lw + horizon, generator=gen)
+            # Uniform for the latent and the mixture components, normal for the rest: drawn and
+            # transformed scene by scene (an element's rounding must not depend on the batch).
+            uniform = torch.rand(agents * n, 1 + horizon, generator=gen)
             gaussians.append(torch.randn(agents * n, horizon, 2, generator=gen))
-            gumbels.append(uniform[:, :lw].clamp(1e-12, 1.0 - 1e-7).log_().neg_().log_().neg_())
-            components.append(uniform[:, lw:])
+            u = uniform[:, 0]
+            if stratified:  # one uniform in each 1/n of [0, 1) per agent, in a random order
+                strata = torch.rand(agents, n, generator=gen).argsort(dim=1).reshape(-1)
+                u = ((strata + u) / n).clamp_(max=1.0 - 1e-7)
+            latents.append(u)
+            components.append(uniform[:, 1:])
             samples_of_key += [n] * agents
         # Every row's N noise rows (its agent's: shared by its plans), in row order, in one gather.
         counts = np.array(samples_of_key, dtype=np.int64)
@@ -344,7 +361,7 @@ class ScenePredictor:
         starts = key_start[np.searchsorted(keys, row_keys)]
         take = np.repeat(starts - np.cumsum(per_row) + per_row, per_row)
         take += np.arange(take.shape[0], dtype=np.int64)
-        noise = [torch.cat(parts) if len(parts) > 1 else parts[0] for parts in (gumbels, components, gaussians)]
+        noise = [torch.cat(parts) if len(parts) > 1 else parts[0] for parts in (latents, components, gaussians)]
         if not (take.shape[0] == noise[0].shape[0] and bool(np.all(take[1:] > take[:-1]))):  # not the identity
             index = torch.from_numpy(take)
             noise = [part[index] for part in noise]
@@ -352,7 +369,7 @@ class ScenePredictor:
         sample_row = torch.from_numpy(np.repeat(np.arange(batch.num_rows, dtype=np.int64), per_row))
         return (
             sample_row,
-            latent_noise.reshape(-1, nk, kz),
+            latent_noise,
             component_noise.contiguous(),
             gaussian_noise.contiguous(),
         )

@@ -11,7 +11,7 @@ The latent z is N_K categorical variables with K_z values; joint index
 horizon and outputs, per step, a Gaussian mixture over the action (velocity, m/s);
 actions are capped at ``max_speed`` and integrated to positions.
 
-Randomness never comes from a global generator: `sample` takes its noise as tensors
+Randomness never comes from a global generator: sampling takes its noise as tensors
 (made by the caller from a seeded ``torch.Generator``), so the same noise gives the
 same samples, in eager mode and in TorchScript alike.
 
@@ -396,6 +396,29 @@ def mode_rows(batch: int, values: int, latent: Tensor, expected: bool) -> tuple[
     return rows, torch.arange(values, device=latent.device).repeat(batch)
 
 
+def latent_from_uniform(log_p: Tensor, sample_row: Tensor, uniform: Tensor, digits: Tensor) -> Tensor:
+    """z ~ p(z|x) by the inverse CDF of the joint latent, in its index order: log_p
+    (B, N_K, K_z) per-variable log-probabilities, sample_row (R,) the row each sample draws
+    for, uniform (R,) in [0, 1), digits (N_K,) place values -> the joint value (R,).
+
+    Variable by variable, most significant first: the value whose CDF interval holds u,
+    then u rescaled within that interval for the next. Uniforms spread evenly over [0, 1)
+    (stratified) therefore draw values in proportion to p(z|x). model/native's
+    `inverse_cdf_latent` is the same in C++."""
+    p = log_p.exp()[sample_row]  # (R, N_K, K_z)
+    kz = p.shape[2]
+    u = uniform
+    latent = torch.zeros_like(sample_row)
+    for k in range(p.shape[1]):
+        cdf = torch.cumsum(p[:, k], dim=-1)
+        value = (cdf <= u.unsqueeze(1)).sum(dim=-1).clamp(max=kz - 1)
+        width = p[:, k].gather(1, value.unsqueeze(1)).squeeze(1)
+        lower = (cdf - p[:, k]).gather(1, value.unsqueeze(1)).squeeze(1)
+        u = ((u - lower) / width.clamp(min=1e-30)).clamp(0.0, 1.0 - 1e-7)
+        latent = latent + value * digits[k]
+    return latent
+
+
 def expected_future(positions: Tensor, log_prior: Tensor) -> Tensor:
     """(B*Z, S, 2) mode futures, row-major, and (B, Z) log p(z|x) -> their p-weighted mean (B, S, 2)."""
     batch, values = log_prior.shape
@@ -564,8 +587,8 @@ class NHumanModel(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Sample futures: z ~ p(z|x), then actions from the GMM at each step.
 
-        sample_row (R,) non-decreasing row index of each sample; latent_noise
-        (R, N_K, K_z) Gumbel (z by Gumbel-max); component_noise (R, S) uniform in
+        sample_row (R,) non-decreasing row index of each sample; latent_noise (R,)
+        uniform in [0, 1) (z by the inverse CDF, `latent_from_uniform`); component_noise (R, S) uniform in
         [0, 1) (mixture component by inverse CDF); gaussian_noise (R, S, 2) standard
         normal. Returns positions (R, S, 2) in metres relative to each row's present
         position, and the joint latent index (R,). The same as `sample_latent` then
@@ -600,12 +623,10 @@ class NHumanModel(nn.Module):
         sample_row: Tensor,
         latent_noise: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """The encoders, then z ~ p(z|x) by Gumbel-max -> x (B, X), latent (R,), start action (R, 2)."""
+        """The encoders, then z ~ p(z|x) from uniforms (R,) -> x (B, X), latent (R,), start action (R, 2)."""
         x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
-        logits = self.prior_logits(x, row_type)  # (B, N_K, K_z)
-        log_p = torch.log_softmax(logits, dim=-1)
-        digits = (log_p[sample_row] + latent_noise).argmax(dim=-1)  # (R, N_K)
-        latent = (digits * self.latent_digits).sum(dim=-1)  # (R,)
+        log_p = torch.log_softmax(self.prior_logits(x, row_type), dim=-1)  # (B, N_K, K_z)
+        latent = latent_from_uniform(log_p, sample_row, latent_noise, self.latent_digits)
         return x, latent, history[:, -1, 2:4][sample_row]
 
     @torch.jit.export

@@ -192,6 +192,7 @@ class Predictor:
             "precision": self.model.precision,
             "decoder": self.model.decoder,
             "most_likely": self.model.config.most_likely_latent,
+            "latent_sampling": self.model.latent_sampling,
             "limits": self.limits(),
         }
 
@@ -226,6 +227,7 @@ class Predictor:
             model.set_precision(self.settings.precision)
             model.set_decoder(self.settings.decoder)
             model.set_decoder_threads(self.settings.decoder_threads)
+            model.latent_sampling = self.settings.latent_sampling
             self._model = model
             if self.settings.warmup:
                 self._warm_up(model)

@@ -127,6 +127,10 @@ class ModelInfo(BaseModel):
         description='What output most_likely returns: "expected" (the latent values\' mode futures weighted by '
         'p(z|x)) or "argmax" (the most probable value\'s mode future).'
     )
+    latent_sampling: str = Field(
+        description='How a person\'s samples draw the latent value: "stratified" (in proportion to p(z|x), each '
+        'sample still a draw from the model) or "independent".'
+    )
     limits: Limits
 
 

@@ -150,6 +150,9 @@ class Settings(BaseSettings):
     # auto (compiled for a .pt2, else native where it can be built, else torchscript with a
     # warning); the same answers in float32 to float rounding. GET /model says.
     decoder: Literal["auto", "native", "torchscript", "compiled"] = "auto"
+    # How a person's samples draw z (model.inference.LATENT_SAMPLINGS): stratified over p(z|x),
+    # or independently (the paper's sampling). GET /model says.
+    latent_sampling: Literal["stratified", "independent"] = "stratified"
     # torch intra-op threads for the model (0: torch's default): one leaves the other core to
     # the event loop and avoids OpenMP's spin-wait on a shared machine.
     torch_threads: int = Field(1, ge=0)

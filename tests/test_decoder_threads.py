@@ -55,9 +55,9 @@ def test_small_calls_stay_on_one_thread_and_most_likely_splits_like_samples(arti
     monkeypatch.setattr(native, "decoder_parts", lambda n, t: splits.append(choose(n, t)) or splits[-1])
     split.predict([Request(crowd(2), num_samples=MIN_PART_ROWS - 1, seed=1)])  # under 2 x 64 samples
     split.predict([Request(crowd(10), most_likely=True)])  # 9 people x 25 latent values
-    # TorchScript: one network call, no part; native: one call, on the calling thread. Its C++
-    # loop gets one thread for the small call, and two for most_likely's 225 decoder rows.
-    assert calls == ([] if decoder == "torchscript" else [threading.current_thread().name])
+    # Either decoder: one call, on the calling thread. The C++ loop gets one thread for the
+    # small call, and two for most_likely's 225 decoder rows.
+    assert calls == [threading.current_thread().name]
     assert splits == ([] if decoder == "torchscript" else [(1, 1), (2, 2)])
 
 

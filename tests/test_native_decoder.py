@@ -132,14 +132,14 @@ def test_native_encoders_give_the_networks_encoding(scripted, config) -> None:
 @needs_native
 def test_the_encoders_call_makes_the_decoders_start_and_draws_the_latent_as_the_network() -> None:
     """`encode_latent`'s per-type decoder start against the network's products, and its
-    Gumbel-max latent against the network's `sample_latent` on the same noise."""
+    latent against the network's `sample_latent` on the same uniforms."""
     network = make_model(TWO_TYPES)
     fast = native.NativeDecoder(network)
     batch = build_batch([ragged_scene(TWO_TYPES.node_types), crowd(5, kinds=TWO_TYPES.node_types, plans=3)], TWO_TYPES)
     inputs = batch.network_inputs()
     torch.manual_seed(3)
     sample_row = torch.arange(batch.num_rows).repeat_interleave(7)
-    noise = -torch.log(-torch.log(torch.rand(sample_row.shape[0], 2, 5).clamp(1e-12, 1 - 1e-7)))
+    noise = torch.rand(sample_row.shape[0])
     with torch.inference_mode():
         x, latent, start, starts = fast.encode_latent(*inputs, sample_row=sample_row, latent_noise=noise)
         _, want_latent, want_start = network.sample_latent(*inputs, sample_row, noise)
@@ -171,7 +171,7 @@ def test_the_encoders_call_refuses_inputs_that_do_not_fit() -> None:
         torch.ops.nhuman.encode_rows(*args, [], [], w.encoder_alone[-4:])
     logits = torch.zeros(2, 2, 5)
     with pytest.raises(RuntimeError, match="draws for a row outside the logits"):
-        torch.ops.nhuman.gumbel_latent(logits, torch.tensor([0, 2]), torch.zeros(2, 2, 5), w.latent_digits)
+        torch.ops.nhuman.inverse_cdf_latent(logits, torch.tensor([0, 2]), torch.zeros(2), w.latent_digits)
 
 
 @needs_native

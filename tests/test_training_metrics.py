@@ -105,6 +105,8 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     assert errors["fde_most_likely_argmax"] == pytest.approx(paper["fde_most_likely"], abs=1e-9)
     assert errors["ade_best_of_20"] == pytest.approx(paper["ade_best_of_20"], abs=1e-9)  # samples unchanged
     assert errors["ade_most_likely"] != pytest.approx(paper["ade_most_likely"], abs=1e-6)
+    # the paper's sampling of z beside the default stratified one: the same weights and seeds
+    assert errors["ade_best_of_20_independent"] != pytest.approx(errors["ade_best_of_20"], abs=1e-9)
     # best of 20 is never worse than best of 1 with the same first sample seed
     one = model_errors(net, snaps, samples=1, seed=0)
     assert errors["ade_best_of_20"] <= one["ade_best_of_1"] + 1e-9
@@ -113,7 +115,9 @@ def test_model_errors_and_table_on_the_excerpt(tmp_path):
     result = evaluate_split(ETH, "eth", tmp_path / "best.pt")
     assert result["model"]["count"] == result["baselines"]["linear"]["count"] > 0
     table = markdown_table({"eth": result})
-    assert "| **nhuman (ours)** |" in table and "Trajectron++ (leak fixed) | 0.67 / 1.18" in table
+    assert "| **nhuman (ours: z stratified over p(z\\|x))** |" in table
+    assert "Trajectron++ (leak fixed) | 0.67 / 1.18" in table
+    assert "| nhuman, z drawn independently (the paper's sampling) |" in table
     assert "| nhuman most likely, argmax z (the paper's) |" in table
     assert checkpoint_dict  # the checkpoint helper is the model's
 
@@ -142,6 +146,41 @@ def test_evaluate_runs_keeps_the_scores_of_splits_without_a_run(tmp_path):
     # A split left out of the splits asked for keeps its entry too.
     assert evaluate_runs(ETH, runs, ["eth"], out)["hotel"] == kept
     assert list(json.loads((out / "eth_ucy.json").read_text())) == ["eth", "hotel"]
+
+
+def test_shipped_artifacts_are_rescored_and_their_cards_follow(tmp_path):
+    """`evaluate --artifacts` scores exported models (keeping each split's training record);
+    `reexport --results` puts the new numbers in each artifact and its card."""
+    import json
+
+    from model.export import export, load
+    from model.network import NHumanModel
+    from training.cli import main
+
+    tiny = ModelConfig(decoder_hidden=16, mixture_components=2, history_hidden=8, latent_mlp_hidden=8)
+    arts, out = tmp_path / "artifacts", tmp_path / "results"
+    arts.mkdir()
+    out.mkdir()
+    export(NHumanModel(tiny), arts / "eth.pt", name="t", version="1", extra={"evaluated_on": "eth", "metrics": {}})
+    (arts / "eth.md").write_text(
+        "# t\n\n| sha256 | `x` |\n| size | 1 bytes |\n\n## Metrics (m)\n\n| metric | value |\n"
+        "|---|---|\n| ade_best_of_20 | 9.000 |\n"
+    )
+    record = {"epoch": 7, "checkpoint": "final/eth/best.pt"}
+    (out / "eth_ucy.json").write_text(json.dumps({"eth": {"split": "eth", "training": record}}))
+    cmd = ["evaluate", "--data", str(ETH), "--artifacts", str(arts), "--splits", "eth", "--out", str(out)]
+    assert main(cmd) == 0
+    scored = json.loads((out / "eth_ucy.json").read_text())["eth"]
+    assert scored["training"] == record and scored["model"]["count"] > 0
+    assert main(["reexport", str(arts / "eth.pt"), "--results", str(out / "eth_ucy.json")]) == 0
+    metrics = load(arts / "eth.pt").metadata["extra"]["metrics"]
+    assert metrics["ade_best_of_20"] == scored["model"]["ade_best_of_20"]
+    assert metrics["constant_velocity_ade"] == scored["baselines"]["constant_velocity"]["ade"]
+    card = (arts / "eth.md").read_text()
+    assert f"| ade_best_of_20 | {scored['model']['ade_best_of_20']:.3f} |" in card and "9.000" not in card
+    assert card.startswith("# t\n") and "## Metrics (m)" in card
+    (out / "other.json").write_text(json.dumps({"hotel": scored}))
+    assert main(["reexport", str(arts / "eth.pt"), "--results", str(out / "other.json")]) == 2  # no entry for eth
 
 
 def test_export_with_results_writes_a_model_card_with_the_sha256(tmp_path):

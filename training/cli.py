@@ -61,7 +61,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="ADE/FDE (best-of-20, most likely), exact NLL, baselines")
     p.add_argument("--data", required=True, help="eth_ucy/ data directory")
-    p.add_argument("--runs", required=True, help="folder holding one run per split (<runs>/<split>/best.pt)")
+    p.add_argument("--runs", help="folder holding one run per split (<runs>/<split>/best.pt)")
+    p.add_argument(
+        "--artifacts", help="ETH/UCY: score the exported <artifacts>/<split>.pt instead (e.g. model/artifacts/eth_ucy)"
+    )
     p.add_argument("--splits", default="eth,hotel,univ,zara1,zara2")
     p.add_argument("--out", required=True, help="folder for eth_ucy.json and eth_ucy.md")
     p.add_argument("--samples", type=int, default=20)
@@ -86,22 +89,39 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 def _add_reexport(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reexport", help="rebuild artifacts under the current model code (same weights), cards updated")
     p.add_argument("artifacts", nargs="+", help="artifact files, rewritten in place; the card beside each is updated")
+    p.add_argument(
+        "--results",
+        help="evaluation JSON whose metrics replace each artifact's: its entry named by the artifact's "
+        "`evaluated_on` (eth_ucy.json), or the whole file when that is its split (nba.json)",
+    )
 
 
 def _reexport(args: argparse.Namespace) -> int:
     import tempfile
 
-    from model.export import rebuild
-    from training.evaluate import update_card_file_rows
+    from model.export import load, rebuild
+    from training.evaluate import card_metrics, update_card_file_rows, update_card_metrics
 
+    results = json.loads(Path(args.results).read_text()) if args.results else None
     for name in args.artifacts:
         path = Path(name)
+        extra = None
+        if results is not None:
+            extra = dict(load(path, decoder="torchscript").metadata.get("extra") or {})
+            key = extra.get("evaluated_on")
+            result = results.get(key) if key in results else results if results.get("split") == key else None
+            if result is None:
+                print(f"reexport: {args.results} has no entry for {path}'s evaluated_on {key!r}", file=sys.stderr)
+                return 2
+            extra["metrics"] = card_metrics(result)
         with tempfile.TemporaryDirectory() as tmp:
             fresh = Path(tmp) / path.name
-            rebuild(path, fresh)
+            rebuild(path, fresh, extra=extra)
             path.write_bytes(fresh.read_bytes())
         card = path.with_suffix(".md")
         if card.is_file():
+            if extra is not None:
+                update_card_metrics(card, extra["metrics"])
             update_card_file_rows(path, card)
         print(json.dumps({"artifact": str(path), "card": str(card) if card.is_file() else None}))
     return 0
@@ -174,16 +194,14 @@ def parse_overrides(text: str) -> dict:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from training.evaluate import export_checkpoint, write_model_card
+    from training.evaluate import card_metrics, export_checkpoint, write_model_card
     from training.train import cpu_name, load_checkpoint
 
     result: dict = {}
     if args.results:
         result = json.loads(Path(args.results).read_text())
         result = result[args.result_key] if args.result_key else result
-    metrics = {f"{k}": v for k, v in result.get("model", {}).items() if isinstance(v, int | float)}
-    for name, values in result.get("baselines", {}).items():
-        metrics.update({f"{name}_{k}": v for k, v in values.items() if k != "count"})
+    metrics = card_metrics(result)
     ckpt = load_checkpoint(args.checkpoint)
     train_cfg = ckpt.get("train_config", {})
     extra = {"metrics": metrics, "evaluated_on": result.get("split"), "train_config": train_cfg}
@@ -318,6 +336,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate":
         from training.evaluate import evaluate_runs
 
+        if not args.runs and not (args.artifacts and args.dataset == "eth_ucy"):
+            print("evaluate: --runs is required (or, for ETH/UCY, --artifacts)", file=sys.stderr)
+            return 2
+
         if args.dataset == "nba":
             from training.evaluate import evaluate_nba
 
@@ -334,7 +356,14 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         splits = [s for s in args.splits.split(",") if s]
         evaluate_runs(
-            args.data, args.runs, splits, args.out, samples=args.samples, seed=args.seed, threads=args.threads
+            args.data,
+            args.runs,
+            splits,
+            args.out,
+            samples=args.samples,
+            seed=args.seed,
+            threads=args.threads,
+            artifacts=args.artifacts,
         )
         return 0
     if args.command == "ablate":

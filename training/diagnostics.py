@@ -55,12 +55,11 @@ def sampled_endpoints(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``samples`` futures per row, z ~ p(z|x) -> endpoints (B, samples, 2) and latents (B, samples)."""
     b = inputs[0].shape[0]
-    k, m = model.config.latent_variables, model.config.latent_values
     sample_row = torch.arange(b).repeat_interleave(samples)
     r = sample_row.shape[0]
-    gumbel = -torch.log(-torch.log(torch.rand(r, k, m, generator=gen).clamp(1e-10, 1 - 1e-7)))
+    u = torch.rand(r, generator=gen)
     uniform, normal = torch.rand(r, horizon, generator=gen), torch.randn(r, horizon, 2, generator=gen)
-    positions, latent = model(*inputs, sample_row, gumbel, uniform, normal)
+    positions, latent = model(*inputs, sample_row, u, uniform, normal)
     return positions[:, -1].view(b, samples, 2), latent.view(b, samples)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from model.config import ModelConfig
-from model.export import export, model_from_checkpoint
+from model.export import export, model_from_checkpoint, network_from_artifact
 from model.graph import build_batch
 from model.inference import Request, ScenePredictor
 from model.network import NHumanModel
@@ -82,10 +82,16 @@ def baseline_errors(snaps: Sequence[D.Snapshot], config: ModelConfig) -> dict[st
 
 
 def displacement_metrics(
-    predictor: ScenePredictor, snaps: Sequence[D.Snapshot], *, samples: int = 20, seed: int = 0, chunk: int = 64
+    predictor: ScenePredictor,
+    snaps: Sequence[D.Snapshot],
+    *,
+    samples: int = 20,
+    seed: int = 0,
+    chunk: int = 64,
+    most_likely: bool = True,
 ) -> dict[str, Any]:
-    """Best-of-N and most-likely ADE/FDE (metres) of a predictor on snapshots, and the agent count.
-    Snapshot ``i`` draws with seed ``seed + i``."""
+    """Best-of-N and (``most_likely``) most-likely ADE/FDE (metres) of a predictor on
+    snapshots, and the agent count. Snapshot ``i`` draws with seed ``seed + i``."""
     best_ade, best_fde = [], []
     for start in range(0, len(snaps), chunk):
         part = snaps[start : start + chunk]
@@ -96,14 +102,13 @@ def displacement_metrics(
                 b_ade, b_fde = M.best_of_n(by_id_s[snap.scene.agents[a].id].samples, snap.future[a])
                 best_ade.append(b_ade)
                 best_fde.append(b_fde)
-    ml_ade, ml_fde = most_likely_errors(predictor, snaps, chunk=chunk)
-    return {
+    out: dict[str, Any] = {
         "ade_best_of_20" if samples == 20 else f"ade_best_of_{samples}": float(np.mean(best_ade)),
         "fde_best_of_20" if samples == 20 else f"fde_best_of_{samples}": float(np.mean(best_fde)),
-        "ade_most_likely": ml_ade,
-        "fde_most_likely": ml_fde,
-        "count": len(best_ade),
     }
+    if most_likely:
+        out["ade_most_likely"], out["fde_most_likely"] = most_likely_errors(predictor, snaps, chunk=chunk)
+    return {**out, "count": len(best_ade)}
 
 
 def most_likely_errors(
@@ -165,6 +170,13 @@ def model_errors(
     network.eval()
     predictor = ScenePredictor(network, config)
     result = displacement_metrics(predictor, snaps, samples=samples, seed=seed, chunk=chunk)
+    if predictor.latent_sampling != "independent":  # the paper's sampling, beside the default
+        paper_sampling = ScenePredictor(network, config, latent_sampling="independent")
+        independent = displacement_metrics(
+            paper_sampling, snaps, samples=samples, seed=seed, chunk=chunk, most_likely=False
+        )
+        for key in ("ade", "fde"):
+            result[f"{key}_best_of_{samples}_independent"] = independent[f"{key}_best_of_{samples}"]
     if config.most_likely_latent != "argmax":  # the paper's most-likely row, beside the default
         paper = ScenePredictor(with_most_likely_latent(network, "argmax"), config)
         result["ade_most_likely_argmax"], result["fde_most_likely_argmax"] = most_likely_errors(
@@ -190,13 +202,19 @@ def evaluate_split(
     seed: int = 0,
     dataset: str = "eth_ucy",
     stride: int = 1,
+    artifact: str | Path | None = None,
+    train_info: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Baselines and (if a checkpoint is given) the model on one split's held-out part:
-    an ETH/UCY split's test scene, or the NBA validation games (``split`` is then ignored)."""
+    """Baselines and (if a checkpoint or an artifact is given) the model on one split's
+    held-out part: an ETH/UCY split's test scene, or the NBA validation games (``split`` is
+    then ignored). An artifact carries no training record: ``train_info`` is reported as its."""
     config = ModelConfig()
     network = None
-    train_info: dict[str, Any] = {}
-    if checkpoint is not None:
+    train_info = dict(train_info or {})
+    if artifact is not None:
+        network, _ = network_from_artifact(artifact)
+        config = network.config
+    elif checkpoint is not None:
         ckpt = load_checkpoint(checkpoint)
         network = model_from_checkpoint(ckpt)
         config = network.config
@@ -210,7 +228,7 @@ def evaluate_split(
                 train_info["run_epochs"] = ends[-1]["epochs"]
                 train_info["stop_reason"] = ends[-1]["stop_reason"]
     if dataset == "nba":
-        if network is None:
+        if checkpoint is None:
             raise ValueError("NBA evaluation needs a checkpoint (its horizon and node types)")
         recordings = D.load_nba(data_dir, "val", ckpt["train_config"].get("nba_types", "team_role"))
     else:
@@ -234,17 +252,31 @@ def evaluate_runs(
     samples: int = 20,
     seed: int = 0,
     threads: int = 1,
+    artifacts: str | Path | None = None,
 ) -> dict[str, Any]:
     """Every split (``<runs>/<split>/best.pt`` when it exists), to JSON and Markdown. A split
     without a run, or not among ``splits``, keeps the entry ``out_dir/eth_ucy.json`` already
     holds for it (each names its checkpoint and training), so one retrained split updates
-    only its own."""
+    only its own. ``artifacts``: score the exported ``<artifacts>/<split>.pt`` instead (the
+    shipped models, e.g. under new inference code), keeping each entry's training record."""
     torch.set_num_threads(threads)
     out_dir = Path(out_dir)
     previous_file = out_dir / "eth_ucy.json"
     previous = json.loads(previous_file.read_text()) if previous_file.is_file() else {}
     results = dict(previous)
     for split in splits:
+        if artifacts is not None:
+            results[split] = evaluate_split(
+                data_dir,
+                split,
+                None,
+                samples=samples,
+                seed=seed,
+                artifact=Path(artifacts) / f"{split}.pt",
+                train_info=previous.get(split, {}).get("training"),
+            )
+            print(json.dumps(results[split]))
+            continue
         ckpt = Path(runs) / split / "best.pt"
         if not ckpt.is_file() and "model" in previous.get(split, {}):
             print(json.dumps({"split": split, "kept": str(previous_file)}))  # already in results
@@ -297,8 +329,16 @@ def markdown_table(results: dict[str, Any]) -> str:
         "## Best of 20 samples\n\n",
         header,
         rule,
-        "| **nhuman (ours)** | " + " | ".join(ours("ade_best_of_20", "fde_best_of_20")) + " |\n",
+        "| **nhuman (ours: z stratified over p(z\\|x))** | "
+        + " | ".join(ours("ade_best_of_20", "fde_best_of_20"))
+        + " |\n",
     ]
+    if with_model and all("ade_best_of_20_independent" in results[s]["model"] for s in with_model):
+        lines.append(
+            "| nhuman, z drawn independently (the paper's sampling) | "
+            + " | ".join(ours("ade_best_of_20_independent", "fde_best_of_20_independent"))
+            + " |\n"
+        )
     for name, table in PUBLISHED.items():
         lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
     lines += [
@@ -407,6 +447,11 @@ def evaluate_nba(
         f"{m['count']} |\n"
         if samples == 20
         else "",
+        f"| nhuman best of {samples}, z drawn independently (the paper's sampling) | "
+        f"{_fmt((m[f'ade_best_of_{samples}_independent'], m[f'fde_best_of_{samples}_independent']))} | | "
+        f"{m['count']} |\n"
+        if f"ade_best_of_{samples}_independent" in m
+        else "",
         f"| nhuman most likely | {_fmt((m['ade_most_likely'], m['fde_most_likely']))} | | {m['count']} |\n",
         f"| nhuman most likely, argmax z (the paper's) | "
         f"{_fmt((m['ade_most_likely_argmax'], m['fde_most_likely_argmax']))} | | {m['count']} |\n"
@@ -467,6 +512,30 @@ def _forwards_rows(result: dict[str, Any], samples: int) -> list[str]:
     ]
 
 
+def card_metrics(result: dict[str, Any]) -> dict[str, Any]:
+    """An evaluation entry's numbers as an artifact's metadata and card list them: the
+    model's, then each baseline's (``<baseline>_ade``...)."""
+    metrics = {f"{k}": v for k, v in result.get("model", {}).items() if isinstance(v, int | float)}
+    for name, values in result.get("baselines", {}).items():
+        metrics.update({f"{name}_{k}": v for k, v in values.items() if k != "count"})
+    return metrics
+
+
+def _metric_rows(metrics: dict[str, Any]) -> str:
+    return "\n".join(f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in metrics.items())
+
+
+def update_card_metrics(card: str | Path, metrics: dict[str, Any]) -> None:
+    """Replace the table under a model card's "## Metrics" heading (a rescored artifact)."""
+    card = Path(card)
+    text = card.read_text()
+    head, rule, rest = text.partition("## Metrics")
+    if not rule:
+        raise ValueError(f"{card}: no '## Metrics' section")
+    title, _, _ = rest.partition("\n| metric | value |\n|---|---|\n")
+    card.write_text(f"{head}{rule}{title}\n| metric | value |\n|---|---|\n{_metric_rows(metrics)}\n")
+
+
 def update_card_file_rows(artifact: str | Path, card: str | Path) -> None:
     """Set the sha256 and size rows of a model card to the artifact's (after a re-export)."""
     artifact, card = Path(artifact), Path(card)
@@ -491,9 +560,7 @@ def write_model_card(
 ) -> None:
     """A Markdown model card beside the artifact: data, command, metrics, sha256, wall time."""
     artifact = Path(artifact)
-    meta_lines = "\n".join(
-        f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in metrics.items()
-    )
+    meta_lines = _metric_rows(metrics)
     train_lines = "\n".join(f"| {k} | {v} |" for k, v in training.items())
     text = f"""# {title}
 

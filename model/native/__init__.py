@@ -8,7 +8,7 @@ install` and the Docker image do it ahead of time; otherwise the first load does
 history, edge, edge-influence and plan LSTMs and the glue between them), the prior and each
 row's decoder start, row by row with the library's own small loops (a few hundred microseconds of
 many small torch calls otherwise, most of it in caches the decoder's loop has just evicted);
-then the latent's Gumbel-max draw, and the decoder's loop: in float32 one fused loop per few dozen rows
+then the latent's draw, and the decoder's loop: in float32 one fused loop per few dozen rows
 that keeps their state in cache and computes only what sampling reads from the mixture head
 (the logits and the chosen component's parameters); in bfloat16, the library's own
 bfloat16 products with the cell and the sampling fused around them.
@@ -244,7 +244,7 @@ class NativeDecoder:
     def sample_latent(
         self, *inputs: torch.Tensor, sample_row: torch.Tensor, latent_noise: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The network's `sample_latent`: the encoders, then z ~ p(z|x) by Gumbel-max ->
+        """The network's `sample_latent`: the encoders, then z ~ p(z|x) from uniforms ->
         x (B, X), latent (R,), start action (R, 2)."""
         x, latent, start, _ = self._latent(self._weights(), inputs, sample_row, latent_noise, starts=False)
         return x, latent, start
@@ -267,7 +267,7 @@ class NativeDecoder:
         starts: bool,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
         x, logits, parts = self._encode_rows(w, inputs, starts=starts)
-        latent = torch.ops.nhuman.gumbel_latent(logits, sample_row, latent_noise, w.latent_digits)
+        latent = torch.ops.nhuman.inverse_cdf_latent(logits, sample_row, latent_noise, w.latent_digits)
         return x, latent, inputs[0][:, -1, 2:4][sample_row], parts
 
     @torch.inference_mode()

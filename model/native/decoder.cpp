@@ -2,7 +2,7 @@
 // node type and model call, splits the rows into parts decoded on several threads without
 // the GIL (`decode` runs one part as given); and, at the end, the encoders' masked LSTMs
 // (`masked_lstm`), the whole encoding with the prior and the decoder's per-node start in one
-// call (`encode_rows`), and the latent's Gumbel-max draw (`gumbel_latent`).
+// call (`encode_rows`), and the latent's draw (`inverse_cdf_latent`).
 //
 // float32 (`Decoder::run_fused`): a few dozen rows at a time run the whole horizon, their
 // state in L1/L2; per step each hidden unit's four gates are dot products accumulated in
@@ -1249,28 +1249,29 @@ at::Tensor integrate(const std::vector<at::Tensor>& parts, int64_t steps, double
   return out;
 }
 
-// z ~ p(z|x) by Gumbel-max for each sample: logits (B, N_K, K_z), sample_row (R) the row
-// each sample draws for, noise (R, N_K, K_z) Gumbel, digits (N_K) each variable's place
-// value -> the joint latent value (R). Each variable's log-softmax (max, sum of
-// exponentials, log: torch's vectorized one rounds otherwise, so on a near-tie of log p +
-// noise the TorchScript code can draw the other value), then the first largest.
-at::Tensor gumbel_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& noise,
-                         const at::Tensor& digits) {
-  TORCH_CHECK(logits.dim() == 3 && noise.dim() == 3 && sample_row.dim() == 1 && digits.dim() == 1,
-              "gumbel_latent: logits (B, N_K, K_z), sample_row (R), noise (R, N_K, K_z), digits (N_K)");
+// z ~ p(z|x) by the inverse CDF for each sample (model.network.latent_from_uniform):
+// logits (B, N_K, K_z), sample_row (R) the row each sample draws for, uniform (R) in
+// [0, 1), digits (N_K) each variable's place value -> the joint latent value (R). Each
+// variable's log-softmax (max, sum of exponentials, log), its probabilities' running sum
+// (accumulated in double, as torch's cumsum), the value whose interval holds u, then u
+// rescaled within that interval for the next variable.
+at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& uniform,
+                              const at::Tensor& digits) {
+  TORCH_CHECK(logits.dim() == 3 && uniform.dim() == 1 && sample_row.dim() == 1 && digits.dim() == 1,
+              "inverse_cdf_latent: logits (B, N_K, K_z), sample_row (R), uniform (R), digits (N_K)");
   const int64_t rows = logits.size(0), nk = logits.size(1), kz = logits.size(2), samples = sample_row.size(0);
-  TORCH_CHECK(noise.size(0) == samples && noise.size(1) == nk && noise.size(2) == kz && digits.size(0) == nk,
-              "gumbel_latent: sizes do not match");
-  TORCH_CHECK(logits.scalar_type() == at::kFloat && noise.scalar_type() == at::kFloat &&
+  TORCH_CHECK(uniform.size(0) == samples && digits.size(0) == nk, "inverse_cdf_latent: sizes do not match");
+  TORCH_CHECK(logits.scalar_type() == at::kFloat && uniform.scalar_type() == at::kFloat &&
                   sample_row.scalar_type() == at::kLong && digits.scalar_type() == at::kLong,
-              "gumbel_latent: float32 logits and noise, int64 rows and digits");
-  for (const at::Tensor* t : {&logits, &sample_row, &noise, &digits}) {
-    TORCH_CHECK(t->device().is_cpu(), "gumbel_latent: CPU tensors only");
+              "inverse_cdf_latent: float32 logits and uniforms, int64 rows and digits");
+  for (const at::Tensor* t : {&logits, &sample_row, &uniform, &digits}) {
+    TORCH_CHECK(t->device().is_cpu(), "inverse_cdf_latent: CPU tensors only");
   }
-  TORCH_CHECK(kz >= 1, "gumbel_latent: each latent variable needs at least one value");
-  const at::Tensor lg = logits.contiguous(), nz = noise.contiguous(), sr = sample_row.contiguous();
+  TORCH_CHECK(kz >= 1, "inverse_cdf_latent: each latent variable needs at least one value");
+  const at::Tensor lg = logits.contiguous(), un = uniform.contiguous(), sr = sample_row.contiguous();
   const at::Tensor dg = digits.contiguous();
-  std::vector<float> log_p(static_cast<size_t>(rows * nk * kz));
+  // Per row and variable: probabilities and their running sums.
+  std::vector<float> prob(static_cast<size_t>(rows * nk * kz)), cdf(prob.size());
   const float* lp = lg.data_ptr<float>();
   for (int64_t v = 0; v < rows * nk; ++v) {
     const float* l = lp + v * kz;
@@ -1279,28 +1280,31 @@ at::Tensor gumbel_latent(const at::Tensor& logits, const at::Tensor& sample_row,
     float sum = 0.0f;
     for (int64_t j = 0; j < kz; ++j) sum += std::exp(l[j] - top);
     const float shift = std::log(sum);
-    for (int64_t j = 0; j < kz; ++j) log_p[v * kz + j] = l[j] - top - shift;
+    double run = 0.0;
+    for (int64_t j = 0; j < kz; ++j) {
+      prob[v * kz + j] = std::exp(l[j] - top - shift);
+      run += prob[v * kz + j];
+      cdf[v * kz + j] = static_cast<float>(run);
+    }
   }
   at::Tensor latent = at::empty({samples}, sr.options());
   int64_t* out = latent.data_ptr<int64_t>();
   const int64_t* rowp = sr.data_ptr<int64_t>();
   const int64_t* dp = dg.data_ptr<int64_t>();
-  const float* gp = nz.data_ptr<float>();
+  const float* up = un.data_ptr<float>();
   for (int64_t r = 0; r < samples; ++r) {
     const int64_t b = rowp[r];
-    TORCH_CHECK(b >= 0 && b < rows, "gumbel_latent: sample ", r, " draws for a row outside the logits");
+    TORCH_CHECK(b >= 0 && b < rows, "inverse_cdf_latent: sample ", r, " draws for a row outside the logits");
+    float u = up[r];
     int64_t value = 0;
     for (int64_t k = 0; k < nk; ++k) {
-      const float* p = log_p.data() + (b * nk + k) * kz;
-      const float* g = gp + (r * nk + k) * kz;
-      int64_t best = 0;
-      float top = p[0] + g[0];
-      for (int64_t j = 1; j < kz; ++j) {
-        const float v = p[j] + g[j];
-        if (v > top || std::isnan(v)) top = v, best = j;
-        if (std::isnan(v)) break;
-      }
-      value += best * dp[k];
+      const float* p = prob.data() + (b * nk + k) * kz;
+      const float* c = cdf.data() + (b * nk + k) * kz;
+      int64_t j = 0;
+      while (j < kz - 1 && c[j] <= u) ++j;
+      const float lower = c[j] - p[j];
+      u = std::min(std::max((u - lower) / std::max(p[j], 1e-30f), 0.0f), 1.0f - 1e-7f);
+      value += j * dp[k];
     }
     out[r] = value;
   }
@@ -1332,5 +1336,6 @@ TORCH_LIBRARY(nhuman, lib) {
       "Tensor plan, Tensor plan_mask, Tensor state_scale, int[] counts, int[] flags, Tensor[] weights) -> Tensor[]",
       &encode_rows);
   lib.def("integrate(Tensor[] parts, int steps, float scale, float dt) -> Tensor", &integrate);
-  lib.def("gumbel_latent(Tensor logits, Tensor sample_row, Tensor noise, Tensor digits) -> Tensor", &gumbel_latent);
+  lib.def("inverse_cdf_latent(Tensor logits, Tensor sample_row, Tensor uniform, Tensor digits) -> Tensor",
+          &inverse_cdf_latent);
 }
