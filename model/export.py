@@ -93,6 +93,21 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
     ``precision`` is the decoder's matmul precision (see `ScenePredictor.set_precision`),
     ``decoder`` the code that runs its loop (see `ScenePredictor.set_decoder`).
     """
+    network, metadata, pt2 = _read(path)
+    fast = compiled.CompiledDecoder(path, network, metadata) if pt2 else None
+    return ScenePredictor(
+        network,
+        ModelConfig.from_dict(metadata["config"]),
+        metadata,
+        precision=precision,
+        decoder=decoder,
+        compiled=fast,
+        frozen_weights=True,
+    )
+
+
+def _read(path: str | Path) -> tuple[torch.jit.ScriptModule, dict, bool]:
+    """An artifact's TorchScript network (eval mode) and metadata, and whether it is a .pt2."""
     path = Path(path)
     if not path.is_file():
         raise ArtifactError(f"model file {str(path)!r} does not exist")
@@ -112,19 +127,9 @@ def load(path: str | Path, *, precision: str = "float32", decoder: str = "auto")
             f"this code reads {FORMAT_VERSION}"
         )
     network.eval()
-    fast = None
     if pt2:
         metadata = pt2[1]  # the TorchScript artifact's, plus what it was compiled for
-        fast = compiled.CompiledDecoder(path, network, metadata)
-    return ScenePredictor(
-        network,
-        ModelConfig.from_dict(metadata["config"]),
-        metadata,
-        precision=precision,
-        decoder=decoder,
-        compiled=fast,
-        frozen_weights=True,
-    )
+    return network, metadata, pt2 is not None
 
 
 def rebuild(source: str | Path, out: str | Path, *, extra: dict[str, Any] | None = None) -> dict:
@@ -142,11 +147,11 @@ def rebuild(source: str | Path, out: str | Path, *, extra: dict[str, Any] | None
 def network_from_artifact(path: str | Path) -> tuple[NHumanModel, dict]:
     """An artifact's weights in the current code's eager network (evaluation, re-export),
     and the artifact's metadata."""
-    predictor = load(path, decoder="torchscript")
-    model = NHumanModel(predictor.config)
+    network, metadata, _ = _read(path)
+    model = NHumanModel(ModelConfig.from_dict(metadata["config"]))
     wanted = model.state_dict().keys()  # a scripted state dict also holds non-persistent buffers
-    model.load_state_dict({k: v for k, v in predictor.network.state_dict().items() if k in wanted})
-    return model.eval(), predictor.metadata
+    model.load_state_dict({k: v for k, v in network.state_dict().items() if k in wanted})
+    return model.eval(), metadata
 
 
 def checkpoint_dict(model: NHumanModel, **extra: Any) -> dict[str, Any]:

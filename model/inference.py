@@ -34,8 +34,8 @@ DECODERS = ("auto", "native", "torchscript", "compiled")
 # How the N samples of one agent draw z ~ p(z|x) (each by the inverse CDF of a uniform):
 # "stratified" (the default): one uniform in each 1/N of [0, 1), in a random order, so every
 # sample is still a draw from the model and the set holds each latent value in proportion to
-# p(z|x) (to within one sample), not by chance; "independent": N independent uniforms (the
-# paper's sampling).
+# p(z|x) (a value of probability p gets N * p samples, off by less than 2), not by chance;
+# "independent": N independent uniforms (the paper's sampling).
 LATENT_SAMPLINGS = ("stratified", "independent")
 
 
@@ -114,8 +114,11 @@ class ScenePredictor:
         """``frozen_weights``: the network's weights never change (a loaded artifact), so the
         C++ code reads them once, not on every call (an eager network in training: False).
         ``latent_sampling``: how an agent's samples draw z, see `LATENT_SAMPLINGS`."""
-        if latent_sampling not in LATENT_SAMPLINGS:
-            raise ValueError(f"latent_sampling: {latent_sampling!r} is not one of {LATENT_SAMPLINGS}")
+        if not hasattr(network, "decode_samples"):
+            raise ValueError(
+                "the network has no decode_samples: an artifact exported by older code; "
+                "rebuild it with python -m training reexport"
+            )
         self.latent_sampling = latent_sampling
         self.network = network
         self._frozen_weights = frozen_weights
@@ -129,6 +132,17 @@ class ScenePredictor:
         self.set_decoder(decoder)  # and the precision
         self._pool: ThreadPoolExecutor | None = None
         self.set_decoder_threads(decoder_threads)
+
+    @property
+    def latent_sampling(self) -> str:
+        """How an agent's samples draw z: one of `LATENT_SAMPLINGS`."""
+        return self._latent_sampling
+
+    @latent_sampling.setter
+    def latent_sampling(self, value: str) -> None:
+        if value not in LATENT_SAMPLINGS:
+            raise ValueError(f"latent_sampling: {value!r} is not one of {LATENT_SAMPLINGS}")
+        self._latent_sampling = value
 
     def set_decoder(self, decoder: str) -> None:
         """Which code runs the decoder's loop, for samples and for `most_likely`: "native"
@@ -144,10 +158,7 @@ class ScenePredictor:
         if decoder == "compiled" or (decoder == "auto" and self._compiled is not None):
             self._set_compiled(decoder)
             return
-        if decoder == "native" and not hasattr(self.network, "decode_samples"):
-            raise ValueError("decoder: native needs an artifact with decode_samples (python -m training reexport)")
-        can_native = decoder != "torchscript" and hasattr(self.network, "decode_samples")
-        precision = resolve_precision(self._precision_wanted, decoder if can_native else "torchscript")
+        precision = resolve_precision(self._precision_wanted, decoder)
         bfloat16 = precision == "bfloat16"
         if bfloat16 and not cpu_has_bfloat16():
             raise ValueError(
@@ -155,7 +166,7 @@ class ScenePredictor:
                 "would emulate it, several times slower than float32: use float32 or auto"
             )
         wanted = decoder == "native" or (
-            decoder == "auto" and can_native and (native.bfloat16_available() if bfloat16 else native.available())
+            decoder == "auto" and (native.bfloat16_available() if bfloat16 else native.available())
         )
         # May raise: nothing is set yet.
         fast = NativeDecoder(self.network, bfloat16=bfloat16, frozen=self._frozen_weights) if wanted else None
@@ -280,8 +291,7 @@ class ScenePredictor:
         # predictor's, whichever code an artifact carries.
         net = self.network
         x = net.encode(*inputs)
-        log_p = torch.log_softmax(net.prior_logits(x, row_type), dim=-1)
-        latent = latent_from_uniform(log_p, sample_row, latent_noise, net.latent_digits)
+        latent = latent_from_uniform(net.prior_logits(x, row_type), sample_row, latent_noise, net.latent_digits)
         start = inputs[0][:, -1, 2:4][sample_row]
         if parts <= 1:
             return decode(x, row_type, sample_row, latent, start, component_noise, gaussian_noise), latent

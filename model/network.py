@@ -396,25 +396,31 @@ def mode_rows(batch: int, values: int, latent: Tensor, expected: bool) -> tuple[
     return rows, torch.arange(values, device=latent.device).repeat(batch)
 
 
-def latent_from_uniform(log_p: Tensor, sample_row: Tensor, uniform: Tensor, digits: Tensor) -> Tensor:
-    """z ~ p(z|x) by the inverse CDF of the joint latent, in its index order: log_p
-    (B, N_K, K_z) per-variable log-probabilities, sample_row (R,) the row each sample draws
-    for, uniform (R,) in [0, 1), digits (N_K,) place values -> the joint value (R,).
+def latent_from_uniform(logits: Tensor, sample_row: Tensor, uniform: Tensor, digits: Tensor) -> Tensor:
+    """z ~ p(z|x) by the inverse CDF of the joint latent, in its index order: logits
+    (B, N_K, K_z) of p(z|x), sample_row (R,) the row each sample draws for, uniform (R,) in
+    [0, 1), digits (N_K,) place values -> the joint value (R,).
 
     Variable by variable, most significant first: the value whose CDF interval holds u,
     then u rescaled within that interval for the next. Uniforms spread evenly over [0, 1)
-    (stratified) therefore draw values in proportion to p(z|x). model/native's
-    `inverse_cdf_latent` is the same in C++."""
-    p = log_p.exp()[sample_row]  # (R, N_K, K_z)
+    (stratified) therefore draw values in proportion to p(z|x). A value of probability 0 is
+    never drawn. model/native's `inverse_cdf_latent` is the same in C++, with the same
+    torch kernels for the probabilities and their running sums, so the same draws."""
+    p = torch.log_softmax(logits, dim=-1).exp()  # (B, N_K, K_z)
+    cdf = torch.cumsum(p, dim=-1)
     kz = p.shape[2]
+    last = (kz - 1) - (p > 0).flip(-1).to(torch.int64).argmax(dim=-1)  # the last value drawable
+    cdf, last = cdf[sample_row], last[sample_row]
     u = uniform
     latent = torch.zeros_like(sample_row)
     for k in range(p.shape[1]):
-        cdf = torch.cumsum(p[:, k], dim=-1)
-        value = (cdf <= u.unsqueeze(1)).sum(dim=-1).clamp(max=kz - 1)
-        width = p[:, k].gather(1, value.unsqueeze(1)).squeeze(1)
-        lower = (cdf - p[:, k]).gather(1, value.unsqueeze(1)).squeeze(1)
-        u = ((u - lower) / width.clamp(min=1e-30)).clamp(0.0, 1.0 - 1e-7)
+        c = cdf[:, k]
+        ut = u * c[:, -1]  # u on this variable's (rounded) total
+        value = torch.minimum((c <= ut.unsqueeze(1)).sum(dim=-1), last[:, k])
+        upper = c.gather(1, value.unsqueeze(1)).squeeze(1)
+        below = c.gather(1, (value - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
+        lower = torch.where(value > 0, below, torch.zeros_like(below))
+        u = ((ut - lower) / (upper - lower).clamp(min=1e-30)).clamp(0.0, 1.0 - 1e-7)
         latent = latent + value * digits[k]
     return latent
 
@@ -625,8 +631,7 @@ class NHumanModel(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor]:
         """The encoders, then z ~ p(z|x) from uniforms (R,) -> x (B, X), latent (R,), start action (R, 2)."""
         x = self.encode(history, history_mask, neighbors, neighbor_count, edge_mask, row_type, plan, plan_mask)
-        log_p = torch.log_softmax(self.prior_logits(x, row_type), dim=-1)  # (B, N_K, K_z)
-        latent = latent_from_uniform(log_p, sample_row, latent_noise, self.latent_digits)
+        latent = latent_from_uniform(self.prior_logits(x, row_type), sample_row, latent_noise, self.latent_digits)
         return x, latent, history[:, -1, 2:4][sample_row]
 
     @torch.jit.export

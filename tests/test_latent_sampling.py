@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from clients import GrpcClient
+from model import native
 from model.export import load
 from model.graph import build_batch
 from model.inference import LATENT_SAMPLINGS, Request, ScenePredictor
@@ -24,7 +26,7 @@ def test_the_inverse_cdf_follows_the_joint_values_cdf_in_index_order() -> None:
     digits = torch.tensor([5, 1])
     rows = torch.arange(3).repeat_interleave(400)
     u = torch.rand(rows.shape[0], generator=gen)
-    got = latent_from_uniform(log_p, rows, u, digits).numpy()
+    got = latent_from_uniform(logits, rows, u, digits).numpy()
     p = log_p.exp().double().numpy()
     joint = (p[:, 0, :, None] * p[:, 1, None, :]).reshape(3, 25)  # index 5 * z0 + z1
     cdf = np.cumsum(joint, axis=1)
@@ -33,11 +35,48 @@ def test_the_inverse_cdf_follows_the_joint_values_cdf_in_index_order() -> None:
     assert (got == want)[~near_edge].all() and (~near_edge).sum() > 1100
 
 
+def draws(logits: torch.Tensor, u: torch.Tensor, digits: torch.Tensor) -> list[torch.Tensor]:
+    """The network's draw, and the C++ op's where it builds."""
+    rows = torch.zeros(u.shape[0], dtype=torch.long)
+    out = [latent_from_uniform(logits, rows, u, digits)]
+    if native.available():  # loads the library
+        out.append(torch.ops.nhuman.inverse_cdf_latent(logits, rows, u, digits))
+    return out
+
+
 def test_a_value_of_zero_probability_is_never_drawn() -> None:
-    logits = torch.tensor([[[0.0, -1e9, 0.0, -1e9, -1e9]]])
-    u = torch.linspace(0, 1 - 1e-7, 1001)
-    got = latent_from_uniform(torch.log_softmax(logits, -1), torch.zeros(1001, dtype=torch.long), u, torch.tensor([1]))
-    assert set(got.tolist()) == {0, 2} and (got == 0).sum() == 501
+    """Not in the middle, not first, and not last where the rounded CDF ends below u (the
+    third case's ends at 0.99999982)."""
+    u = torch.cat([torch.linspace(0, 1 - 1e-7, 1001), torch.tensor([0.99999988, 0.99999994])])
+    cases = {
+        (0.0, -1e9, 0.0, -1e9, -1e9): {0, 2},
+        (-1e9, 0.0, 0.0, -1e9, -1e9): {1, 2},
+        (-5.716589450836182, 0.6995086073875427, -2.3222289085388184, -3.529662609100342, -1e9): {0, 1, 2, 3},
+    }
+    for row, allowed in cases.items():
+        logits = torch.tensor([[row]])
+        for got in draws(logits, u, torch.tensor([1])):
+            assert set(got.tolist()) == allowed, (row, set(got.tolist()))
+        # the second variable of two gets u rescaled (clamped below 1): never its empty value
+        pair = torch.tensor([[row, row]])
+        for got in draws(pair, u, torch.tensor([5, 1])):
+            assert {int(v) // 5 for v in got} <= allowed and {int(v) % 5 for v in got} <= allowed
+
+
+@pytest.mark.skipif(not native.available(), reason="no C++ compiler here")
+def test_the_cpp_draw_is_the_networks_even_on_the_edges_of_the_cdf() -> None:
+    """The same kernels for the probabilities, the same float steps after: uniforms placed on
+    the CDF's edges (and one float either side) draw the same values in both."""
+    gen = torch.Generator().manual_seed(5)
+    logits = torch.randn(40, 2, 5, generator=gen) * 3
+    cdf = torch.cumsum(torch.log_softmax(logits, -1).exp(), -1)[:, 0]  # (40, 5)
+    edges = cdf.reshape(-1)
+    u = torch.cat([edges, torch.nextafter(edges, torch.zeros(())), torch.nextafter(edges, torch.ones(()))])
+    u = u.clamp(0, 1 - 1e-7)
+    rows = torch.arange(40).repeat(5 * 3)
+    want = latent_from_uniform(logits, rows, u, torch.tensor([5, 1]))
+    got = torch.ops.nhuman.inverse_cdf_latent(logits, rows, u, torch.tensor([5, 1]))
+    assert torch.equal(got, want)
 
 
 def latent_uniforms(predictor: ScenePredictor, scene, samples: int, seed: int) -> np.ndarray:
@@ -86,7 +125,13 @@ def counts_against_prior(predictor: ScenePredictor, scene, samples: int, seed: i
     return np.array(gaps)
 
 
-@pytest.mark.parametrize("decoder", ["torchscript", "native"])
+DECODERS = [
+    "torchscript",
+    pytest.param("native", marks=pytest.mark.skipif(not native.available(), reason="no C++ compiler here")),
+]
+
+
+@pytest.mark.parametrize("decoder", DECODERS)
 def test_stratified_samples_hold_each_latent_value_in_proportion_to_the_prior(artifact, decoder) -> None:
     """An interval of the CDF of width p holds N * p strata, and at most one partial one at each
     end: a count off by less than 2 always; independent draws stray further."""
@@ -98,9 +143,10 @@ def test_stratified_samples_hold_each_latent_value_in_proportion_to_the_prior(ar
     assert max(counts_against_prior(predictor, scene, 40, seed).max() for seed in range(5)) > 2
 
 
-def test_both_samplings_give_a_scene_the_same_answer_alone_or_batched(artifact) -> None:
+@pytest.mark.parametrize("decoder", DECODERS)
+def test_both_samplings_give_a_scene_the_same_answer_alone_or_batched(artifact, decoder) -> None:
     for sampling in LATENT_SAMPLINGS:
-        predictor = load(artifact)
+        predictor = load(artifact, decoder=decoder)
         predictor.latent_sampling = sampling
         a, b = Request(crowd(5, seed=3), num_samples=12, seed=7), Request(crowd(3, seed=4), num_samples=9, seed=8)
         [alone] = predictor.predict([a])
@@ -114,6 +160,9 @@ def test_an_unknown_sampling_is_refused(artifact) -> None:
     predictor = load(artifact)
     with pytest.raises(ValueError, match="latent_sampling: 'sorted' is not one of"):
         ScenePredictor(predictor.network, predictor.config, latent_sampling="sorted")
+    with pytest.raises(ValueError, match="latent_sampling: 'sorted' is not one of"):
+        predictor.latent_sampling = "sorted"
+    assert predictor.latent_sampling == "stratified"
 
 
 def test_the_setting_reaches_the_served_model_and_get_model_says(artifact) -> None:
@@ -124,3 +173,5 @@ def test_the_setting_reaches_the_served_model_and_get_model_says(artifact) -> No
         with running_server(settings.model_copy(update={"latent_sampling": sampling})) as server:
             assert httpx.get(f"{server.http_url}/model").json()["latent_sampling"] == sampling
             assert server.predictor.model.latent_sampling == sampling
+            with GrpcClient(server.grpc_target) as grpc_client:
+                assert grpc_client.model().latent_sampling == sampling

@@ -199,8 +199,8 @@ def test_a_lone_agent_gets_the_same_answer_alone_or_batched_bit_for_bit(bf16) ->
 
 
 def test_auto_precision_is_float32_where_the_native_code_cannot_serve() -> None:
-    """An artifact without decode_samples (older exports) serves with its own code, and auto
-    then means float32: the TorchScript loop's bfloat16 depends on the batch company."""
+    """Auto means float32 with the TorchScript loop: its bfloat16 depends on the batch company.
+    An artifact without decode_samples (older exports) is refused, naming the fix."""
 
     class Older(NHumanModel):
         def __getattribute__(self, name: str):
@@ -208,8 +208,8 @@ def test_auto_precision_is_float32_where_the_native_code_cannot_serve() -> None:
                 raise AttributeError(name)
             return super().__getattribute__(name)
 
-    predictor = ScenePredictor(Older(CFG).eval(), CFG, precision="auto")
-    assert (predictor.precision, predictor.decoder) == ("float32", "torchscript")
+    with pytest.raises(ValueError, match=r"no decode_samples.*python -m training reexport"):
+        ScenePredictor(Older(CFG).eval(), CFG, precision="auto")
     predictor = ScenePredictor(make_model(), CFG, precision="auto", decoder="torchscript")
     assert predictor.precision == "float32"
 

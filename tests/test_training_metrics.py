@@ -164,7 +164,7 @@ def test_shipped_artifacts_are_rescored_and_their_cards_follow(tmp_path):
     export(NHumanModel(tiny), arts / "eth.pt", name="t", version="1", extra={"evaluated_on": "eth", "metrics": {}})
     (arts / "eth.md").write_text(
         "# t\n\n| sha256 | `x` |\n| size | 1 bytes |\n\n## Metrics (m)\n\n| metric | value |\n"
-        "|---|---|\n| ade_best_of_20 | 9.000 |\n"
+        "|---|---|\n| ade_best_of_20 | 9.000 |\n\nA note after the table.\n"
     )
     record = {"epoch": 7, "checkpoint": "final/eth/best.pt"}
     (out / "eth_ucy.json").write_text(json.dumps({"eth": {"split": "eth", "training": record}}))
@@ -178,7 +178,8 @@ def test_shipped_artifacts_are_rescored_and_their_cards_follow(tmp_path):
     assert metrics["constant_velocity_ade"] == scored["baselines"]["constant_velocity"]["ade"]
     card = (arts / "eth.md").read_text()
     assert f"| ade_best_of_20 | {scored['model']['ade_best_of_20']:.3f} |" in card and "9.000" not in card
-    assert card.startswith("# t\n") and "## Metrics (m)" in card
+    assert card.startswith("# t\n") and "## Metrics (m)" in card and card.endswith("|\n\nA note after the table.\n")
+    assert main([*cmd, "--dataset", "nba"]) == 2  # NBA scores its run, not an artifact folder
     (out / "other.json").write_text(json.dumps({"hotel": scored}))
     assert main(["reexport", str(arts / "eth.pt"), "--results", str(out / "other.json")]) == 2  # no entry for eth
 

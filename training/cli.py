@@ -336,7 +336,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate":
         from training.evaluate import evaluate_runs
 
-        if not args.runs and not (args.artifacts and args.dataset == "eth_ucy"):
+        if args.artifacts and args.dataset != "eth_ucy":
+            print("evaluate: --artifacts scores the ETH/UCY split models; NBA takes --runs", file=sys.stderr)
+            return 2
+        if not args.runs and not args.artifacts:
             print("evaluate: --runs is required (or, for ETH/UCY, --artifacts)", file=sys.stderr)
             return 2
 

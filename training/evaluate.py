@@ -13,6 +13,7 @@ number is the mean over its agent-times; the average row is the mean of the scen
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import time
 from collections.abc import Sequence
@@ -532,8 +533,11 @@ def update_card_metrics(card: str | Path, metrics: dict[str, Any]) -> None:
     head, rule, rest = text.partition("## Metrics")
     if not rule:
         raise ValueError(f"{card}: no '## Metrics' section")
-    title, _, _ = rest.partition("\n| metric | value |\n|---|---|\n")
-    card.write_text(f"{head}{rule}{title}\n| metric | value |\n|---|---|\n{_metric_rows(metrics)}\n")
+    header = "\n| metric | value |\n|---|---|\n"
+    title, _, table = rest.partition(header)
+    old_rows = list(itertools.takewhile(lambda line: line.startswith("|"), table.splitlines(keepends=True)))
+    after = table[sum(map(len, old_rows)) :]  # whatever follows the table stays
+    card.write_text(f"{head}{rule}{title}{header}{_metric_rows(metrics)}\n{after}")
 
 
 def update_card_file_rows(artifact: str | Path, card: str | Path) -> None:

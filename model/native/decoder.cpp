@@ -1251,10 +1251,10 @@ at::Tensor integrate(const std::vector<at::Tensor>& parts, int64_t steps, double
 
 // z ~ p(z|x) by the inverse CDF for each sample (model.network.latent_from_uniform):
 // logits (B, N_K, K_z), sample_row (R) the row each sample draws for, uniform (R) in
-// [0, 1), digits (N_K) each variable's place value -> the joint latent value (R). Each
-// variable's log-softmax (max, sum of exponentials, log), its probabilities' running sum
-// (accumulated in double, as torch's cumsum), the value whose interval holds u, then u
-// rescaled within that interval for the next variable.
+// [0, 1), digits (N_K) each variable's place value -> the joint latent value (R). The
+// probabilities and their running sums by the same torch kernels as the network's code,
+// then per sample and variable the same float steps: u on the variable's total, the value
+// whose interval holds it (never one of probability 0), u rescaled within that interval.
 at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& uniform,
                               const at::Tensor& digits) {
   TORCH_CHECK(logits.dim() == 3 && uniform.dim() == 1 && sample_row.dim() == 1 && digits.dim() == 1,
@@ -1268,42 +1268,33 @@ at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample
     TORCH_CHECK(t->device().is_cpu(), "inverse_cdf_latent: CPU tensors only");
   }
   TORCH_CHECK(kz >= 1, "inverse_cdf_latent: each latent variable needs at least one value");
-  const at::Tensor lg = logits.contiguous(), un = uniform.contiguous(), sr = sample_row.contiguous();
-  const at::Tensor dg = digits.contiguous();
-  // Per row and variable: probabilities and their running sums.
-  std::vector<float> prob(static_cast<size_t>(rows * nk * kz)), cdf(prob.size());
-  const float* lp = lg.data_ptr<float>();
-  for (int64_t v = 0; v < rows * nk; ++v) {
-    const float* l = lp + v * kz;
-    float top = l[0];
-    for (int64_t j = 1; j < kz; ++j) top = std::max(top, l[j]);
-    float sum = 0.0f;
-    for (int64_t j = 0; j < kz; ++j) sum += std::exp(l[j] - top);
-    const float shift = std::log(sum);
-    double run = 0.0;
-    for (int64_t j = 0; j < kz; ++j) {
-      prob[v * kz + j] = std::exp(l[j] - top - shift);
-      run += prob[v * kz + j];
-      cdf[v * kz + j] = static_cast<float>(run);
-    }
-  }
+  const at::Tensor prob = at::log_softmax(logits, -1).exp().contiguous();
+  const at::Tensor cdf_t = at::cumsum(prob, -1).contiguous();
+  const at::Tensor un = uniform.contiguous(), sr = sample_row.contiguous(), dg = digits.contiguous();
   at::Tensor latent = at::empty({samples}, sr.options());
   int64_t* out = latent.data_ptr<int64_t>();
   const int64_t* rowp = sr.data_ptr<int64_t>();
   const int64_t* dp = dg.data_ptr<int64_t>();
   const float* up = un.data_ptr<float>();
+  const float* pp = prob.data_ptr<float>();
+  const float* cp = cdf_t.data_ptr<float>();
+  const float top = 1.0f - 1e-7f;
   for (int64_t r = 0; r < samples; ++r) {
     const int64_t b = rowp[r];
     TORCH_CHECK(b >= 0 && b < rows, "inverse_cdf_latent: sample ", r, " draws for a row outside the logits");
     float u = up[r];
     int64_t value = 0;
     for (int64_t k = 0; k < nk; ++k) {
-      const float* p = prob.data() + (b * nk + k) * kz;
-      const float* c = cdf.data() + (b * nk + k) * kz;
+      const float* p = pp + (b * nk + k) * kz;
+      const float* c = cp + (b * nk + k) * kz;
+      int64_t last = kz - 1;
+      while (last > 0 && !(p[last] > 0.0f)) --last;
+      const float ut = u * c[kz - 1];
       int64_t j = 0;
-      while (j < kz - 1 && c[j] <= u) ++j;
-      const float lower = c[j] - p[j];
-      u = std::min(std::max((u - lower) / std::max(p[j], 1e-30f), 0.0f), 1.0f - 1e-7f);
+      for (int64_t i = 0; i < kz; ++i) j += c[i] <= ut;
+      j = std::min(j, last);
+      const float lower = j > 0 ? c[j - 1] : 0.0f;
+      u = std::min(std::max((ut - lower) / std::max(c[j] - lower, 1e-30f), 0.0f), top);
       value += j * dp[k];
     }
     out[r] = value;
