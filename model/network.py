@@ -407,20 +407,20 @@ def latent_from_uniform(logits: Tensor, sample_row: Tensor, uniform: Tensor, dig
     never drawn. model/native's `inverse_cdf_latent` is the same in C++, with the same
     torch kernels for the probabilities and their running sums, so the same draws."""
     p = torch.log_softmax(logits, dim=-1).exp()  # (B, N_K, K_z)
-    cdf = torch.cumsum(p, dim=-1)
-    kz = p.shape[2]
-    last = (kz - 1) - (p > 0).flip(-1).to(torch.int64).argmax(dim=-1)  # the last value drawable
-    cdf, last = cdf[sample_row], last[sample_row]
+    cdf = torch.cumsum(p, dim=-1)[sample_row]
     u = uniform
     latent = torch.zeros_like(sample_row)
     for k in range(p.shape[1]):
         c = cdf[:, k]
-        ut = u * c[:, -1]  # u on this variable's (rounded) total
-        value = torch.minimum((c <= ut.unsqueeze(1)).sum(dim=-1), last[:, k])
+        total = c[:, -1]
+        # u on this variable's (rounded) total, kept below it: the value drawn is the first whose
+        # running sum exceeds it, so one of probability 0 never is.
+        ut = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+        value = (c <= ut.unsqueeze(1)).sum(dim=-1)
         upper = c.gather(1, value.unsqueeze(1)).squeeze(1)
         below = c.gather(1, (value - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
         lower = torch.where(value > 0, below, torch.zeros_like(below))
-        u = ((ut - lower) / (upper - lower).clamp(min=1e-30)).clamp(0.0, 1.0 - 1e-7)
+        u = ((ut - lower) / (upper - lower)).clamp(0.0, 1.0 - 1e-7)
         latent = latent + value * digits[k]
     return latent
 

@@ -1253,8 +1253,8 @@ at::Tensor integrate(const std::vector<at::Tensor>& parts, int64_t steps, double
 // logits (B, N_K, K_z), sample_row (R) the row each sample draws for, uniform (R) in
 // [0, 1), digits (N_K) each variable's place value -> the joint latent value (R). The
 // probabilities and their running sums by the same torch kernels as the network's code,
-// then per sample and variable the same float steps: u on the variable's total, the value
-// whose interval holds it (never one of probability 0), u rescaled within that interval.
+// then per sample and variable the same float steps: u on the variable's total (kept below
+// it), the value whose interval holds it (never one of probability 0), u rescaled within it.
 at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample_row, const at::Tensor& uniform,
                               const at::Tensor& digits) {
   TORCH_CHECK(logits.dim() == 3 && uniform.dim() == 1 && sample_row.dim() == 1 && digits.dim() == 1,
@@ -1276,7 +1276,6 @@ at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample
   const int64_t* rowp = sr.data_ptr<int64_t>();
   const int64_t* dp = dg.data_ptr<int64_t>();
   const float* up = un.data_ptr<float>();
-  const float* pp = prob.data_ptr<float>();
   const float* cp = cdf_t.data_ptr<float>();
   const float top = 1.0f - 1e-7f;
   for (int64_t r = 0; r < samples; ++r) {
@@ -1285,16 +1284,13 @@ at::Tensor inverse_cdf_latent(const at::Tensor& logits, const at::Tensor& sample
     float u = up[r];
     int64_t value = 0;
     for (int64_t k = 0; k < nk; ++k) {
-      const float* p = pp + (b * nk + k) * kz;
       const float* c = cp + (b * nk + k) * kz;
-      int64_t last = kz - 1;
-      while (last > 0 && !(p[last] > 0.0f)) --last;
-      const float ut = u * c[kz - 1];
+      const float total = c[kz - 1];
+      const float ut = std::min(u * total, std::nextafter(total, 0.0f));
       int64_t j = 0;
       for (int64_t i = 0; i < kz; ++i) j += c[i] <= ut;
-      j = std::min(j, last);
       const float lower = j > 0 ? c[j - 1] : 0.0f;
-      u = std::min(std::max((ut - lower) / std::max(c[j] - lower, 1e-30f), 0.0f), top);
+      u = std::min(std::max((ut - lower) / (c[j] - lower), 0.0f), top);
       value += j * dp[k];
     }
     out[r] = value;
