@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -132,16 +133,18 @@ def _read(path: str | Path) -> tuple[torch.jit.ScriptModule, dict, bool]:
     return network, metadata, pt2 is not None
 
 
-def rebuild(source: str | Path, out: str | Path, *, extra: dict[str, Any] | None = None) -> dict:
+def rebuild(
+    source: str | Path, out: str | Path, *, extra: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+) -> dict:
     """Re-export an artifact under the current code: the same weights and metadata (``extra``:
-    this instead of its extra metadata, e.g. metrics rescored).
+    its extra metadata mapped through this, e.g. metrics rescored); returns the new metadata.
 
     TorchScript stores the network's code in the file, so a faster (or fixed) network
     reaches a shipped model only through this; the outputs agree to float rounding.
     """
     model, meta = network_from_artifact(source)
-    extra = meta.get("extra") if extra is None else extra
-    return export(model, out, name=meta["name"], version=meta["version"], extra=extra)
+    kept = meta.get("extra") or {}
+    return export(model, out, name=meta["name"], version=meta["version"], extra=extra(kept) if extra else kept)
 
 
 def network_from_artifact(path: str | Path) -> tuple[NHumanModel, dict]:

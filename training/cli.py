@@ -99,29 +99,33 @@ def _add_reexport(sub: argparse._SubParsersAction) -> None:
 def _reexport(args: argparse.Namespace) -> int:
     import tempfile
 
-    from model.export import load, rebuild
+    from model.export import rebuild
     from training.evaluate import card_metrics, update_card_file_rows, update_card_metrics
 
     results = json.loads(Path(args.results).read_text()) if args.results else None
+
+    def rescored(extra: dict) -> dict:
+        """The artifact's extra metadata with its metrics from ``results``."""
+        key = extra.get("evaluated_on")
+        result = results.get(key) if key in results else results if results.get("split") == key else None
+        if result is None:
+            raise LookupError(f"{args.results} has no entry for its evaluated_on {key!r}")
+        return {**extra, "metrics": card_metrics(result)}
+
     for name in args.artifacts:
         path = Path(name)
-        extra = None
-        if results is not None:
-            extra = dict(load(path, decoder="torchscript").metadata.get("extra") or {})
-            key = extra.get("evaluated_on")
-            result = results.get(key) if key in results else results if results.get("split") == key else None
-            if result is None:
-                print(f"reexport: {args.results} has no entry for {path}'s evaluated_on {key!r}", file=sys.stderr)
-                return 2
-            extra["metrics"] = card_metrics(result)
         with tempfile.TemporaryDirectory() as tmp:
             fresh = Path(tmp) / path.name
-            rebuild(path, fresh, extra=extra)
+            try:
+                meta = rebuild(path, fresh, extra=rescored if results is not None else None)
+            except LookupError as exc:
+                print(f"reexport: {path}: {exc}", file=sys.stderr)
+                return 2
             path.write_bytes(fresh.read_bytes())
         card = path.with_suffix(".md")
         if card.is_file():
-            if extra is not None:
-                update_card_metrics(card, extra["metrics"])
+            if results is not None:
+                update_card_metrics(card, meta["extra"]["metrics"])
             update_card_file_rows(path, card)
         print(json.dumps({"artifact": str(path), "card": str(card) if card.is_file() else None}))
     return 0

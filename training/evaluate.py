@@ -320,6 +320,12 @@ def markdown_table(results: dict[str, Any]) -> str:
     def published(table: dict[str, tuple[float, float]]) -> list[str]:
         return [_fmt(table.get(s)) for s in scenes] + [_fmt(table.get("average"))]
 
+    def paper_row(label: str, key_ade: str, key_fde: str) -> list[str]:
+        """A row beside ours (the paper's setting), where every scored split has it."""
+        if not (with_model and all(key_ade in results[s]["model"] for s in with_model)):
+            return []
+        return [f"| {label} | " + " | ".join(ours(key_ade, key_fde)) + " |\n"]
+
     header = "| method | " + " | ".join(scenes) + " | average |\n"
     rule = "|---" * (len(scenes) + 2) + "|\n"
     lines = [
@@ -334,12 +340,11 @@ def markdown_table(results: dict[str, Any]) -> str:
         + " | ".join(ours("ade_best_of_20", "fde_best_of_20"))
         + " |\n",
     ]
-    if with_model and all("ade_best_of_20_independent" in results[s]["model"] for s in with_model):
-        lines.append(
-            "| nhuman, z drawn independently (the paper's sampling) | "
-            + " | ".join(ours("ade_best_of_20_independent", "fde_best_of_20_independent"))
-            + " |\n"
-        )
+    lines += paper_row(
+        "nhuman, z drawn independently (the paper's sampling)",
+        "ade_best_of_20_independent",
+        "fde_best_of_20_independent",
+    )
     for name, table in PUBLISHED.items():
         lines.append(f"| {name} | " + " | ".join(published(table)) + " |\n")
     lines += [
@@ -350,12 +355,7 @@ def markdown_table(results: dict[str, Any]) -> str:
         + " | ".join(ours("ade_most_likely", "fde_most_likely"))
         + " |\n",
     ]
-    if with_model and all("ade_most_likely_argmax" in results[s]["model"] for s in with_model):
-        lines.append(
-            "| nhuman most likely, argmax z (the paper's) | "
-            + " | ".join(ours("ade_most_likely_argmax", "fde_most_likely_argmax"))
-            + " |\n"
-        )
+    lines += paper_row("nhuman most likely, argmax z (the paper's)", "ade_most_likely_argmax", "fde_most_likely_argmax")
     lines += [
         "| constant velocity (ours) | " + " | ".join(baseline("constant_velocity")) + " |\n",
         "| linear least squares (ours) | " + " | ".join(baseline("linear")) + " |\n",
