@@ -1,6 +1,7 @@
 """The ``nhuman`` command.
 
-``nhuman serve``: HTTP and gRPC in one process (flags win over ``NHUMAN_*`` variables).
+``nhuman serve``: HTTP and gRPC, in one process or in several workers on the same ports
+(`service.workers`; flags win over ``NHUMAN_*`` variables).
 ``nhuman predict SCENE.json``: the client command of `clients.cli`, imported only when
 asked for, so that serving never loads the client and the client never loads torch.
 """
@@ -18,9 +19,8 @@ from collections.abc import Sequence
 from pydantic import ValidationError
 
 from service.auth import ConfigError
-from service.predictor import Predictor
-from service.server import Server
 from service.settings import Settings
+from service.workers import supervise, worker_count
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,10 @@ def freeze_heap() -> int:
 
 
 async def serve(settings: Settings) -> None:
+    # Here, not at the top: a supervisor of several workers never imports torch.
+    from service.predictor import Predictor
+    from service.server import Server
+
     server = Server(settings, Predictor(settings, before_ready=freeze_heap))
     await server.start()
     loop = asyncio.get_running_loop()
@@ -87,10 +91,16 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 def run(settings: Settings) -> None:
-    """Serve until SIGTERM or SIGINT, then exit 0."""
+    """Serve until SIGTERM or SIGINT, then exit 0 (1: a worker could not listen)."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
+        workers = worker_count(settings)
+    except ValueError as exc:
+        raise SystemExit(f"nhuman: {exc}") from None
+    try:
+        if workers > 1:
+            sys.exit(supervise(settings, workers))
         asyncio.run(serve(settings))
-    except ConfigError as exc:
+    except (ConfigError, OSError) as exc:  # OSError: a port in use (or not ours to bind)
         raise SystemExit(f"nhuman: {exc}") from None
     sys.exit(0)

@@ -614,16 +614,19 @@ def _refusal(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHand
     return grpc.unary_unary_rpc_method_handler(refuse, **codec)
 
 
-def create_grpc_server(settings: Settings, predictor: Predictor) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
+def create_grpc_server(
+    settings: Settings, predictor: Predictor, *, reuse_port: bool = False
+) -> tuple[grpc.aio.Server, health.aio.HealthServicer]:
     """An unstarted grpc.aio server with the predictor, health and reflection services (and the
-    API key check when keys are configured; raises `service.auth.ConfigError` if they cannot be used)."""
+    API key check when keys are configured; raises `service.auth.ConfigError` if they cannot be used).
+    ``reuse_port``: one of several workers on the port; otherwise a port in use is an error."""
     keys = api_keys(settings)
     server = grpc.aio.server(
         interceptors=[ApiKeyInterceptor(keys, predictor.metrics)] if keys is not None else None,
         options=[
             ("grpc.max_receive_message_length", settings.grpc_max_receive_bytes),
             ("grpc.max_send_message_length", settings.grpc_max_send_bytes),
-            ("grpc.so_reuseport", 0),
+            ("grpc.so_reuseport", 1 if reuse_port else 0),
         ],
         maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs,
     )

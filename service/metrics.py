@@ -12,13 +12,20 @@
   ran, because their caller gave up: ``deadline`` (timeout or gRPC deadline) or ``cancelled``
   (the client disconnected or cancelled the call).
 
+Under several workers (`service.workers`) each worker's values go to files in
+``PROMETHEUS_MULTIPROC_DIR`` and any worker's ``/metrics`` sums them all: counters and
+histograms over every worker that ran, the queue and in-flight gauges over the live ones;
+``nhuman_ready`` is the least of the live workers' (1 once all are ready).
+
 A prediction request the client abandoned is counted in ``nhuman_requests_total`` with the
 code ``499`` (HTTP, the client closed the connection) or ``CANCELLED`` (gRPC).
 """
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+import os
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, multiprocess
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 _LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.2, 0.5, 1, 2, 5, 10)
@@ -44,12 +51,18 @@ class Metrics:
         self.batch_rows = Histogram(
             "nhuman_batch_rows", "Rows x samples per model call.", buckets=_ROW_BUCKETS, registry=r
         )
-        self.queue_depth = Gauge("nhuman_queue_depth", "Requests waiting for the model.", registry=r)
-        self.in_flight = Gauge("nhuman_in_flight", "Requests accepted and not yet answered.", registry=r)
+        self.queue_depth = Gauge(
+            "nhuman_queue_depth", "Requests waiting for the model.", registry=r, multiprocess_mode="livesum"
+        )
+        self.in_flight = Gauge(
+            "nhuman_in_flight", "Requests accepted and not yet answered.", registry=r, multiprocess_mode="livesum"
+        )
         self.model_seconds = Histogram(
             "nhuman_model_seconds", "Duration of one model call.", buckets=_LATENCY_BUCKETS, registry=r
         )
-        self.ready = Gauge("nhuman_ready", "1 when the model is loaded and warmed up.", registry=r)
+        self.ready = Gauge(
+            "nhuman_ready", "1 when the model is loaded and warmed up.", registry=r, multiprocess_mode="livemin"
+        )
         self.dropped = Counter(
             "nhuman_dropped_requests",
             "Requests dropped before the model ran because their caller gave up.",
@@ -62,4 +75,9 @@ class Metrics:
         self.latency.labels(transport).observe(seconds)
 
     def exposition(self) -> bytes:
-        return generate_latest(self.registry)
+        folder = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+        if folder is None:
+            return generate_latest(self.registry)
+        every_worker = CollectorRegistry()
+        multiprocess.MultiProcessCollector(every_worker, path=folder)
+        return generate_latest(every_worker)

@@ -1,4 +1,5 @@
-"""Both transports in one process, over one predictor and one batcher, and their shutdown.
+"""Both transports in one process, over one predictor and one batcher, and their shutdown
+(`service.workers` runs several such processes on the same ports).
 
 ``Server.start`` binds HTTP (uvicorn) and gRPC, starts the predictor (the model loads in
 the background: ``/readyz`` and gRPC health say when it is ready). ``Server.shutdown``
@@ -46,23 +47,32 @@ class _Uvicorn(uvicorn.Server):
         yield
 
 
-def _bind(host: str, port: int) -> socket.socket:
+def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
+    """``reuse_port``: one of several workers' sockets on the port (`service.workers`)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted sockets only when the
     # socket says it is TCP; without it every response waits for Nagle and the delayed ACK.
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if reuse_port:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot listen for HTTP on {host}:{port}: {exc.strerror}") from None
     sock.listen(2048)
     sock.setblocking(False)
     return sock
 
 
 class Server:
-    def __init__(self, settings: Settings, predictor: Predictor | None = None) -> None:
-        """Raises `service.auth.ConfigError` if the key or certificate settings cannot be used."""
+    def __init__(self, settings: Settings, predictor: Predictor | None = None, *, reuse_port: bool = False) -> None:
+        """Raises `service.auth.ConfigError` if the key or certificate settings cannot be used.
+        ``reuse_port``: listen beside the other workers on the same ports (`service.workers`)."""
         self.settings = settings
+        self._reuse_port = reuse_port
         self._tls = tls_files(settings)  # read once, checked to be a certificate and its key
         api_keys(settings)  # fail here, before anything listens
         self.predictor = predictor or Predictor(settings)
@@ -77,7 +87,7 @@ class Server:
     async def start(self) -> None:
         s = self.settings
         await self.predictor.start()
-        self._grpc, self._health = create_grpc_server(s, self.predictor)
+        self._grpc, self._health = create_grpc_server(s, self.predictor, reuse_port=self._reuse_port)
         await set_serving(self._health, False)
         address = f"{s.host}:{s.grpc_port}"
         if self._tls is None:
@@ -88,7 +98,7 @@ class Server:
         if self.grpc_port == 0:
             raise OSError(f"cannot listen for gRPC on {s.host}:{s.grpc_port}")
         await self._grpc.start()
-        sock = _bind(s.host, s.http_port)
+        sock = _bind(s.host, s.http_port, self._reuse_port)
         self.http_port = sock.getsockname()[1]
         config = uvicorn.Config(
             create_app(s, self.predictor),

@@ -32,9 +32,9 @@ def default_model_path() -> Path:
 # The settings an operator tunes, by group (the order of docs/configuration.md).
 OPERATOR_GROUPS: dict[str, tuple[str, ...]] = {
     "network": ("host", "http_port", "grpc_port"),
-    "model": ("model", "model_sha256", "precision", "warmup"),
+    "model": ("model", "model_sha256", "precision"),
     "limits": ("max_agents", "max_samples", "max_horizon", "max_body_bytes"),
-    "batching": ("batching", "queue_max"),
+    "load": ("workers", "batching", "queue_max"),
     "security": ("model_require_sha256", "api_keys", "api_keys_file", "tls_cert_file", "tls_key_file"),
     "lifecycle": ("request_timeout_s", "shutdown_grace_s"),
 }
@@ -105,7 +105,6 @@ class Settings(BaseSettings):
         "own bfloat16 kernel runs, i.e. the CPU has AVX-512 BF16; else float32); `bfloat16` on a CPU that "
         "would emulate it is refused at start ([precision.md](../benchmarks/results/xeon-avx512-amx/precision.md))",
     )
-    warmup: bool = Field(True, description="predict a few scenes before reporting ready")
 
     # Limits of one request -------------------------------------------------------
     max_agents: int = Field(256, ge=1, description="agents per request, the conditioning agent included")
@@ -115,9 +114,19 @@ class Settings(BaseSettings):
         4 * 1024 * 1024, ge=1024, description="HTTP body and gRPC message size received (413 / RESOURCE_EXHAUSTED)"
     )
 
-    # Batching --------------------------------------------------------------------
+    # Load ------------------------------------------------------------------------
+    workers: int = Field(
+        0,
+        ge=0,
+        le=64,
+        description="server processes on the same ports, each with its own model and batcher; the kernel spreads "
+        "connections between them (Linux). 0: one per CPU this process may use (affinity and cgroup quota), "
+        "at most 4 ([deploy.md](deploy.md#workers))",
+    )
     batching: bool = Field(True, description="gather concurrent requests into one model call")
-    queue_max: int = Field(256, ge=1, description="requests waiting for the model before new ones get 503")
+    queue_max: int = Field(
+        256, ge=1, description="requests waiting for the model (in each worker) before new ones get 503"
+    )
 
     # Security (service/auth.py, service/integrity.py) ------------------------------------
     model_require_sha256: bool = Field(
@@ -145,6 +154,8 @@ class Settings(BaseSettings):
     shutdown_grace_s: float = Field(10.0, ge=0.0, description="on SIGTERM, time in-flight work gets to finish")
 
     # Internal constants (not read from the environment; tests and benchmarks set them in code) ---
+    # Predict a few scenes before reporting ready (tests turn it off to start faster).
+    warmup: bool = True
     # Which code runs the encoders' LSTMs and the decoder's loop: native (C++, model/native/),
     # torchscript (the artifact's own), compiled (a .pt2 artifact's AOTInductor decoders), or
     # auto (compiled for a .pt2, else native where it can be built, else torchscript with a

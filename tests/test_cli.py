@@ -46,7 +46,7 @@ def test_serve_freezes_the_heap_before_the_predictor_reports_ready(monkeypatch) 
         async def start(self) -> None:
             raise Stop
 
-    monkeypatch.setattr(cli, "Server", Recording)
+    monkeypatch.setattr("service.server.Server", Recording)  # serve imports it when called
     with pytest.raises(Stop):
         asyncio.run(cli.serve(Settings(http_port=0, grpc_port=0)))
     assert made[0]._before_ready is cli.freeze_heap

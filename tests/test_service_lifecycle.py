@@ -112,12 +112,14 @@ def test_a_corrupt_model_file_is_never_ready(tmp_path: Path) -> None:
         assert r.status_code == 503 and "not a TorchScript archive" in r.json()["message"]
 
 
+NO_WARMUP = ("--set", "warmup=false")  # `nhuman serve` with that internal constant changed
 _LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+)")
 
 
 def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifact: Path) -> None:
-    env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_SHUTDOWN_GRACE_S": "30", "NHUMAN_WARMUP": "false"}
-    cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(artifact)]
+    env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_SHUTDOWN_GRACE_S": "30"}
+    cmd = [sys.executable, "-m", "service.testing", "serve", *NO_WARMUP, "--http-port", "0", "--grpc-port", "0"]
+    cmd += ["--model", str(artifact)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         lines: list[str] = []
@@ -218,8 +220,9 @@ def test_the_http_app_alone_starts_and_stops_its_predictor(artifact: Path) -> No
 def _serve(artifact: Path, **env: str) -> tuple[subprocess.Popen, str, str, list[str]]:
     """A real ``nhuman serve`` on free ports: (process, HTTP URL, gRPC target, its stderr lines so far
     and to come). `_stop` ends it."""
-    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_WARMUP": "false", **env}
-    cmd = [sys.executable, "-m", "service", "serve", "--http-port", "0", "--grpc-port", "0", "--model", str(artifact)]
+    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", **env}
+    cmd = [sys.executable, "-m", "service.testing", "serve", *NO_WARMUP, "--http-port", "0", "--grpc-port", "0"]
+    cmd += ["--model", str(artifact)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
     lines: list[str] = []
     while (match := _LISTENING.search("".join(lines))) is None:

@@ -40,6 +40,8 @@ spec:
             - {name: MALLOC_ARENA_MAX, value: "4"}
             - {name: GLIBC_TUNABLES, value: "glibc.malloc.mmap_threshold=4194304:glibc.malloc.trim_threshold=67108864"}
             - {name: NHUMAN_SHUTDOWN_GRACE_S, value: "10"}
+            # One worker per requested CPU: with no CPU limit the node's cores would set the count.
+            - {name: NHUMAN_WORKERS, value: "2"}
           ports:
             - {name: http, containerPort: 8000, protocol: TCP}
             - {name: grpc, containerPort: 50051, protocol: TCP}

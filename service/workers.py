@@ -1,0 +1,273 @@
+"""`nhuman serve` as several worker processes on the same two ports.
+
+One Python process serves at most one core's worth of Python: its event loop (parsing,
+validation, encoding) and the model's Python parts take turns under the GIL, so at 32
+clients a single process leaves the second core partly idle. Each worker here is a whole
+`Server` (both transports, its own predictor and batcher) listening with SO_REUSEPORT on
+the same ports, and the kernel spreads new connections between them
+(benchmarks/results/*/serving.md). A connection, and so a stream, stays with one worker.
+
+The supervisor (the process `nhuman serve` started) reserves the ports (bound, never
+listening, so no connection lands on it), spawns the workers, prints the serving line once
+every worker has loaded its model (or failed to: a worker that cannot load stays up and not
+ready, as a single process does), restarts a worker that dies, and on SIGTERM or SIGINT
+passes the signal on and waits for the workers' graceful drains. A worker that dies before
+it listens (a port or TLS problem would repeat) stops the whole server. Each worker watches
+its supervisor and drains if it disappears. ``GET /metrics`` from any worker sums all of
+them (prometheus_client's multiprocess mode).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import multiprocessing
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+MAX_AUTO_WORKERS = 4  # each worker holds its own torch and model (about 300 MB)
+RESTART_DELAY_S = 1.0
+_CGROUP = Path("/sys/fs/cgroup")
+_MULTIPROC = "PROMETHEUS_MULTIPROC_DIR"
+
+
+def usable_cpus(cgroup: Path = _CGROUP) -> int:
+    """CPUs this process may run on: its affinity, lowered by a cgroup CPU quota (a container's
+    CPU limit), rounded up."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    quota = None
+    with contextlib.suppress(OSError, ValueError):  # cgroup v2
+        limit, period = (cgroup / "cpu.max").read_text().split()[:2]
+        if limit != "max":
+            quota = int(limit) / int(period)
+    if quota is None:
+        with contextlib.suppress(OSError, ValueError):  # cgroup v1
+            limit_us = int((cgroup / "cpu" / "cpu.cfs_quota_us").read_text())
+            period_us = int((cgroup / "cpu" / "cpu.cfs_period_us").read_text())
+            if limit_us > 0:
+                quota = limit_us / period_us
+    if quota is not None:
+        cpus = min(cpus, max(1, math.ceil(quota)))
+    return max(1, cpus)
+
+
+def worker_count(settings: Settings, *, platform: str = sys.platform, cpus: int | None = None) -> int:
+    """The workers `nhuman serve` starts; raises ValueError for several off Linux, where
+    SO_REUSEPORT does not spread connections."""
+    if settings.workers == 0:
+        return 1 if platform != "linux" else min(MAX_AUTO_WORKERS, cpus or usable_cpus())
+    if settings.workers > 1 and platform != "linux":
+        raise ValueError(f"workers: {settings.workers} needs Linux (SO_REUSEPORT); set 1 on {platform}")
+    return settings.workers
+
+
+def reserve_port(host: str, port: int) -> socket.socket:
+    """A socket bound to ``(host, port)`` with SO_REUSEPORT and not listening: it holds the
+    port (0: a free one) for the workers' own listening sockets."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise OSError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
+    return sock
+
+
+# The worker ---------------------------------------------------------------------------
+
+
+def _worker_main(settings: Settings, index: int, events: Any, supervisor: int, replacement: bool) -> None:
+    """A spawned worker: a whole server on the reserved ports, reporting to the supervisor.
+    ``replacement`` (of a worker that died): it listens only once its model is ready, so the
+    kernel hands it no connection before it can answer."""
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s %(name)s [worker {index}]: %(message)s")
+    try:
+        asyncio.run(_serve_worker(settings, index, events, supervisor, replacement))
+    except Exception as exc:  # before it listens: the supervisor stops the server with this
+        events.put(("died", index, f"{type(exc).__name__}: {exc}"))
+        raise SystemExit(1) from None
+
+
+async def _serve_worker(settings: Settings, index: int, events: Any, supervisor: int, replacement: bool) -> None:
+    from service.cli import freeze_heap
+    from service.predictor import Predictor
+    from service.server import Server
+
+    server = Server(settings, Predictor(settings, before_ready=freeze_heap), reuse_port=True)
+    if replacement:
+        await server.predictor.start()
+        await asyncio.gather(server.predictor.wait_loaded(), return_exceptions=True)
+    await server.start()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, server.request_shutdown)
+    events.put(("listening", index, os.getpid()))
+
+    async def watch_supervisor() -> None:
+        while os.getppid() == supervisor:
+            await asyncio.sleep(0.5)
+        log.warning("nhuman: the supervisor is gone; draining")
+        server.request_shutdown()
+
+    watch = loop.create_task(watch_supervisor())
+    await asyncio.gather(server.predictor.wait_loaded(), return_exceptions=True)
+    events.put(("loaded", index, server.predictor.ready))
+    await server.wait()
+    watch.cancel()
+
+
+# The supervisor -----------------------------------------------------------------------
+
+
+@dataclass
+class _Worker:
+    process: BaseProcess
+    listening: bool = False
+    loaded: bool = False
+
+
+class Supervisor:
+    def __init__(self, settings: Settings, count: int) -> None:
+        self.count = count
+        self._sockets = [reserve_port(settings.host, port) for port in (settings.http_port, settings.grpc_port)]
+        self.http_port, self.grpc_port = (s.getsockname()[1] for s in self._sockets)
+        self.settings = settings.model_copy(update={"http_port": self.http_port, "grpc_port": self.grpc_port})
+        self._context = multiprocessing.get_context("spawn")  # not fork: torch's threads
+        self._events = self._context.Queue()
+        self._workers: dict[int, _Worker] = {}
+        self._stopping = False
+        self._announced = False
+        self._metrics_dir = tempfile.mkdtemp(prefix="nhuman-metrics-")
+
+    def _spawn(self, index: int, replacement: bool = False) -> None:
+        process = self._context.Process(
+            target=_worker_main,
+            args=(self.settings, index, self._events, os.getpid(), replacement),
+            name=f"nhuman-worker-{index}",
+        )
+        # Read by prometheus_client when the worker imports it: multiprocess mode. Set for the
+        # spawn only (the child copies the environment), not for this process.
+        before = os.environ.get(_MULTIPROC)
+        os.environ[_MULTIPROC] = self._metrics_dir
+        try:
+            process.start()
+        finally:
+            if before is None:
+                del os.environ[_MULTIPROC]
+            else:
+                os.environ[_MULTIPROC] = before
+        self._workers[index] = _Worker(process)
+
+    def stop(self, signum: int = signal.SIGTERM, frame: Any = None) -> None:
+        """Signal handler: pass SIGTERM on to every worker; `run` then waits for them."""
+        self._stopping = True
+        for worker in self._workers.values():
+            if worker.process.is_alive():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(worker.process.pid, signal.SIGTERM)
+
+    def run(self) -> int:
+        """Serve until SIGTERM or SIGINT (-> 0), or until a worker dies before it listens (-> 1)."""
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+        try:
+            for index in range(self.count):
+                self._spawn(index)
+            code = self._supervise()
+            self._wait_all()
+            return code
+        finally:
+            for sock in self._sockets:
+                sock.close()
+            shutil.rmtree(self._metrics_dir, ignore_errors=True)
+
+    def _supervise(self) -> int:
+        while True:
+            self._read_events(timeout=0.2)
+            if self._stopping:
+                return 0
+            for index, worker in list(self._workers.items()):
+                if worker.process.is_alive():
+                    continue
+                self._read_events(timeout=0.1)  # its last words, if it sent any
+                code = worker.process.exitcode
+                if not worker.listening:
+                    log.error("nhuman: worker %d exited (code %s) before it listened", index, code)
+                    self.stop()
+                    return 1
+                self._forget(worker)
+                log.warning("nhuman: worker %d exited (code %s); starting another", index, code)
+                time.sleep(RESTART_DELAY_S)
+                if not self._stopping:
+                    self._spawn(index, replacement=True)
+
+    def _read_events(self, timeout: float) -> None:
+        with contextlib.suppress(Exception):  # queue.Empty
+            while True:
+                kind, index, value = self._events.get(timeout=timeout)
+                timeout = 0.0
+                worker = self._workers.get(index)
+                if worker is None:
+                    continue
+                if kind == "listening":
+                    worker.listening = True
+                elif kind == "loaded":
+                    worker.loaded = True
+                elif kind == "died":
+                    log.error("nhuman: worker %d: %s", index, value)
+                self._announce()
+
+    def _announce(self) -> None:
+        if self._announced or not all(w.loaded for w in self._workers.values()):
+            return
+        self._announced = True
+        s = self.settings
+        print(
+            f"nhuman: serving HTTP on http://{s.host}:{self.http_port} and gRPC on {s.host}:{self.grpc_port} "
+            f"(model {s.model}, {self.count} workers)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def _forget(self, worker: _Worker) -> None:
+        """A dead worker's live gauges leave the metrics (its counters stay in the sums)."""
+        from prometheus_client import multiprocess
+
+        with contextlib.suppress(Exception):
+            multiprocess.mark_process_dead(worker.process.pid, self._metrics_dir)
+
+    def _wait_all(self) -> None:
+        """Each worker drains within its grace period; one that outlives it by 10 s is killed."""
+        deadline = time.monotonic() + self.settings.shutdown_grace_s + 10.0
+        for worker in self._workers.values():
+            worker.process.join(max(0.0, deadline - time.monotonic()))
+            if worker.process.is_alive():
+                log.error("nhuman: worker %s did not stop in time; killing it", worker.process.name)
+                worker.process.kill()
+                worker.process.join(5)
+
+
+def supervise(settings: Settings, count: int) -> int:
+    """Raises `service.auth.ConfigError` (bad keys or certificate) before any worker starts."""
+    from service.auth import api_keys, tls_files
+
+    tls_files(settings)
+    api_keys(settings)
+    return Supervisor(settings, count).run()

@@ -1,0 +1,198 @@
+"""Several workers on the same ports (`service.workers`): the count, a real `nhuman serve`
+with two workers (both serve, the same answers, summed metrics, a killed worker replaced,
+SIGTERM), and the ways it refuses to start."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import httpx
+import pytest
+
+from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from service.settings import Settings
+from service.testing import grpc_request, scene_body, wait_until
+from service.workers import MAX_AUTO_WORKERS, Supervisor, usable_cpus, worker_count
+
+ROOT = Path(__file__).resolve().parent.parent
+_LISTENING = re.compile(
+    r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 127\.0\.0\.1:(\d+) \(.*, (\d+) workers\)"
+)
+
+
+# The count --------------------------------------------------------------------------
+
+
+def test_the_automatic_count_is_one_worker_per_usable_cpu_up_to_the_cap() -> None:
+    auto = Settings(workers=0)
+    assert worker_count(auto, platform="linux", cpus=2) == 2
+    assert worker_count(auto, platform="linux", cpus=64) == MAX_AUTO_WORKERS
+    assert worker_count(auto, platform="darwin", cpus=8) == 1  # SO_REUSEPORT does not spread connections there
+    assert worker_count(Settings(workers=3), platform="linux", cpus=1) == 3  # asked for: as asked
+    with pytest.raises(ValueError, match=r"workers: 2 needs Linux"):
+        worker_count(Settings(workers=2), platform="win32")
+
+
+def test_usable_cpus_follow_a_cgroup_quota(tmp_path: Path) -> None:
+    affinity = len(os.sched_getaffinity(0))
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    assert usable_cpus(tmp_path) == affinity
+    (tmp_path / "cpu.max").write_text("50000 100000\n")  # half a CPU: one worker
+    assert usable_cpus(tmp_path) == 1
+    v1 = tmp_path / "v1"
+    (v1 / "cpu").mkdir(parents=True)
+    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("100000\n")
+    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
+    assert usable_cpus(v1) == 1
+    assert usable_cpus(tmp_path / "absent") == affinity
+
+
+def test_a_negative_worker_count_is_refused_naming_the_setting() -> None:
+    with pytest.raises(ValueError, match="workers"):
+        Settings(workers=-1)
+
+
+# A real server ------------------------------------------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    """The worker processes of supervisor ``pid`` (multiprocessing's resource tracker excluded)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and b"spawn_main" in cmdline:
+            found.append(int(stat.parent.name))
+    return sorted(found)
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _start(artifact: Path, *args: str, **env: str) -> tuple[subprocess.Popen, list[str], re.Match | None]:
+    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", **env}
+    cmd = [sys.executable, "-m", "service.testing", "serve", "--set", "warmup=false", *args]
+    cmd += ["--http-port", env.get("_HTTP_PORT", "0"), "--grpc-port", "0", "--model", str(artifact)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    while (match := _LISTENING.search("".join(lines))) is None:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        lines.append(line)
+    return proc, lines, match
+
+
+def _reader(proc: subprocess.Popen, lines: list[str]) -> threading.Thread:
+    thread = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)  # keep the pipe drained
+    thread.start()
+    return thread
+
+
+def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_a_killed_worker(
+    artifact: Path,
+) -> None:
+    proc, lines, match = _start(artifact, NHUMAN_WORKERS="2", NHUMAN_SHUTDOWN_GRACE_S="10")
+    try:
+        assert match is not None, "".join(lines)
+        assert match.group(3) == "2"
+        drain = _reader(proc, lines)
+        http, target = f"http://127.0.0.1:{match.group(1)}", f"127.0.0.1:{match.group(2)}"
+        workers = _children(proc.pid)
+        assert len(workers) == 2
+        # Every worker loaded its model before the serving line: every connection is ready.
+        cpu_before = {pid: _cpu_seconds(pid) for pid in workers}
+        body = scene_body(agents=4, num_samples=20, seed=5)
+        answers = set()
+        for _ in range(40):  # a new connection each: the kernel spreads them between the workers
+            r = httpx.post(f"{http}/predict", json=body, timeout=30)
+            assert r.status_code == 200, r.text
+            answers.add(str(r.json()["predictions"]))
+        for _ in range(10):
+            with grpc.insecure_channel(target) as channel:
+                reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(body), timeout=30)
+                assert reply.seed == 5 and reply.predictions
+        assert len(answers) == 1  # the same model and seed in every worker: the same answer
+        busy = [_cpu_seconds(pid) - cpu_before[pid] for pid in workers]
+        assert min(busy) > 0.05, busy  # both workers served
+        metrics = httpx.get(f"{http}/metrics").text
+        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 40\.0$', metrics, re.M), metrics
+        assert re.search(r'^nhuman_requests_total\{code="OK",transport="grpc"\} 10\.0$', metrics, re.M)
+        assert re.search(r"^nhuman_ready 1\.0$", metrics, re.M)
+
+        os.kill(workers[1], signal.SIGKILL)
+        for _ in range(30):  # the other worker goes on answering meanwhile
+            assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
+        wait_until(lambda: len(_children(proc.pid)) == 2 and workers[1] not in _children(proc.pid), timeout=60)
+        replacement = next(pid for pid in _children(proc.pid) if pid not in workers)
+        wait_until(lambda: _cpu_seconds(replacement) > 0 and _listening_pids(int(match.group(1))) >= 2, timeout=60)
+        for _ in range(30):  # the replacement listens only once ready: never a 503
+            assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
+        metrics = httpx.get(f"{http}/metrics").text  # the killed worker's counts stay in the sums
+        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 100\.0$', metrics, re.M), metrics
+        assert any("worker 1 exited (code -9); starting another" in line for line in lines)
+
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+        drain.join(10)
+        assert _children(proc.pid) == []
+        assert "Traceback" not in "".join(lines), "".join(lines)
+        with pytest.raises(httpx.ConnectError):  # nobody listens once the server has exited
+            httpx.get(f"{http}/healthz")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+
+
+def _listening_pids(port: int) -> int:
+    """Sockets listening on ``port`` on 127.0.0.1 (from /proc/net/tcp: state 0A)."""
+    rows = Path("/proc/net/tcp").read_text().splitlines()[1:]
+    return sum(1 for row in rows if row.split()[1] == f"0100007F:{port:04X}" and row.split()[3] == "0A")
+
+
+def test_a_port_in_use_stops_the_start_with_the_address(artifact: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for workers in ("1", "2"):
+            proc, lines, match = _start(artifact, NHUMAN_WORKERS=workers, _HTTP_PORT=str(port))
+            assert match is None
+            assert proc.wait(timeout=60) != 0
+            out = "".join(lines) + proc.stderr.read()
+            proc.stderr.close()
+            assert f"cannot listen for HTTP on 127.0.0.1:{port}" in out or f"cannot listen on 127.0.0.1:{port}" in out
+            assert "Traceback" not in out, out
+
+
+def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, tmp_path: Path) -> None:
+    # Past the supervisor's own checks (Supervisor directly): each worker fails to read the keys.
+    settings = Settings(
+        host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False, api_keys_file=tmp_path / "none"
+    )
+    supervisor = Supervisor(settings, 2)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        started = time.monotonic()
+        assert supervisor.run() == 1
+        assert time.monotonic() - started < 60
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    assert "PROMETHEUS_MULTIPROC_DIR" not in os.environ  # set for the workers only
