@@ -74,8 +74,8 @@ class Server:
             time.sleep(0.1)
 
     def rss_mb(self, field: str = "VmRSS") -> float:
-        status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        return int(re.search(rf"^{field}:\s+(\d+) kB", status, re.M).group(1)) / 1024
+        """Summed over the server's processes (supervisor and workers)."""
+        return machine.tree_memory_mb(self.proc.pid, field)
 
     def stop(self) -> int:
         self.proc.terminate()

@@ -70,3 +70,41 @@ def results_dir() -> Path:
     path = RESULTS / family(name, flags)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its children (a server's workers), from /proc."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return [pid, *children]
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """User and system CPU time ``pid`` and its living children have used so far."""
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def tree_memory_mb(pid: int, field: str = "VmRSS") -> float:
+    """A /proc status field (VmRSS; VmHWM: each process's own peak) summed over ``pid`` and its children."""
+    total = 0
+    for p in process_tree(pid):
+        try:
+            status = Path(f"/proc/{p}/status").read_text()
+        except OSError:
+            continue
+        found = re.search(rf"^{field}:\s+(\d+) kB", status, re.M)
+        total += int(found.group(1)) if found else 0
+    return total / 1024

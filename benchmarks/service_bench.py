@@ -117,13 +117,12 @@ class ServerProcess:
         raise RuntimeError("server never became ready")
 
     def cpu_seconds(self) -> float:
-        """User and system CPU time the server process has used so far."""
-        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        """User and system CPU time the server (its workers included) has used so far."""
+        return machine.tree_cpu_seconds(self.proc.pid)
 
     def peak_rss_mb(self) -> float:
-        status = Path(f"/proc/{self.proc.pid}/status").read_text()
-        return int(re.search(r"^VmHWM:\s+(\d+) kB", status, re.M).group(1)) / 1024
+        """Each process's peak RSS, summed over the server's processes (supervisor and workers)."""
+        return machine.tree_memory_mb(self.proc.pid, "VmHWM")
 
     def stop(self) -> int:
         self.proc.terminate()

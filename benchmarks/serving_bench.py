@@ -5,10 +5,11 @@
 The standard scene (10 people + a robot with one plan, 20 samples, horizon 12). In process:
 scenes per second of one model call handed ``--clients`` such scenes (validated, batched,
 predicted and unpacked, no transport), measured before, between and after the served runs.
-Served: ``nhuman serve`` with its default settings, loaded by generators that take almost
-no CPU from the server on a 2-core machine: `wrk` (HTTP/1.1, ``--clients`` keep-alive
-connections) and `h2load` from nghttp2 (gRPC unary calls: HTTP/2 POSTs of the
-length-prefixed protobuf, ``--clients`` connections with one call in flight each). Each
+Served: ``nhuman serve`` with its default settings (a worker per CPU), and with one worker,
+loaded by generators that take almost no CPU from the server on a 2-core machine: `wrk`
+(HTTP/1.1, ``--clients`` keep-alive connections) and `h2load` from nghttp2 (gRPC unary
+calls: HTTP/2 POSTs of the length-prefixed protobuf, ``--clients`` connections with one
+call in flight each). Each
 generator's CPU time is reported, the server's, and how busy its model threads were. Goal:
 served >= 90% of in process over both transports.
 
@@ -53,6 +54,7 @@ from service.http_app import to_query  # noqa: E402
 from service.predictor import Predictor  # noqa: E402
 from service.settings import Settings, default_model_path  # noqa: E402
 from service.testing import grpc_request  # noqa: E402
+from service.workers import worker_count  # noqa: E402
 
 RESULTS = machine.results_dir()
 GOAL = 0.90
@@ -175,21 +177,27 @@ def main() -> None:
         "HTTP (wrk)": lambda srv: run_wrk(srv.http, body, args.clients, args.seconds),
         "gRPC (h2load)": lambda srv: run_h2load(srv.grpc, message, args.clients, args.seconds),
     }
-    server = ServerProcess(model, batching=True, internal=internal)
-    try:
-        with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
-            reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
-            assert reply.predictions, "empty gRPC answer"
-        served = {}
-        for name, run in runs.items():
-            run(server)  # warm: the first seconds fill the batcher's and the allocator's pools
-            served[name] = _with_cpu(server, run)
-            reference.append(in_process(predictor, args.clients, args.seconds / 2))
-            served[name]["in_process_scenes_per_s"] = (reference[-2] + reference[-1]) / 2
-            served[name]["ratio"] = served[name]["scenes_per_s"] / served[name]["in_process_scenes_per_s"]
-            print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s, {served[name]['ratio']:.0%}", flush=True)
-    finally:
-        server.stop()
+    workers = worker_count(Settings(**internal))
+    served = {}
+    # The default (a worker per CPU), then one worker: the same transports, side by side.
+    for count in dict.fromkeys((workers, 1)):
+        label = "" if count == workers else f", {count} worker"
+        server = ServerProcess(model, batching=True, internal={**internal, "workers": str(count)})
+        try:
+            with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
+                reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
+                assert reply.predictions, "empty gRPC answer"
+            for transport_name, run in runs.items():
+                name = transport_name + label
+                run(server)  # warm: the first seconds fill the batcher's and the allocator's pools
+                served[name] = _with_cpu(server, run)
+                served[name]["workers"] = count
+                reference.append(in_process(predictor, args.clients, args.seconds / 2))
+                served[name]["in_process_scenes_per_s"] = (reference[-2] + reference[-1]) / 2
+                served[name]["ratio"] = served[name]["scenes_per_s"] / served[name]["in_process_scenes_per_s"]
+                print(f"{name}: {served[name]['scenes_per_s']:.0f} scenes/s, {served[name]['ratio']:.0%}", flush=True)
+        finally:
+            server.stop()
     transport = {}
     server = ServerProcess(model, batching=True, internal=internal, launcher=Path(__file__).with_name(CACHED))
     try:
@@ -213,6 +221,7 @@ def main() -> None:
             "ratio": batcher_rate / batcher_reference,
         },
         "transport_alone": transport,
+        "workers": workers,
         "goal_ratio": GOAL,
     }
     (RESULTS / "serving.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -271,7 +280,8 @@ def write_markdown(s: dict) -> None:
     lines = [
         "# Served against in process (`benchmarks/serving_bench.py`)",
         "",
-        f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings; "
+        f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings "
+        f"({s['workers']} workers: one per CPU), and with one worker; "
         f"standard scene (10 people + robot, 20 samples, horizon 12); {s['clients']} clients, "
         f"{s['seconds']:g} s per run after a warm-up run. In process: one model call of {s['clients']} scenes, "
         f"back to back, at the start, after the batcher run, and after each served run ({ref} scenes/s); "
@@ -285,25 +295,28 @@ def write_markdown(s: dict) -> None:
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0) + sum(r.get("server_errors", {}).values())
         met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
+        goal = f">= {s['goal_ratio']:.0%}: {met}" if r.get("workers", s["workers"]) == s["workers"] else "-"
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
             f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | {r['machine_idle_share']:.0%} | "
             f"{r['machine_steal_share']:.0%} | {r['model_calls_running']:.2f} | {r['mean_batch']:.1f} | "
-            f">= {s['goal_ratio']:.0%}: {met} |"
+            f"{goal} |"
         )
     b = s["through_batcher"]
     lines += [
         "",
-        "Model calls running: the server's model threads busy with a call, on average (the default "
-        "`model_concurrency` is 2); requests per call: the batches they got (the server's `/metrics`).",
+        "Model calls running: the server's model threads busy with a call, on average, summed over its "
+        "workers (`model_concurrency` is 2 in each); requests per call: the batches they got (the server's "
+        "`/metrics`). The goal is the default's (the first two rows).",
         "",
         "Where the difference goes:",
         "",
         f"- Through the batcher without a transport ({s['clients']} coroutines calling `Predictor.predict` in "
         f"one process, the server's default settings): {b['scenes_per_s']:.0f} scenes/s, {b['ratio']:.0%} of "
         f"in process ({b['in_process_scenes_per_s']:.0f}).",
-        "- Each transport alone (`benchmarks/cached_answer_server.py`: the service with every model call "
-        "answered at once from one cached answer; parsing, validation, batching, encoding and sockets its own):",
+        "- Each transport alone (`benchmarks/cached_answer_server.py`, default settings: the service with every "
+        "model call answered at once from one cached answer; parsing, validation, batching, encoding and "
+        "sockets its own):",
         "",
         "| transport (generator) | requests/s | errors | server CPU (cores) | server CPU ms per request |",
         "|---|---:|---:|---:|---:|",

@@ -110,6 +110,33 @@ def decoder_share(decoder_threads: int, calls: int) -> int:
     return max(1, decoder_threads // max(1, calls))
 
 
+class CallCount:
+    """Model calls running now, for `decoder_share`: this process's, or, given ``shared`` (an
+    array with a slot per worker, in shared memory), every worker's on the machine, so that
+    the workers' decoders together do not outnumber the cores either."""
+
+    def __init__(self, shared: Any = None, slot: int = 0) -> None:
+        self._shared, self._slot = shared, slot
+        self._lock = threading.Lock() if shared is None else shared.get_lock()
+        self._mine = 0
+
+    def enter(self) -> int:
+        """Count a call in; -> the calls running now, itself included."""
+        with self._lock:
+            if self._shared is None:
+                self._mine += 1
+                return self._mine
+            self._shared[self._slot] += 1
+            return sum(self._shared)
+
+    def leave(self) -> None:
+        with self._lock:
+            if self._shared is None:
+                self._mine -= 1
+            else:
+                self._shared[self._slot] -= 1
+
+
 def _warmup_requests(config: ModelConfig) -> list[Request]:
     """Small synthetic scenes: with a conditioning agent (both outputs) and without. Made here,
     not through `Predictor.prepare`: the request limits of the settings (a max_samples below
@@ -136,17 +163,18 @@ class Predictor:
         loader: Callable[[Path], ScenePredictor] | None = None,
         metrics: Metrics | None = None,
         before_ready: Callable[[], object] | None = None,
+        calls: CallCount | None = None,
     ) -> None:
         """``before_ready``: called in the loading thread once the model is loaded and warmed
         up, before the predictor reports ready (`nhuman serve` freezes its heap there); if it
-        raises, that is logged and the predictor is ready all the same."""
+        raises, that is logged and the predictor is ready all the same. ``calls``: where the
+        model calls running are counted (default: this predictor's own)."""
         self.settings = settings
         self.metrics = metrics or Metrics()
         self._loader = loader or self._load_artifact  # a seam: tests gate or fail loading
         self._before_ready = before_ready
         self._model: ScenePredictor | None = None
-        self._calls = 0  # model calls running now (worker threads), under _calls_lock
-        self._calls_lock = threading.Lock()
+        self.calls = calls or CallCount()  # model calls running now (worker threads)
         self.state = "idle"  # idle -> loading -> ready | failed; ready -> draining
         self.error: str | None = None  # why loading failed
         self._executor: ThreadPoolExecutor | None = None
@@ -412,16 +440,14 @@ class Predictor:
         The model calls running at once share ``decoder_threads``: a call that starts while
         another runs splits its decoder samples between ``decoder_threads // calls`` threads
         (1 with the defaults), so that under load the decoders do not outnumber the threads
-        (`decoder_share`); a call alone takes them all."""
-        with self._calls_lock:
-            self._calls += 1
-            calls = self._calls
+        (`decoder_share`; under several workers, the calls of all of them); a call alone takes
+        them all."""
+        calls = self.calls.enter()
         try:
             threads = decoder_share(self.settings.decoder_threads, calls)
             return self.model.predict([job.request for job in jobs], validated=True, decoder_threads=threads)
         finally:
-            with self._calls_lock:
-                self._calls -= 1
+            self.calls.leave()
 
     def predict_now(self, query: Query) -> Prediction:
         """Validate and predict in the calling thread, without batching (tests, tools)."""

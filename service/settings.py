@@ -190,7 +190,8 @@ class Settings(BaseSettings):
     batch_max_rows: int = Field(4096, ge=1)
     batch_max_wait_ms: float = Field(1.0, ge=0.0)
     # Model calls running at once: the next batch's Python part runs while the last one is in
-    # the C++ decoder, which does not hold the GIL (benchmarks/results/*/service.md).
+    # the C++ decoder, which does not hold the GIL (benchmarks/results/*/service.md). Under
+    # several workers, 1 in each unless set (service.workers; benchmarks/results/*/serving.md).
     model_concurrency: int = Field(2, ge=1, le=16)
 
     @classmethod

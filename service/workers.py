@@ -6,6 +6,9 @@ clients a single process leaves the second core partly idle. Each worker here is
 `Server` (both transports, its own predictor and batcher) listening with SO_REUSEPORT on
 the same ports, and the kernel spreads new connections between them
 (benchmarks/results/*/serving.md). A connection, and so a stream, stays with one worker.
+The workers count their model calls in one shared array, so that a call's decoder threads
+are its share of all the calls running on the machine (`service.predictor.decoder_share`): a
+lone request still gets them all.
 
 The supervisor (the process `nhuman serve` started) reserves the ports (bound, never
 listening, so no connection lands on it), spawns the workers, prints the serving line once
@@ -93,24 +96,28 @@ def reserve_port(host: str, port: int) -> socket.socket:
 # The worker ---------------------------------------------------------------------------
 
 
-def _worker_main(settings: Settings, index: int, events: Any, supervisor: int, replacement: bool) -> None:
+def _worker_main(settings: Settings, index: int, events: Any, calls: Any, supervisor: int, replacement: bool) -> None:
     """A spawned worker: a whole server on the reserved ports, reporting to the supervisor.
     ``replacement`` (of a worker that died): it listens only once its model is ready, so the
-    kernel hands it no connection before it can answer."""
+    kernel hands it no connection before it can answer. ``calls``: the shared count of model
+    calls running, a slot per worker (`service.predictor.CallCount`)."""
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s %(name)s [worker {index}]: %(message)s")
     try:
-        asyncio.run(_serve_worker(settings, index, events, supervisor, replacement))
+        asyncio.run(_serve_worker(settings, index, events, calls, supervisor, replacement))
     except Exception as exc:  # before it listens: the supervisor stops the server with this
         events.put(("died", index, f"{type(exc).__name__}: {exc}"))
         raise SystemExit(1) from None
 
 
-async def _serve_worker(settings: Settings, index: int, events: Any, supervisor: int, replacement: bool) -> None:
+async def _serve_worker(
+    settings: Settings, index: int, events: Any, calls: Any, supervisor: int, replacement: bool
+) -> None:
     from service.cli import freeze_heap
-    from service.predictor import Predictor
+    from service.predictor import CallCount, Predictor
     from service.server import Server
 
-    server = Server(settings, Predictor(settings, before_ready=freeze_heap), reuse_port=True)
+    predictor = Predictor(settings, before_ready=freeze_heap, calls=CallCount(calls, index))
+    server = Server(settings, predictor, reuse_port=True)
     if replacement:
         await server.predictor.start()
         await asyncio.gather(server.predictor.wait_loaded(), return_exceptions=True)
@@ -148,9 +155,15 @@ class Supervisor:
         self.count = count
         self._sockets = [reserve_port(settings.host, port) for port in (settings.http_port, settings.grpc_port)]
         self.http_port, self.grpc_port = (s.getsockname()[1] for s in self._sockets)
-        self.settings = settings.model_copy(update={"http_port": self.http_port, "grpc_port": self.grpc_port})
+        update: dict[str, Any] = {"http_port": self.http_port, "grpc_port": self.grpc_port}
+        if "model_concurrency" not in settings.model_fields_set:
+            # One model call at a time in each worker: the other workers' calls keep the cores
+            # busy while this one's Python part runs, and its batches stay larger.
+            update["model_concurrency"] = 1
+        self.settings = settings.model_copy(update=update)
         self._context = multiprocessing.get_context("spawn")  # not fork: torch's threads
         self._events = self._context.Queue()
+        self._calls = self._context.Array("i", count)  # model calls running, per worker
         self._workers: dict[int, _Worker] = {}
         self._stopping = False
         self._announced = False
@@ -159,7 +172,7 @@ class Supervisor:
     def _spawn(self, index: int, replacement: bool = False) -> None:
         process = self._context.Process(
             target=_worker_main,
-            args=(self.settings, index, self._events, os.getpid(), replacement),
+            args=(self.settings, index, self._events, self._calls, os.getpid(), replacement),
             name=f"nhuman-worker-{index}",
         )
         # Read by prometheus_client when the worker imports it: multiprocess mode. Set for the
@@ -247,14 +260,19 @@ class Supervisor:
         )
 
     def _forget(self, worker: _Worker) -> None:
-        """A dead worker's live gauges leave the metrics (its counters stay in the sums)."""
+        """A dead worker's live gauges leave the metrics (its counters stay in the sums), and
+        the model calls it was running leave the shared count."""
         from prometheus_client import multiprocess
 
+        index = next(i for i, w in self._workers.items() if w is worker)
+        with self._calls.get_lock():
+            self._calls[index] = 0
         with contextlib.suppress(Exception):
             multiprocess.mark_process_dead(worker.process.pid, self._metrics_dir)
 
     def _wait_all(self) -> None:
         """Each worker drains within its grace period; one that outlives it by 10 s is killed."""
+        self.stop()  # again: a worker spawned while the signal came has not had it
         deadline = time.monotonic() + self.settings.shutdown_grace_s + 10.0
         for worker in self._workers.values():
             worker.process.join(max(0.0, deadline - time.monotonic()))

@@ -19,6 +19,7 @@ import httpx
 import pytest
 
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
+from service.predictor import CallCount, decoder_share
 from service.settings import Settings
 from service.testing import grpc_request, scene_body, wait_until
 from service.workers import MAX_AUTO_WORKERS, Supervisor, usable_cpus, worker_count
@@ -54,6 +55,33 @@ def test_usable_cpus_follow_a_cgroup_quota(tmp_path: Path) -> None:
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
     assert usable_cpus(v1) == 1
     assert usable_cpus(tmp_path / "absent") == affinity
+
+
+def test_the_workers_count_their_model_calls_together() -> None:
+    import multiprocessing
+
+    shared = multiprocessing.get_context("spawn").Array("i", 2)
+    first, second = CallCount(shared, 0), CallCount(shared, 1)
+    assert first.enter() == 1  # alone: decoder_share gives it every decoder thread
+    assert second.enter() == 2  # the other worker's call counts too
+    assert decoder_share(2, 2) == 1
+    first.leave()
+    assert list(shared) == [0, 1] and second.enter() == 2
+    alone = CallCount()  # one process: its own count
+    assert alone.enter() == 1 and alone.enter() == 2
+
+
+def test_workers_run_one_model_call_at_a_time_unless_set(artifact: Path) -> None:
+    base = {"host": "127.0.0.1", "http_port": 0, "grpc_port": 0, "model": artifact}
+    default = Supervisor(Settings(**base), 2)
+    chosen = Supervisor(Settings(**base, model_concurrency=3), 2)
+    try:
+        assert default.settings.model_concurrency == 1 and chosen.settings.model_concurrency == 3
+        assert default.settings.http_port != 0 and default.settings.grpc_port != 0  # reserved for the workers
+    finally:
+        for supervisor in (default, chosen):
+            for sock in supervisor._sockets:
+                sock.close()
 
 
 def test_a_negative_worker_count_is_refused_naming_the_setting() -> None:
