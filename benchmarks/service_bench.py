@@ -6,9 +6,10 @@ cross-request batching: p50 / p99 latency as the client sees it, throughput in s
 per second, the mean batch size, and the server's peak resident memory (VmHWM). The
 in-process model time of the same scene is measured first, for reference.
 
-The server runs as its own process (``python -m service serve``) so its memory is its
-own; the clients are one asyncio process on the same machine (on 2 cores they compete
-with the server: the numbers are what one box does, clients included). HTTP clients are a
+The server runs as its own process (``python -m service serve``, one worker:
+``NHUMAN_WORKERS=1``) so its memory is its own; the clients are one asyncio process on the
+same machine (on 2 cores they compete with the server: the numbers are what one box does,
+clients included). HTTP clients are a
 minimal keep-alive HTTP/1.1 connection each (`_Http1`), gRPC clients share one channel.
 
     .venv/bin/python benchmarks/service_bench.py [--seconds 5] [--model PATH]
@@ -263,6 +264,10 @@ def main() -> None:
     )
     args = parser.parse_args()
     internal = {} if args.torch_threads is None else {"torch_threads": str(args.torch_threads)}
+    # One worker: the A/Bs here (batching, model concurrency, decoder) are of one server process,
+    # and the gRPC clients share one channel, i.e. one connection, which one worker serves.
+    # The default's workers at 32 clients: serving_bench.py.
+    internal["workers"] = "1"
     model = args.model or default_model_path()
     tmp = None
     if not model.is_file():  # timing does not depend on the weights
@@ -391,7 +396,7 @@ def main() -> None:
         "# Service benchmark (`benchmarks/service_bench.py`)",
         "",
         f"Machine: {summary['machine']}. Scene: {summary['scene']}. {args.seconds:g} s per configuration; "
-        f"server = `python -m service serve` ({args.torch_threads or 1} torch thread(s)), "
+        f"server = `python -m service serve` with one worker ({args.torch_threads or 1} torch thread(s)), "
         "clients = one asyncio process on the same machine.",
         "",
         f"Model: `{model.name}`. 1-minute load average before / after the run: "

@@ -306,8 +306,8 @@ def write_markdown(s: dict) -> None:
     lines += [
         "",
         "Model calls running: the server's model threads busy with a call, on average, summed over its "
-        "workers (`model_concurrency` is 2 in each); requests per call: the batches they got (the server's "
-        "`/metrics`). The goal is the default's (the first two rows).",
+        "workers (one call at a time in each of several workers, two in a lone one); requests per call: the "
+        "batches they got (the server's `/metrics`). The goal is the default's (the first two rows).",
         "",
         "Where the difference goes:",
         "",
