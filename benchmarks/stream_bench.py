@@ -47,8 +47,9 @@ from load_bench import Server  # noqa: E402
 from service.gen.nhuman.v1 import predictor_pb2 as pb  # noqa: E402
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc  # noqa: E402
 from service.grpc_app import _varint  # noqa: E402
-from service.settings import default_model_path  # noqa: E402
+from service.settings import Settings, default_model_path  # noqa: E402
 from service.testing import grpc_request, scene_body  # noqa: E402
+from service.workers import worker_count  # noqa: E402
 
 STREAM = "/nhuman.v1.Predictor/StreamPredict"
 
@@ -349,7 +350,8 @@ def markdown(result: dict, info: dict, args: argparse.Namespace) -> str:
             "# One gRPC stream under a perception loop",
             "",
             f"`python benchmarks/stream_bench.py --seconds {args.seconds:g} --paced-seconds {args.paced_seconds:g}` "
-            f"on {machine.line(info)}; model `{Path(args.model).name}`. The server is its own process, the client "
+            f"on {machine.line(info)}; model `{Path(args.model).name}`. The server is `nhuman serve` with its defaults "
+            f"({worker_count(Settings())} workers; a stream, one connection, stays with one of them), the client "
             "one asyncio process on the same machine speaking the raw `StreamPredict` wire; every message is the "
             "standard scene (10 people + a robot with one plan, 20 samples, horizon 12). Age: from the tick that "
             "produced a snapshot to its answer.",
