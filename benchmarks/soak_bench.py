@@ -45,7 +45,8 @@ from load_bench import RssSampler, Server  # noqa: E402
 from clients import AsyncClient, AsyncGrpcClient, Prediction, Snapshot, StreamReply  # noqa: E402
 from clients.errors import NhumanError  # noqa: E402
 from clients.retry import NO_RETRY  # noqa: E402
-from service.settings import default_model_path  # noqa: E402
+from service.settings import Settings, default_model_path  # noqa: E402
+from service.workers import worker_count  # noqa: E402
 from tests.load import check, load_scenes, references  # noqa: E402
 
 OUTCOMES = ("ok", "superseded", "overloaded", "mismatch", "error")
@@ -230,9 +231,10 @@ def markdown(summary: dict, info: dict, args: argparse.Namespace) -> str:
             "",
             *rows,
             "",
-            f"Server RSS: {m['start_mb']:.1f} MB once the references were taken, {m['midpoint_mean_mb']:.1f} MB at "
-            f"the midpoint, {m['last_tenth_mean_mb']:.1f} MB over the last tenth ({m['samples']} samples, every "
-            f"{args.interval:g} s); peak {m['peak_vmhwm_mb']:.1f} MB.",
+            f"Server RSS, summed over its processes (`nhuman serve` with its defaults: {summary['workers']} "
+            f"workers and their supervisor): {m['start_mb']:.1f} MB once the references were taken, "
+            f"{m['midpoint_mean_mb']:.1f} MB at the midpoint, {m['last_tenth_mean_mb']:.1f} MB over the last "
+            f"tenth ({m['samples']} samples, every {args.interval:g} s); peak {m['peak_vmhwm_mb']:.1f} MB.",
             "",
             f"- Growth over the second half: {m['second_half_growth_mb']:+.2f} MB (means), "
             f"{m['second_half_fit_growth_mb']:+.2f} MB (fitted line); goal < {GOAL_MB:g} MB: "
@@ -273,6 +275,7 @@ def main() -> None:
         },
         "memory": memory,
         "memory_goal_met": growth < GOAL_MB,
+        "workers": worker_count(Settings()),
         "first_errors": state.errors[:10],
         "rss_samples": box[0].samples,
     }

@@ -28,6 +28,7 @@ import logging
 import math
 import multiprocessing
 import os
+import queue
 import shutil
 import signal
 import socket
@@ -232,7 +233,7 @@ class Supervisor:
                     self._spawn(index, replacement=True)
 
     def _read_events(self, timeout: float) -> None:
-        with contextlib.suppress(Exception):  # queue.Empty
+        with contextlib.suppress(queue.Empty):
             while True:
                 kind, index, value = self._events.get(timeout=timeout)
                 timeout = 0.0

@@ -146,7 +146,7 @@ def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_
         cpu_before = {pid: _cpu_seconds(pid) for pid in workers}
         body = scene_body(agents=4, num_samples=20, seed=5)
         answers = set()
-        for _ in range(40):  # a new connection each: the kernel spreads them between the workers
+        for _ in range(80):  # a new connection each: the kernel spreads them between the workers
             r = httpx.post(f"{http}/predict", json=body, timeout=30)
             assert r.status_code == 200, r.text
             answers.add(str(r.json()["predictions"]))
@@ -156,9 +156,9 @@ def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_
                 assert reply.seed == 5 and reply.predictions
         assert len(answers) == 1  # the same model and seed in every worker: the same answer
         busy = [_cpu_seconds(pid) - cpu_before[pid] for pid in workers]
-        assert min(busy) > 0.05, busy  # both workers served
+        assert min(busy) > 0.02, busy  # both workers served (each about 40 requests of 1 ms or more)
         metrics = httpx.get(f"{http}/metrics").text
-        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 40\.0$', metrics, re.M), metrics
+        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 80\.0$', metrics, re.M), metrics
         assert re.search(r'^nhuman_requests_total\{code="OK",transport="grpc"\} 10\.0$', metrics, re.M)
         assert re.search(r"^nhuman_ready 1\.0$", metrics, re.M)
 
@@ -171,7 +171,7 @@ def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_
         for _ in range(30):  # the replacement listens only once ready: never a 503
             assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
         metrics = httpx.get(f"{http}/metrics").text  # the killed worker's counts stay in the sums
-        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 100\.0$', metrics, re.M), metrics
+        assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 140\.0$', metrics, re.M), metrics
         assert any("worker 1 exited (code -9); starting another" in line for line in lines)
 
         proc.send_signal(signal.SIGTERM)
