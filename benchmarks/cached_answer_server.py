@@ -22,7 +22,7 @@ from service.testing import main
 
 _real_run = predictor.Predictor._run
 _cached: list = []
-_first = threading.Lock()  # two model calls run at once: only one makes the cached answer
+_first = threading.Lock()  # model calls may run at once: only one makes the cached answer
 
 
 def _cached_run(self: predictor.Predictor, jobs: list) -> list:
@@ -32,6 +32,8 @@ def _cached_run(self: predictor.Predictor, jobs: list) -> list:
     return _cached * len(jobs)
 
 
+# At import: the workers of `nhuman serve`, spawned, run this file's top level again, and so
+# each replaces its own model call too.
 predictor.Predictor._run = _cached_run  # type: ignore[method-assign]
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@
   ran, because their caller gave up: ``deadline`` (timeout or gRPC deadline) or ``cancelled``
   (the client disconnected or cancelled the call).
 
-Under several workers (`service.workers`) each worker's values go to files in
-``PROMETHEUS_MULTIPROC_DIR`` and any worker's ``/metrics`` sums them all: counters and
+Under several workers (`service.workers`) each worker's values go to files in one folder
+(``PROMETHEUS_MULTIPROC_DIR``, set for the workers) and any worker's ``/metrics`` sums them all: counters and
 histograms over every worker that ran, the queue and in-flight gauges over the live ones;
 ``nhuman_ready`` is the least of the live workers' (1 once all are ready).
 
@@ -22,8 +22,6 @@ code ``499`` (HTTP, the client closed the connection) or ``CANCELLED`` (gRPC).
 """
 
 from __future__ import annotations
-
-import os
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest, multiprocess
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
@@ -36,7 +34,10 @@ CONTENT_TYPE = CONTENT_TYPE_LATEST
 
 
 class Metrics:
-    def __init__(self) -> None:
+    def __init__(self, multiprocess_dir: str | None = None) -> None:
+        """``multiprocess_dir``: a worker's (`service.workers`): the folder of every worker's
+        values, which ``exposition`` sums."""
+        self._multiprocess_dir = multiprocess_dir
         self.registry = CollectorRegistry(auto_describe=True)
         r = self.registry
         self.requests = Counter("nhuman_requests", "Prediction requests by outcome.", ["transport", "code"], registry=r)
@@ -75,9 +76,8 @@ class Metrics:
         self.latency.labels(transport).observe(seconds)
 
     def exposition(self) -> bytes:
-        folder = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
-        if folder is None:
+        if self._multiprocess_dir is None:
             return generate_latest(self.registry)
         every_worker = CollectorRegistry()
-        multiprocess.MultiProcessCollector(every_worker, path=folder)
+        multiprocess.MultiProcessCollector(every_worker, path=self._multiprocess_dir)
         return generate_latest(every_worker)

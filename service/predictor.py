@@ -112,29 +112,29 @@ def decoder_share(decoder_threads: int, calls: int) -> int:
 
 class CallCount:
     """Model calls running now, for `decoder_share`: this process's, or, given ``shared`` (an
-    array with a slot per worker, in shared memory), every worker's on the machine, so that
-    the workers' decoders together do not outnumber the cores either."""
+    array in shared memory with a slot per worker, each written by its own worker only), every
+    worker's on the machine, so that the workers' decoders together do not outnumber the cores
+    either. No lock is shared between processes: a worker killed at any moment holds none."""
 
     def __init__(self, shared: Any = None, slot: int = 0) -> None:
         self._shared, self._slot = shared, slot
-        self._lock = threading.Lock() if shared is None else shared.get_lock()
+        self._lock = threading.Lock()  # this process's threads
         self._mine = 0
 
     def enter(self) -> int:
         """Count a call in; -> the calls running now, itself included."""
         with self._lock:
+            self._mine += 1
             if self._shared is None:
-                self._mine += 1
                 return self._mine
-            self._shared[self._slot] += 1
+            self._shared[self._slot] = self._mine
             return sum(self._shared)
 
     def leave(self) -> None:
         with self._lock:
-            if self._shared is None:
-                self._mine -= 1
-            else:
-                self._shared[self._slot] -= 1
+            self._mine -= 1
+            if self._shared is not None:
+                self._shared[self._slot] = self._mine
 
 
 def _warmup_requests(config: ModelConfig) -> list[Request]:

@@ -155,6 +155,10 @@ class Server:
     async def wait(self) -> None:
         await self._done.wait()
 
+    @property
+    def stopping(self) -> bool:
+        return self._stopping.is_set()
+
     def request_shutdown(self) -> None:
         """Signal-handler safe: schedule `shutdown` on the running loop."""
         if not self._stopping.is_set():

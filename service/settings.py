@@ -213,6 +213,8 @@ class Settings(BaseSettings):
     def _consistent(self) -> Settings:
         if self.default_samples > self.max_samples:
             raise ValueError(f"default_samples ({self.default_samples}) exceeds max_samples ({self.max_samples})")
+        if self.http_port == self.grpc_port != 0:
+            raise ValueError(f"http_port and grpc_port: both {self.http_port}; give each its own port")
         if (self.tls_cert_file is None) != (self.tls_key_file is None):
             raise ValueError("tls_cert_file and tls_key_file: set both (TLS) or neither")
         return self

@@ -10,14 +10,16 @@ The workers count their model calls in one shared array, so that a call's decode
 are its share of all the calls running on the machine (`service.predictor.decoder_share`): a
 lone request still gets them all.
 
-The supervisor (the process `nhuman serve` started) reserves the ports (bound, never
-listening, so no connection lands on it), spawns the workers, prints the serving line once
-every worker has loaded its model (or failed to: a worker that cannot load stays up and not
-ready, as a single process does), restarts a worker that dies, and on SIGTERM or SIGINT
-passes the signal on and waits for the workers' graceful drains. A worker that dies before
-it listens (a port or TLS problem would repeat) stops the whole server. Each worker watches
-its supervisor and drains if it disappears. ``GET /metrics`` from any worker sums all of
-them (prometheus_client's multiprocess mode).
+The supervisor (the process `nhuman serve` started) checks that nobody holds the ports,
+reserves them (bound, never listening, so no connection lands on it), spawns the workers,
+prints the serving line once every worker listens, restarts a worker that dies (with a
+growing delay while replacements keep dying), and on SIGTERM passes the signal on and waits
+for the workers' graceful drains. A worker listens only once its model is loaded (or has
+failed to load: then it stays up and not ready, as a single process does), so a connection
+never reaches a worker that is still loading. A worker of the first set that dies before it
+listens stops the whole server (the same failure would repeat). Each worker watches its
+supervisor and drains if it disappears. ``GET /metrics`` from any worker sums all of them
+(prometheus_client's multiprocess mode).
 """
 
 from __future__ import annotations
@@ -45,28 +47,37 @@ from service.settings import Settings
 log = logging.getLogger(__name__)
 
 MAX_AUTO_WORKERS = 4  # each worker holds its own torch and model (about 300 MB)
-RESTART_DELAY_S = 1.0
+RESTART_DELAY_S = (1.0, 30.0)  # first and longest wait before a replacement
 _CGROUP = Path("/sys/fs/cgroup")
 _MULTIPROC = "PROMETHEUS_MULTIPROC_DIR"
 
 
-def usable_cpus(cgroup: Path = _CGROUP) -> int:
-    """CPUs this process may run on: its affinity, lowered by a cgroup CPU quota (a container's
-    CPU limit), rounded up."""
+def _quota(folder: Path) -> float | None:
+    """CPUs a cgroup folder's quota allows (v2 ``cpu.max``, v1 ``cpu.cfs_*``), None if unlimited."""
+    with contextlib.suppress(OSError, ValueError):
+        limit, period = (folder / "cpu.max").read_text().split()[:2]
+        return None if limit == "max" else int(limit) / int(period)
+    with contextlib.suppress(OSError, ValueError):
+        limit_us = int((folder / "cpu" / "cpu.cfs_quota_us").read_text())
+        period_us = int((folder / "cpu" / "cpu.cfs_period_us").read_text())
+        return limit_us / period_us if limit_us > 0 else None
+    return None
+
+
+def usable_cpus(cgroup: Path = _CGROUP, own: Path = Path("/proc/self/cgroup")) -> int:
+    """CPUs this process may run on: its affinity, lowered by the tightest CPU quota of the
+    cgroup mount's root (a container's limit) and of this process's own cgroup and its
+    parents (a systemd ``CPUQuota``), rounded up."""
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    quota = None
-    with contextlib.suppress(OSError, ValueError):  # cgroup v2
-        limit, period = (cgroup / "cpu.max").read_text().split()[:2]
-        if limit != "max":
-            quota = int(limit) / int(period)
-    if quota is None:
-        with contextlib.suppress(OSError, ValueError):  # cgroup v1
-            limit_us = int((cgroup / "cpu" / "cpu.cfs_quota_us").read_text())
-            period_us = int((cgroup / "cpu" / "cpu.cfs_period_us").read_text())
-            if limit_us > 0:
-                quota = limit_us / period_us
-    if quota is not None:
-        cpus = min(cpus, max(1, math.ceil(quota)))
+    folders = [cgroup]
+    with contextlib.suppress(OSError):
+        for line in own.read_text().splitlines():
+            if line.startswith("0::/"):  # cgroup v2: this process's path under the mount
+                path = cgroup / line[4:].strip()
+                folders += [path, *[p for p in path.parents if p.is_relative_to(cgroup) and p != cgroup]]
+    quotas = [q for q in map(_quota, folders) if q is not None]
+    if quotas:
+        cpus = min(cpus, max(1, math.ceil(min(quotas))))
     return max(1, cpus)
 
 
@@ -82,8 +93,16 @@ def worker_count(settings: Settings, *, platform: str = sys.platform, cpus: int 
 
 def reserve_port(host: str, port: int) -> socket.socket:
     """A socket bound to ``(host, port)`` with SO_REUSEPORT and not listening: it holds the
-    port (0: a free one) for the workers' own listening sockets."""
+    port (0: a free one) for the workers' own listening sockets. A port another socket holds
+    is refused, even one with SO_REUSEPORT (another server of the same user would share it)."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    if port != 0:
+        with socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind((host, port))
+            except OSError as exc:
+                raise OSError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     try:
@@ -97,35 +116,45 @@ def reserve_port(host: str, port: int) -> socket.socket:
 # The worker ---------------------------------------------------------------------------
 
 
-def _worker_main(settings: Settings, index: int, events: Any, calls: Any, supervisor: int, replacement: bool) -> None:
+def _worker_main(settings: Settings, index: int, events: Any, calls: Any, metrics_dir: str, supervisor: int) -> None:
     """A spawned worker: a whole server on the reserved ports, reporting to the supervisor.
-    ``replacement`` (of a worker that died): it listens only once its model is ready, so the
-    kernel hands it no connection before it can answer. ``calls``: the shared count of model
-    calls running, a slot per worker (`service.predictor.CallCount`)."""
+    ``calls``: the shared count of model calls running, a slot per worker
+    (`service.predictor.CallCount`); ``metrics_dir``: where every worker's metrics go."""
+    # SIGTERM from the supervisor stops a worker; a terminal's Ctrl-C reaches the supervisor.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s %(name)s [worker {index}]: %(message)s")
     try:
-        asyncio.run(_serve_worker(settings, index, events, calls, supervisor, replacement))
-    except Exception as exc:  # before it listens: the supervisor stops the server with this
+        asyncio.run(_serve_worker(settings, index, events, calls, metrics_dir, supervisor))
+    except Exception as exc:  # the supervisor logs it (and stops the server if it never listened)
         events.put(("died", index, f"{type(exc).__name__}: {exc}"))
         raise SystemExit(1) from None
 
 
 async def _serve_worker(
-    settings: Settings, index: int, events: Any, calls: Any, supervisor: int, replacement: bool
+    settings: Settings, index: int, events: Any, calls: Any, metrics_dir: str, supervisor: int
 ) -> None:
     from service.cli import freeze_heap
+    from service.metrics import Metrics
     from service.predictor import CallCount, Predictor
     from service.server import Server
 
-    predictor = Predictor(settings, before_ready=freeze_heap, calls=CallCount(calls, index))
+    metrics = Metrics(multiprocess_dir=metrics_dir)
+    predictor = Predictor(settings, before_ready=freeze_heap, metrics=metrics, calls=CallCount(calls, index))
     server = Server(settings, predictor, reuse_port=True)
-    if replacement:
-        await server.predictor.start()
-        await asyncio.gather(server.predictor.wait_loaded(), return_exceptions=True)
-    await server.start()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, server.request_shutdown)
+    stop_early = asyncio.Event()
+    loop.add_signal_handler(signal.SIGTERM, stop_early.set)
+    # Listen only once loaded: the kernel hands a worker no connection before it can answer.
+    await predictor.start()
+    loading = asyncio.ensure_future(predictor.wait_loaded())
+    stopped = asyncio.ensure_future(stop_early.wait())
+    await asyncio.wait((loading, stopped), return_when=asyncio.FIRST_COMPLETED)
+    if stop_early.is_set():  # SIGTERM came while it loaded
+        await predictor.stop()
+        return
+    stopped.cancel()
+    await server.start()
+    loop.add_signal_handler(signal.SIGTERM, server.request_shutdown)
     events.put(("listening", index, os.getpid()))
 
     async def watch_supervisor() -> None:
@@ -135,8 +164,6 @@ async def _serve_worker(
         server.request_shutdown()
 
     watch = loop.create_task(watch_supervisor())
-    await asyncio.gather(server.predictor.wait_loaded(), return_exceptions=True)
-    events.put(("loaded", index, server.predictor.ready))
     await server.wait()
     watch.cancel()
 
@@ -147,8 +174,8 @@ async def _serve_worker(
 @dataclass
 class _Worker:
     process: BaseProcess
+    first: bool  # of the first set, not a replacement
     listening: bool = False
-    loaded: bool = False
 
 
 class Supervisor:
@@ -164,16 +191,19 @@ class Supervisor:
         self.settings = settings.model_copy(update=update)
         self._context = multiprocessing.get_context("spawn")  # not fork: torch's threads
         self._events = self._context.Queue()
-        self._calls = self._context.Array("i", count)  # model calls running, per worker
+        # Model calls running, a slot per worker, each written by its worker alone: no lock,
+        # so a worker killed at any moment cannot leave one held.
+        self._calls = self._context.RawArray("i", count)
         self._workers: dict[int, _Worker] = {}
         self._stopping = False
         self._announced = False
-        self._metrics_dir = tempfile.mkdtemp(prefix="nhuman-metrics-")
+        self._deaths = 0  # replacements that died in a row: the restart delay grows with them
+        self._metrics_dir = ""
 
-    def _spawn(self, index: int, replacement: bool = False) -> None:
+    def _spawn(self, index: int, first: bool) -> None:
         process = self._context.Process(
             target=_worker_main,
-            args=(self.settings, index, self._events, self._calls, os.getpid(), replacement),
+            args=(self.settings, index, self._events, self._calls, self._metrics_dir, os.getpid()),
             name=f"nhuman-worker-{index}",
         )
         # Read by prometheus_client when the worker imports it: multiprocess mode. Set for the
@@ -187,7 +217,7 @@ class Supervisor:
                 del os.environ[_MULTIPROC]
             else:
                 os.environ[_MULTIPROC] = before
-        self._workers[index] = _Worker(process)
+        self._workers[index] = _Worker(process, first)
 
     def stop(self, signum: int = signal.SIGTERM, frame: Any = None) -> None:
         """Signal handler: pass SIGTERM on to every worker; `run` then waits for them."""
@@ -198,12 +228,14 @@ class Supervisor:
                     os.kill(worker.process.pid, signal.SIGTERM)
 
     def run(self) -> int:
-        """Serve until SIGTERM or SIGINT (-> 0), or until a worker dies before it listens (-> 1)."""
+        """Serve until SIGTERM or SIGINT (-> 0), or until a worker of the first set dies before
+        it listens (-> 1)."""
         signal.signal(signal.SIGTERM, self.stop)
         signal.signal(signal.SIGINT, self.stop)
+        self._metrics_dir = tempfile.mkdtemp(prefix="nhuman-metrics-")
         try:
             for index in range(self.count):
-                self._spawn(index)
+                self._spawn(index, first=True)
             code = self._supervise()
             self._wait_all()
             return code
@@ -215,22 +247,30 @@ class Supervisor:
     def _supervise(self) -> int:
         while True:
             self._read_events(timeout=0.2)
-            if self._stopping:
-                return 0
             for index, worker in list(self._workers.items()):
+                if self._stopping:
+                    return 0
                 if worker.process.is_alive():
                     continue
                 self._read_events(timeout=0.1)  # its last words, if it sent any
                 code = worker.process.exitcode
-                if not worker.listening:
+                if self._stopping:
+                    return 0
+                if worker.first and not worker.listening:
                     log.error("nhuman: worker %d exited (code %s) before it listened", index, code)
                     self.stop()
                     return 1
-                self._forget(worker)
-                log.warning("nhuman: worker %d exited (code %s); starting another", index, code)
-                time.sleep(RESTART_DELAY_S)
-                if not self._stopping:
-                    self._spawn(index, replacement=True)
+                self._forget(index, worker)
+                self._deaths = 0 if worker.listening else self._deaths + 1
+                first, longest = RESTART_DELAY_S
+                delay = min(longest, first * 2**self._deaths)
+                log.warning("nhuman: worker %d exited (code %s); another in %.0f s", index, code, delay)
+                deadline = time.monotonic() + delay
+                while not self._stopping and time.monotonic() < deadline:
+                    self._read_events(timeout=min(0.2, max(0.0, deadline - time.monotonic())))
+                if self._stopping:
+                    return 0
+                self._spawn(index, first=False)
 
     def _read_events(self, timeout: float) -> None:
         with contextlib.suppress(queue.Empty):
@@ -242,14 +282,12 @@ class Supervisor:
                     continue
                 if kind == "listening":
                     worker.listening = True
-                elif kind == "loaded":
-                    worker.loaded = True
                 elif kind == "died":
                     log.error("nhuman: worker %d: %s", index, value)
                 self._announce()
 
     def _announce(self) -> None:
-        if self._announced or not all(w.loaded for w in self._workers.values()):
+        if self._announced or not all(w.listening for w in self._workers.values()):
             return
         self._announced = True
         s = self.settings
@@ -260,14 +298,12 @@ class Supervisor:
             flush=True,
         )
 
-    def _forget(self, worker: _Worker) -> None:
+    def _forget(self, index: int, worker: _Worker) -> None:
         """A dead worker's live gauges leave the metrics (its counters stay in the sums), and
         the model calls it was running leave the shared count."""
         from prometheus_client import multiprocess
 
-        index = next(i for i, w in self._workers.items() if w is worker)
-        with self._calls.get_lock():
-            self._calls[index] = 0
+        self._calls[index] = 0
         with contextlib.suppress(Exception):
             multiprocess.mark_process_dead(worker.process.pid, self._metrics_dir)
 

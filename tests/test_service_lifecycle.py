@@ -117,7 +117,8 @@ _LISTENING = re.compile(r"serving HTTP on http://127\.0\.0\.1:(\d+) and gRPC on 
 
 
 def test_sigterm_finishes_requests_in_flight_refuses_new_ones_and_exits_0(artifact: Path) -> None:
-    env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_SHUTDOWN_GRACE_S": "30"}
+    # One process here (its five requests in one predictor); the 16-client test below runs the workers.
+    env = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_SHUTDOWN_GRACE_S": "30", "NHUMAN_WORKERS": "1"}
     cmd = [sys.executable, "-m", "service.testing", "serve", *NO_WARMUP, "--http-port", "0", "--grpc-port", "0"]
     cmd += ["--model", str(artifact)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
@@ -257,7 +258,7 @@ def test_sigterm_under_load_of_16_clients_answers_every_request_or_refuses_it_cl
     """8 HTTP clients, 4 gRPC unary callers and 4 gRPC streams send back to back; SIGTERM; each
     gets only correct answers until a clean refusal (503 shutting_down / UNAVAILABLE, or a
     refused connection once the server has exited), never a reset, a 500 or a wrong answer."""
-    proc, http, target, stderr = _serve(artifact, NHUMAN_SHUTDOWN_GRACE_S="30")
+    proc, http, target, stderr = _serve(artifact, NHUMAN_SHUTDOWN_GRACE_S="30", NHUMAN_WORKERS="2")
     done: dict[str, list] = {}  # client -> outcomes: "ok", or the one that ended it
     lock = threading.Lock()
 

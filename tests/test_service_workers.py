@@ -60,7 +60,7 @@ def test_usable_cpus_follow_a_cgroup_quota(tmp_path: Path) -> None:
 def test_the_workers_count_their_model_calls_together() -> None:
     import multiprocessing
 
-    shared = multiprocessing.get_context("spawn").Array("i", 2)
+    shared = multiprocessing.get_context("spawn").RawArray("i", 2)
     first, second = CallCount(shared, 0), CallCount(shared, 1)
     assert first.enter() == 1  # alone: decoder_share gives it every decoder thread
     assert second.enter() == 2  # the other worker's call counts too
@@ -84,9 +84,11 @@ def test_workers_run_one_model_call_at_a_time_unless_set(artifact: Path) -> None
                 sock.close()
 
 
-def test_a_negative_worker_count_is_refused_naming_the_setting() -> None:
+def test_a_negative_worker_count_or_one_port_for_both_transports_is_refused_naming_the_settings() -> None:
     with pytest.raises(ValueError, match="workers"):
         Settings(workers=-1)
+    with pytest.raises(ValueError, match="http_port and grpc_port: both 9000"):
+        Settings(http_port=9000, grpc_port=9000)
 
 
 # A real server ------------------------------------------------------------------------
@@ -163,21 +165,24 @@ def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_
         assert re.search(r"^nhuman_ready 1\.0$", metrics, re.M)
 
         os.kill(workers[1], signal.SIGKILL)
+        port = int(match.group(1))
+        # Until the kernel has closed the killed worker's socket, connections it had queued are reset.
+        wait_until(lambda: _listening_pids(port) == 1, timeout=30)
         for _ in range(30):  # the other worker goes on answering meanwhile
             assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
         wait_until(lambda: len(_children(proc.pid)) == 2 and workers[1] not in _children(proc.pid), timeout=60)
         replacement = next(pid for pid in _children(proc.pid) if pid not in workers)
-        wait_until(lambda: _cpu_seconds(replacement) > 0 and _listening_pids(int(match.group(1))) >= 2, timeout=60)
+        wait_until(lambda: _listening_pids(port) == 2, timeout=60)
         for _ in range(30):  # the replacement listens only once ready: never a 503
             assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
         metrics = httpx.get(f"{http}/metrics").text  # the killed worker's counts stay in the sums
         assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 140\.0$', metrics, re.M), metrics
-        assert any("worker 1 exited (code -9); starting another" in line for line in lines)
+        assert any("worker 1 exited (code -9); another in 1 s" in line for line in lines)
 
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
         drain.join(10)
-        assert _children(proc.pid) == []
+        assert not any(Path(f"/proc/{pid}").exists() for pid in (workers[0], replacement))  # none left behind
         assert "Traceback" not in "".join(lines), "".join(lines)
         with pytest.raises(httpx.ConnectError):  # nobody listens once the server has exited
             httpx.get(f"{http}/healthz")
@@ -194,8 +199,11 @@ def _listening_pids(port: int) -> int:
     return sum(1 for row in rows if row.split()[1] == f"0100007F:{port:04X}" and row.split()[3] == "0A")
 
 
-def test_a_port_in_use_stops_the_start_with_the_address(artifact: Path) -> None:
-    with socket.socket() as taken:
+@pytest.mark.parametrize("reuse_port", [False, True], ids=["plain", "so_reuseport"])
+def test_a_port_in_use_stops_the_start_with_the_address(artifact: Path, reuse_port: bool) -> None:
+    with socket.socket() as taken:  # with SO_REUSEPORT: as another nhuman of the same user holds it
+        if reuse_port:
+            taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
