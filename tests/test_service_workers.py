@@ -55,6 +55,13 @@ def test_usable_cpus_follow_a_cgroup_quota(tmp_path: Path) -> None:
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
     assert usable_cpus(v1) == 1
     assert usable_cpus(tmp_path / "absent") == affinity
+    # A quota on this process's own cgroup or a parent of it (systemd's CPUQuota) counts too.
+    (tmp_path / "cpu.max").write_text("max 100000\n")
+    (tmp_path / "system.slice" / "nhuman.service").mkdir(parents=True)
+    (tmp_path / "system.slice" / "cpu.max").write_text("100000 100000\n")
+    own = tmp_path / "self-cgroup"
+    own.write_text("0::/system.slice/nhuman.service\n")
+    assert usable_cpus(tmp_path, own) == 1
 
 
 def test_the_workers_count_their_model_calls_together() -> None:
