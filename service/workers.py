@@ -166,6 +166,9 @@ async def _serve_worker(
     watch = loop.create_task(watch_supervisor())
     await server.wait()
     watch.cancel()
+    # Drained: a later SIGTERM (a `kill` of every process) must not meet the closing loop.
+    loop.remove_signal_handler(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 # The supervisor -----------------------------------------------------------------------
@@ -176,6 +179,7 @@ class _Worker:
     process: BaseProcess
     first: bool  # of the first set, not a replacement
     listening: bool = False
+    signalled: bool = False  # sent SIGTERM
 
 
 class Supervisor:
@@ -220,10 +224,11 @@ class Supervisor:
         self._workers[index] = _Worker(process, first)
 
     def stop(self, signum: int = signal.SIGTERM, frame: Any = None) -> None:
-        """Signal handler: pass SIGTERM on to every worker; `run` then waits for them."""
+        """Signal handler: pass SIGTERM on to every worker (once); `run` then waits for them."""
         self._stopping = True
         for worker in self._workers.values():
-            if worker.process.is_alive():
+            if worker.process.is_alive() and not worker.signalled:
+                worker.signalled = True
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(worker.process.pid, signal.SIGTERM)
 
@@ -309,7 +314,7 @@ class Supervisor:
 
     def _wait_all(self) -> None:
         """Each worker drains within its grace period; one that outlives it by 10 s is killed."""
-        self.stop()  # again: a worker spawned while the signal came has not had it
+        self.stop()  # for a worker spawned while the signal came
         deadline = time.monotonic() + self.settings.shutdown_grace_s + 10.0
         for worker in self._workers.values():
             worker.process.join(max(0.0, deadline - time.monotonic()))
