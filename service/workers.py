@@ -155,6 +155,8 @@ async def _serve_worker(
     stopped.cancel()
     await server.start()
     loop.add_signal_handler(signal.SIGTERM, server.request_shutdown)
+    if stop_early.is_set():  # SIGTERM came while it started listening
+        server.request_shutdown()
     events.put(("listening", index, os.getpid()))
 
     async def watch_supervisor() -> None:

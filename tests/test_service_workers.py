@@ -239,3 +239,33 @@ def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, t
         for s, handler in handlers.items():
             signal.signal(s, handler)
     assert "PROMETHEUS_MULTIPROC_DIR" not in os.environ  # set for the workers only
+
+
+@pytest.mark.parametrize("moment", ["once the workers exist", "once a model is loaded"])
+def test_sigterm_while_the_workers_start_ends_the_server_cleanly_and_soon(artifact: Path, moment: str) -> None:
+    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_WORKERS": "2"}
+    cmd = [sys.executable, "-m", "service.testing", "serve", "--http-port", "0", "--grpc-port", "0"]
+    proc = subprocess.Popen([*cmd, "--model", str(artifact)], cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    try:
+        if moment == "once the workers exist":  # they are still importing torch
+            wait_until(lambda: len(_children(proc.pid)) == 2, timeout=30)
+        else:  # one worker is past loading, the other may be about to listen
+            while not any(" loaded from " in line for line in lines):
+                line = proc.stderr.readline()
+                assert line, "".join(lines)
+                lines.append(line)
+        workers = _children(proc.pid)
+        started = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+        assert time.monotonic() - started < 8.0  # nobody waited out a grace period, nobody was killed
+        lines += proc.stderr.readlines()
+        out = "".join(lines)
+        assert "Traceback" not in out and "did not stop in time" not in out, out
+        assert not any(Path(f"/proc/{pid}").exists() for pid in workers)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
