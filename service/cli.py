@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from pydantic import ValidationError
 
 from service.auth import ConfigError
-from service.settings import Settings
+from service.settings import Settings, address
 from service.workers import supervise, worker_count
 
 log = logging.getLogger(__name__)
@@ -62,8 +62,8 @@ async def serve(settings: Settings) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, server.request_shutdown)
     print(
-        f"nhuman: serving HTTP on http://{settings.host}:{server.http_port} "
-        f"and gRPC on {settings.host}:{server.grpc_port} (model {settings.model})",
+        f"nhuman: serving HTTP on http://{address(settings.host, server.http_port)} "
+        f"and gRPC on {address(settings.host, server.grpc_port)} (model {settings.model})",
         file=sys.stderr,
         flush=True,
     )

@@ -31,7 +31,7 @@ from service.auth import api_keys, tls_files
 from service.grpc_app import create_grpc_server, set_serving
 from service.http_app import create_app
 from service.predictor import Predictor
-from service.settings import Settings
+from service.settings import Settings, address
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise OSError(f"cannot listen for HTTP on {host}:{port}: {exc.strerror}") from None
+        raise OSError(f"cannot listen for HTTP on {address(host, port)}: {exc.strerror}") from None
     sock.listen(2048)
     sock.setblocking(False)
     return sock
@@ -89,14 +89,14 @@ class Server:
         await self.predictor.start()
         self._grpc, self._health = create_grpc_server(s, self.predictor, reuse_port=self._reuse_port)
         await set_serving(self._health, False)
-        address = f"{s.host}:{s.grpc_port}"
+        where = address(s.host, s.grpc_port)
         if self._tls is None:
-            self.grpc_port = self._grpc.add_insecure_port(address)
+            self.grpc_port = self._grpc.add_insecure_port(where)
         else:
             cert, key = self._tls
-            self.grpc_port = self._grpc.add_secure_port(address, grpc.ssl_server_credentials([(key, cert)]))
+            self.grpc_port = self._grpc.add_secure_port(where, grpc.ssl_server_credentials([(key, cert)]))
         if self.grpc_port == 0:
-            raise OSError(f"cannot listen for gRPC on {s.host}:{s.grpc_port}")
+            raise OSError(f"cannot listen for gRPC on {where}")
         await self._grpc.start()
         sock = _bind(s.host, s.http_port, self._reuse_port)
         self.http_port = sock.getsockname()[1]

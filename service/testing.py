@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 
 from service.predictor import Predictor
 from service.server import Server
-from service.settings import Settings
+from service.settings import Settings, address
 
 T = TypeVar("T")
 
@@ -39,11 +39,11 @@ class RunningServer:
     @property
     def http_url(self) -> str:
         scheme = "https" if self.server.settings.tls_cert_file is not None else "http"
-        return f"{scheme}://{self.server.settings.host}:{self.server.http_port}"
+        return f"{scheme}://{address(self.server.settings.host, self.server.http_port)}"
 
     @property
     def grpc_target(self) -> str:
-        return f"{self.server.settings.host}:{self.server.grpc_port}"
+        return address(self.server.settings.host, self.server.grpc_port)
 
     def call(self, coroutine: Coroutine[Any, Any, T], timeout: float | None = 60.0) -> T:
         """Run ``coroutine`` on the server's loop and return its result."""

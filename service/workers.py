@@ -29,8 +29,8 @@ import contextlib
 import logging
 import math
 import multiprocessing
+import multiprocessing.connection
 import os
-import queue
 import shutil
 import signal
 import socket
@@ -42,7 +42,7 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
-from service.settings import Settings
+from service.settings import Settings, address
 
 log = logging.getLogger(__name__)
 
@@ -102,14 +102,15 @@ def reserve_port(host: str, port: int) -> socket.socket:
             try:
                 probe.bind((host, port))
             except OSError as exc:
-                raise OSError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
+                raise OSError(f"cannot listen on {address(host, port)}: {exc.strerror}") from None
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # past the probe: TIME_WAIT is fine
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise OSError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
+        raise OSError(f"cannot listen on {address(host, port)}: {exc.strerror}") from None
     return sock
 
 
@@ -118,15 +119,19 @@ def reserve_port(host: str, port: int) -> socket.socket:
 
 def _worker_main(settings: Settings, index: int, events: Any, calls: Any, metrics_dir: str, supervisor: int) -> None:
     """A spawned worker: a whole server on the reserved ports, reporting to the supervisor.
-    ``calls``: the shared count of model calls running, a slot per worker
-    (`service.predictor.CallCount`); ``metrics_dir``: where every worker's metrics go."""
-    # SIGTERM from the supervisor stops a worker; a terminal's Ctrl-C reaches the supervisor.
+    ``events``: this worker's own pipe to the supervisor (no lock shared with the others: a
+    worker killed while it writes cannot block them); ``calls``: the shared count of model
+    calls running, a slot per worker (`service.predictor.CallCount`); ``metrics_dir``: where
+    every worker's metrics go."""
+    # SIGTERM from the supervisor stops a worker; a terminal's Ctrl-C is the supervisor's, which
+    # spawned this one with SIGINT blocked (a Ctrl-C during the spawn waits here, ignored).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s %(name)s [worker {index}]: %(message)s")
     try:
         asyncio.run(_serve_worker(settings, index, events, calls, metrics_dir, supervisor))
     except Exception as exc:  # the supervisor logs it (and stops the server if it never listened)
-        events.put(("died", index, f"{type(exc).__name__}: {exc}"))
+        events.send(("died", f"{type(exc).__name__}: {exc}"))
         raise SystemExit(1) from None
 
 
@@ -157,7 +162,7 @@ async def _serve_worker(
     loop.add_signal_handler(signal.SIGTERM, server.request_shutdown)
     if stop_early.is_set():  # SIGTERM came while it started listening
         server.request_shutdown()
-    events.put(("listening", index, os.getpid()))
+    events.send(("listening", os.getpid()))
 
     async def watch_supervisor() -> None:
         while os.getppid() == supervisor:
@@ -179,9 +184,11 @@ async def _serve_worker(
 @dataclass
 class _Worker:
     process: BaseProcess
+    events: Any  # the reading end of its pipe
     first: bool  # of the first set, not a replacement
     listening: bool = False
     signalled: bool = False  # sent SIGTERM
+    gone: bool = False  # dead and counted as such
 
 
 class Supervisor:
@@ -196,34 +203,39 @@ class Supervisor:
             update["model_concurrency"] = 1
         self.settings = settings.model_copy(update=update)
         self._context = multiprocessing.get_context("spawn")  # not fork: torch's threads
-        self._events = self._context.Queue()
         # Model calls running, a slot per worker, each written by its worker alone: no lock,
         # so a worker killed at any moment cannot leave one held.
         self._calls = self._context.RawArray("i", count)
         self._workers: dict[int, _Worker] = {}
+        self._restart_at: dict[int, float] = {}  # index -> when its replacement starts
+        self._deaths = [0] * count  # per index: replacements that died in a row before listening
         self._stopping = False
         self._announced = False
-        self._deaths = 0  # replacements that died in a row: the restart delay grows with them
         self._metrics_dir = ""
 
     def _spawn(self, index: int, first: bool) -> None:
+        reader, writer = self._context.Pipe(duplex=False)
         process = self._context.Process(
             target=_worker_main,
-            args=(self.settings, index, self._events, self._calls, self._metrics_dir, os.getpid()),
+            args=(self.settings, index, writer, self._calls, self._metrics_dir, os.getpid()),
             name=f"nhuman-worker-{index}",
         )
         # Read by prometheus_client when the worker imports it: multiprocess mode. Set for the
-        # spawn only (the child copies the environment), not for this process.
+        # spawn only (the child copies the environment), not for this process. SIGINT blocked:
+        # the child inherits the mask, and ignores a Ctrl-C that comes while it starts.
         before = os.environ.get(_MULTIPROC)
         os.environ[_MULTIPROC] = self._metrics_dir
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             process.start()
         finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
             if before is None:
                 del os.environ[_MULTIPROC]
             else:
                 os.environ[_MULTIPROC] = before
-        self._workers[index] = _Worker(process, first)
+            writer.close()  # the child's copy stays open: the pipe ends when the child does
+        self._workers[index] = _Worker(process, reader, first)
 
     def stop(self, signum: int = signal.SIGTERM, frame: Any = None) -> None:
         """Signal handler: pass SIGTERM on to every worker (once); `run` then waits for them."""
@@ -243,55 +255,59 @@ class Supervisor:
         try:
             for index in range(self.count):
                 self._spawn(index, first=True)
-            code = self._supervise()
-            self._wait_all()
-            return code
+            return self._supervise()
         finally:
+            self._wait_all()  # also after a failed spawn: the workers started go too
             for sock in self._sockets:
                 sock.close()
             shutil.rmtree(self._metrics_dir, ignore_errors=True)
 
     def _supervise(self) -> int:
-        while True:
+        """Each worker on its own schedule: a death is seen within 0.2 s, whatever another
+        worker's restart delay."""
+        while not self._stopping:
             self._read_events(timeout=0.2)
+            now = time.monotonic()
             for index, worker in list(self._workers.items()):
                 if self._stopping:
-                    return 0
-                if worker.process.is_alive():
-                    continue
-                self._read_events(timeout=0.1)  # its last words, if it sent any
-                code = worker.process.exitcode
-                if self._stopping:
-                    return 0
-                if worker.first and not worker.listening:
-                    log.error("nhuman: worker %d exited (code %s) before it listened", index, code)
-                    self.stop()
-                    return 1
-                self._forget(index, worker)
-                self._deaths = 0 if worker.listening else self._deaths + 1
-                first, longest = RESTART_DELAY_S
-                delay = min(longest, first * 2**self._deaths)
-                log.warning("nhuman: worker %d exited (code %s); another in %.0f s", index, code, delay)
-                deadline = time.monotonic() + delay
-                while not self._stopping and time.monotonic() < deadline:
-                    self._read_events(timeout=min(0.2, max(0.0, deadline - time.monotonic())))
-                if self._stopping:
-                    return 0
-                self._spawn(index, first=False)
+                    break
+                if not worker.gone and not worker.process.is_alive():
+                    self._read_events(timeout=0.05)  # its last words, if it sent any
+                    if self._stopping:
+                        break
+                    worker.gone = True
+                    code = worker.process.exitcode
+                    if worker.first and not worker.listening:
+                        log.error("nhuman: worker %d exited (code %s) before it listened", index, code)
+                        self.stop()
+                        return 1
+                    self._forget(index, worker)
+                    self._deaths[index] = 0 if worker.listening else self._deaths[index] + 1
+                    first, longest = RESTART_DELAY_S
+                    delay = min(longest, first * 2 ** self._deaths[index])
+                    log.warning("nhuman: worker %d exited (code %s); another in %.0f s", index, code, delay)
+                    self._restart_at[index] = now + delay
+                elif index in self._restart_at and now >= self._restart_at[index]:
+                    del self._restart_at[index]
+                    self._spawn(index, first=False)
+        return 0
 
     def _read_events(self, timeout: float) -> None:
-        with contextlib.suppress(queue.Empty):
-            while True:
-                kind, index, value = self._events.get(timeout=timeout)
-                timeout = 0.0
-                worker = self._workers.get(index)
-                if worker is None:
-                    continue
-                if kind == "listening":
-                    worker.listening = True
-                elif kind == "died":
-                    log.error("nhuman: worker %d: %s", index, value)
-                self._announce()
+        """What the workers have said: "listening" (the serving line once all have), "died"
+        (why, logged)."""
+        readers = {w.events: i for i, w in self._workers.items() if not w.events.closed}
+        for reader in multiprocessing.connection.wait(list(readers), timeout):
+            index = readers[reader]
+            try:
+                kind, value = reader.recv()
+            except (EOFError, OSError):  # the worker has exited: nothing more will come
+                reader.close()
+                continue
+            if kind == "listening":
+                self._workers[index].listening = True
+            elif kind == "died":
+                log.error("nhuman: worker %d: %s", index, value)
+        self._announce()
 
     def _announce(self) -> None:
         if self._announced or not all(w.listening for w in self._workers.values()):
@@ -299,8 +315,8 @@ class Supervisor:
         self._announced = True
         s = self.settings
         print(
-            f"nhuman: serving HTTP on http://{s.host}:{self.http_port} and gRPC on {s.host}:{self.grpc_port} "
-            f"(model {s.model}, {self.count} workers)",
+            f"nhuman: serving HTTP on http://{address(s.host, self.http_port)} and gRPC on "
+            f"{address(s.host, self.grpc_port)} (model {s.model}, {self.count} workers)",
             file=sys.stderr,
             flush=True,
         )
@@ -324,6 +340,7 @@ class Supervisor:
                 log.error("nhuman: worker %s did not stop in time; killing it", worker.process.name)
                 worker.process.kill()
                 worker.process.join(5)
+            worker.events.close()
 
 
 def supervise(settings: Settings, count: int) -> int:

@@ -20,7 +20,7 @@ import pytest
 
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.predictor import CallCount, decoder_share
-from service.settings import Settings
+from service.settings import Settings, address
 from service.testing import grpc_request, scene_body, wait_until
 from service.workers import MAX_AUTO_WORKERS, Supervisor, usable_cpus, worker_count
 
@@ -41,6 +41,11 @@ def test_the_automatic_count_is_one_worker_per_usable_cpu_up_to_the_cap() -> Non
     assert worker_count(Settings(workers=3), platform="linux", cpus=1) == 3  # asked for: as asked
     with pytest.raises(ValueError, match=r"workers: 2 needs Linux"):
         worker_count(Settings(workers=2), platform="win32")
+
+
+def test_addresses_put_an_ipv6_host_in_brackets() -> None:
+    assert address("127.0.0.1", 8000) == "127.0.0.1:8000"
+    assert address("::", 50051) == "[::]:50051"
 
 
 def test_usable_cpus_follow_a_cgroup_quota(tmp_path: Path) -> None:
@@ -178,18 +183,25 @@ def test_two_workers_share_the_ports_answer_alike_sum_their_metrics_and_survive_
         for _ in range(30):  # the other worker goes on answering meanwhile
             assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
         wait_until(lambda: len(_children(proc.pid)) == 2 and workers[1] not in _children(proc.pid), timeout=60)
-        replacement = next(pid for pid in _children(proc.pid) if pid not in workers)
         wait_until(lambda: _listening_pids(port) == 2, timeout=60)
         for _ in range(30):  # the replacement listens only once ready: never a 503
             assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
         metrics = httpx.get(f"{http}/metrics").text  # the killed worker's counts stay in the sums
         assert re.search(r'^nhuman_requests_total\{code="200",transport="http"\} 140\.0$', metrics, re.M), metrics
+        # Both at once: each is replaced on its own schedule.
+        for pid in _children(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+        wait_until(lambda: _listening_pids(port) == 0, timeout=30)
+        wait_until(lambda: _listening_pids(port) == 2, timeout=60)
+        assert httpx.post(f"{http}/predict", json=body, timeout=30).status_code == 200
+        last = _children(proc.pid)
+        assert len(last) == 2
         assert any("worker 1 exited (code -9); another in 1 s" in line for line in lines)
 
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
         drain.join(10)
-        assert not any(Path(f"/proc/{pid}").exists() for pid in (workers[0], replacement))  # none left behind
+        assert not any(Path(f"/proc/{pid}").exists() for pid in last)  # none left behind
         assert "Traceback" not in "".join(lines), "".join(lines)
         with pytest.raises(httpx.ConnectError):  # nobody listens once the server has exited
             httpx.get(f"{http}/healthz")
@@ -224,7 +236,7 @@ def test_a_port_in_use_stops_the_start_with_the_address(artifact: Path, reuse_po
             assert "Traceback" not in out, out
 
 
-def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, tmp_path: Path) -> None:
+def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, tmp_path: Path, caplog) -> None:
     # Past the supervisor's own checks (Supervisor directly): each worker fails to read the keys.
     settings = Settings(
         host="127.0.0.1", http_port=0, grpc_port=0, model=artifact, warmup=False, api_keys_file=tmp_path / "none"
@@ -235,6 +247,8 @@ def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, t
         started = time.monotonic()
         assert supervisor.run() == 1
         assert time.monotonic() - started < 60
+        assert not any(Path(f"/proc/{w.process.pid}").exists() for w in supervisor._workers.values())
+        assert "ConfigError" in caplog.text and "none" in caplog.text  # why, from the worker's pipe
     finally:
         for s, handler in handlers.items():
             signal.signal(s, handler)
