@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,25 @@ def test_checkpoint_is_plain_data_and_round_trips(tmp_path):
         assert torch.equal(a, b), name
 
 
+_NUMBERED = re.compile(r"\b([A-Za-z_][A-Za-z_]*?)(\d+)\b")
+
+
+def _canonical(code: str) -> str:
+    """TorchScript's printed code with its numbered names (``h2``, ``_4``) renumbered by first
+    appearance: the numbers depend on what the process scripted before, the code does not."""
+    names: dict[str, str] = {}
+    counts: dict[str, int] = {}
+
+    def rename(match: re.Match) -> str:
+        if match.group(0) not in names:
+            base = match.group(1)
+            counts[base] = counts.get(base, 0) + 1
+            names[match.group(0)] = f"{base}#{counts[base]}"
+        return names[match.group(0)]
+
+    return _NUMBERED.sub(rename, code)
+
+
 @pytest.mark.parametrize("name", ["pedestrians", "nba"])
 def test_shipped_artifacts_carry_the_current_network_code(name, tmp_path):
     """TorchScript stores the network's code in the file, so a change to model/network.py
@@ -110,6 +130,6 @@ def test_shipped_artifacts_carry_the_current_network_code(name, tmp_path):
         f"{path or 'network'}.{method}"
         for path, module in current.named_modules()
         for method in module._c._method_names()
-        if old[path]._c._get_method(method).code != module._c._get_method(method).code
+        if _canonical(old[path]._c._get_method(method).code) != _canonical(module._c._get_method(method).code)
     ]
     assert stale == [], f"{name}.pt predates model/network.py ({stale}): run python -m training reexport"
