@@ -351,7 +351,7 @@ def markdown(result: dict, info: dict, args: argparse.Namespace) -> str:
             "",
             f"`python benchmarks/stream_bench.py --seconds {args.seconds:g} --paced-seconds {args.paced_seconds:g}` "
             f"on {machine.line(info)}; model `{Path(args.model).name}`. The server is `nhuman serve` with its defaults "
-            f"({worker_count(Settings())} workers; a stream, one connection, stays with one of them), the client "
+            f"({result['workers']} workers; a stream, one connection, stays with one of them), the client "
             "one asyncio process on the same machine speaking the raw `StreamPredict` wire; every message is the "
             "standard scene (10 people + a robot with one plan, 20 samples, horizon 12). Age: from the tick that "
             "produced a snapshot to its answer.",
@@ -389,6 +389,7 @@ def main() -> None:
     finally:
         server.stop()
     result["machine"] = info
+    result["workers"] = worker_count(Settings())  # what the server ran, as the results file says
     results = args.results or machine.results_dir()
     results.mkdir(parents=True, exist_ok=True)
     (results / "stream.json").write_text(json.dumps(result, indent=2) + "\n")

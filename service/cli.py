@@ -19,7 +19,8 @@ from collections.abc import Sequence
 from pydantic import ValidationError
 
 from service.auth import ConfigError
-from service.settings import Settings, address
+from service.settings import Settings
+from service.sockets import serving_line
 from service.workers import supervise, worker_count
 
 log = logging.getLogger(__name__)
@@ -61,12 +62,7 @@ async def serve(settings: Settings) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, server.request_shutdown)
-    print(
-        f"nhuman: serving HTTP on http://{address(settings.host, server.http_port)} "
-        f"and gRPC on {address(settings.host, server.grpc_port)} (model {settings.model})",
-        file=sys.stderr,
-        flush=True,
-    )
+    print(serving_line(settings.host, server.http_port, server.grpc_port, settings.model), file=sys.stderr, flush=True)
     await server.wait()
 
 

@@ -31,7 +31,8 @@ from service.auth import api_keys, tls_files
 from service.grpc_app import create_grpc_server, set_serving
 from service.http_app import create_app
 from service.predictor import Predictor
-from service.settings import Settings, address
+from service.settings import Settings
+from service.sockets import address, tcp_socket
 
 log = logging.getLogger(__name__)
 
@@ -48,20 +49,9 @@ class _Uvicorn(uvicorn.Server):
 
 
 def _bind(host: str, port: int, reuse_port: bool = False) -> socket.socket:
-    """``reuse_port``: one of several workers' sockets on the port (`service.workers`)."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY on accepted sockets only when the
-    # socket says it is TCP; without it every response waits for Nagle and the delayed ACK.
-    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    if reuse_port:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    """The HTTP socket, listening; ``reuse_port``: one of several workers' on the port (`service.workers`)."""
+    sock = tcp_socket(host, port, reuse_port=reuse_port, what="HTTP")
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(f"cannot listen for HTTP on {address(host, port)}: {exc.strerror}") from None
     sock.listen(2048)
     sock.setblocking(False)
     return sock

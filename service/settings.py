@@ -24,11 +24,6 @@ from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 
-def address(host: str, port: int) -> str:
-    """``host:port``, an IPv6 host in brackets (``[::]:50051``), as gRPC and URLs write it."""
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
 def default_model_path() -> Path:
     """The shipped artifact, ``model/artifacts/pedestrians.pt``, wherever the package lies."""
     return Path(str(files("model") / "artifacts" / "pedestrians.pt"))

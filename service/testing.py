@@ -22,7 +22,8 @@ from typing import Any, TypeVar
 
 from service.predictor import Predictor
 from service.server import Server
-from service.settings import Settings, address
+from service.settings import Settings
+from service.sockets import address
 
 T = TypeVar("T")
 

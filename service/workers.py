@@ -42,7 +42,8 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
-from service.settings import Settings, address
+from service.settings import Settings
+from service.sockets import serving_line, tcp_socket
 
 log = logging.getLogger(__name__)
 
@@ -94,24 +95,11 @@ def worker_count(settings: Settings, *, platform: str = sys.platform, cpus: int 
 def reserve_port(host: str, port: int) -> socket.socket:
     """A socket bound to ``(host, port)`` with SO_REUSEPORT and not listening: it holds the
     port (0: a free one) for the workers' own listening sockets. A port another socket holds
-    is refused, even one with SO_REUSEPORT (another server of the same user would share it)."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    is refused, even one with SO_REUSEPORT (another server of the same user would share it):
+    a plain bind first, given up at once, says whether anyone does."""
     if port != 0:
-        with socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                probe.bind((host, port))
-            except OSError as exc:
-                raise OSError(f"cannot listen on {address(host, port)}: {exc.strerror}") from None
-    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # past the probe: TIME_WAIT is fine
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        raise OSError(f"cannot listen on {address(host, port)}: {exc.strerror}") from None
-    return sock
+        tcp_socket(host, port).close()
+    return tcp_socket(host, port, reuse_port=True)
 
 
 # The worker ---------------------------------------------------------------------------
@@ -314,12 +302,7 @@ class Supervisor:
             return
         self._announced = True
         s = self.settings
-        print(
-            f"nhuman: serving HTTP on http://{address(s.host, self.http_port)} and gRPC on "
-            f"{address(s.host, self.grpc_port)} (model {s.model}, {self.count} workers)",
-            file=sys.stderr,
-            flush=True,
-        )
+        print(serving_line(s.host, self.http_port, self.grpc_port, s.model, self.count), file=sys.stderr, flush=True)
 
     def _forget(self, index: int, worker: _Worker) -> None:
         """A dead worker's live gauges leave the metrics (its counters stay in the sums), and

@@ -20,7 +20,8 @@ import pytest
 
 from service.gen.nhuman.v1 import predictor_pb2_grpc as pb_grpc
 from service.predictor import CallCount, decoder_share
-from service.settings import Settings, address
+from service.settings import Settings
+from service.sockets import address
 from service.testing import grpc_request, scene_body, wait_until
 from service.workers import MAX_AUTO_WORKERS, Supervisor, usable_cpus, worker_count
 
@@ -125,11 +126,17 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _start(artifact: Path, *args: str, **env: str) -> tuple[subprocess.Popen, list[str], re.Match | None]:
+def _popen(artifact: Path, http_port: int = 0, **env: str) -> subprocess.Popen:
+    """``nhuman serve`` (no warm-up) on 127.0.0.1, its stderr piped."""
     environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", **env}
-    cmd = [sys.executable, "-m", "service.testing", "serve", "--set", "warmup=false", *args]
-    cmd += ["--http-port", env.get("_HTTP_PORT", "0"), "--grpc-port", "0", "--model", str(artifact)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, "-m", "service.testing", "serve", "--set", "warmup=false"]
+    cmd += ["--http-port", str(http_port), "--grpc-port", "0", "--model", str(artifact)]
+    return subprocess.Popen(cmd, cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+
+
+def _start(artifact: Path, http_port: int = 0, **env: str) -> tuple[subprocess.Popen, list[str], re.Match | None]:
+    """`_popen`, read until the serving line (None: it exited first)."""
+    proc = _popen(artifact, http_port, **env)
     lines: list[str] = []
     while (match := _LISTENING.search("".join(lines))) is None:
         line = proc.stderr.readline()
@@ -227,7 +234,7 @@ def test_a_port_in_use_stops_the_start_with_the_address(artifact: Path, reuse_po
         taken.listen()
         port = taken.getsockname()[1]
         for workers in ("1", "2"):
-            proc, lines, match = _start(artifact, NHUMAN_WORKERS=workers, _HTTP_PORT=str(port))
+            proc, lines, match = _start(artifact, port, NHUMAN_WORKERS=workers)
             assert match is None
             assert proc.wait(timeout=60) != 0
             out = "".join(lines) + proc.stderr.read()
@@ -257,9 +264,7 @@ def test_a_worker_that_dies_before_it_listens_stops_the_server(artifact: Path, t
 
 @pytest.mark.parametrize("moment", ["once the workers exist", "once a model is loaded"])
 def test_sigterm_while_the_workers_start_ends_the_server_cleanly_and_soon(artifact: Path, moment: str) -> None:
-    environ = {**os.environ, "NHUMAN_HOST": "127.0.0.1", "NHUMAN_WORKERS": "2"}
-    cmd = [sys.executable, "-m", "service.testing", "serve", "--http-port", "0", "--grpc-port", "0"]
-    proc = subprocess.Popen([*cmd, "--model", str(artifact)], cwd=ROOT, env=environ, stderr=subprocess.PIPE, text=True)
+    proc = _popen(artifact, NHUMAN_WORKERS="2")
     lines: list[str] = []
     try:
         if moment == "once the workers exist":  # they are still importing torch
