@@ -38,6 +38,7 @@ from typing import Any, TypeVar
 import grpc
 import grpc.aio
 import numpy as np
+from google.rpc import error_details_pb2
 from grpc_status import rpc_status
 
 from clients._proto.nhuman.v1 import predictor_pb2 as pb
@@ -153,6 +154,8 @@ def error_for(
     extra = {"status": code, "grpc_code": grpc_code, "field": field, "reason": reason}
     if code == "INVALID_ARGUMENT":
         return InvalidRequest(message, code=kind or "invalid_argument", **extra)
+    if _too_large(code, kind, message):  # HTTP's 413: the request itself, which no retry cures
+        return InvalidRequest(message, code="payload_too_large", **extra)
     if code in _RETRY_CODES:
         return Unavailable(message, code=kind or code.lower(), **extra)
     if code == "DEADLINE_EXCEEDED":
@@ -168,18 +171,37 @@ def from_error(error: pb.Error) -> NhumanError:
     return error_for(code, error.message, kind=error.kind or None, field=field, reason=error.reason or None)
 
 
-def _rich_error(exc: grpc.RpcError) -> pb.Error | None:
-    """The ``nhuman.v1.Error`` in a failed call's status details, if the server sent one."""
+def _too_large(code: str, kind: str | None, message: str) -> bool:
+    # RESOURCE_EXHAUSTED also means "message too large": the server says so by its kind,
+    # gRPC's own size check by its message alone.
+    return code == "RESOURCE_EXHAUSTED" and (kind == "payload_too_large" or "larger than" in message)
+
+
+def _detail(exc: grpc.RpcError, message_type: type[T]) -> T | None:
+    """The first detail of ``message_type`` in a failed call's ``google.rpc.Status``, if any."""
     try:
         status = rpc_status.from_call(exc)  # a sync call's error and grpc.aio's both answer synchronously
     except (ValueError, AttributeError, TypeError):
         return None
     for detail in status.details if status is not None else ():
-        if detail.Is(pb.Error.DESCRIPTOR):
-            error = pb.Error()
-            detail.Unpack(error)
-            return error
+        if detail.Is(message_type.DESCRIPTOR):  # type: ignore[attr-defined]
+            out = message_type()
+            detail.Unpack(out)
+            return out
     return None
+
+
+def _rich_error(exc: grpc.RpcError) -> pb.Error | None:
+    """The ``nhuman.v1.Error`` in a failed call's status details, if the server sent one."""
+    return _detail(exc, pb.Error)
+
+
+def _retry_after(exc: grpc.RpcError) -> float | None:
+    """Seconds the server asks the client to wait (``google.rpc.RetryInfo``, HTTP's Retry-After)."""
+    info = _detail(exc, error_details_pb2.RetryInfo)
+    if info is None or not info.HasField("retry_delay"):
+        return None
+    return info.retry_delay.seconds + info.retry_delay.nanos / 1e9
 
 
 def _rpc_error(exc: grpc.RpcError) -> NhumanError:
@@ -193,9 +215,7 @@ def _rpc_error(exc: grpc.RpcError) -> NhumanError:
 
 
 def _retryable(error: NhumanError) -> bool:
-    # RESOURCE_EXHAUSTED also means "message too large", which no retry cures (gRPC's own
-    # size check sends no kind, only its message).
-    return error.status in _RETRY_CODES and error.code != "payload_too_large" and "larger than" not in error.message
+    return isinstance(error, Unavailable) and error.status in _RETRY_CODES
 
 
 def _stream_messages(
@@ -306,7 +326,8 @@ class GrpcClient:
                 error = _rpc_error(exc)
                 if not _retryable(error) or attempt == self.retry.attempts:
                     raise error from None
-            time.sleep(self.retry.delay(attempt))
+                wait = self.retry.delay(attempt, _retry_after(exc))
+            time.sleep(wait)
         raise AssertionError("unreachable")  # pragma: no cover
 
     def predict(
@@ -409,7 +430,8 @@ class AsyncGrpcClient:
                 error = _rpc_error(exc)
                 if not _retryable(error) or attempt == self.retry.attempts:
                     raise error from None
-            await asyncio.sleep(self.retry.delay(attempt))
+                wait = self.retry.delay(attempt, _retry_after(exc))
+            await asyncio.sleep(wait)
         raise AssertionError("unreachable")  # pragma: no cover
 
     async def predict(

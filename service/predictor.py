@@ -385,7 +385,8 @@ class Predictor:
             raise InvalidInput("dt", f"must equal the model's dt of {config.dt} s, got {query.dt}")
         horizon = config.horizon if query.horizon is None else query.horizon
         if not 1 <= horizon <= s.max_horizon:
-            raise InvalidInput("horizon", f"must be between 1 and {s.max_horizon}, got {horizon}")
+            given = "" if query.horizon is not None else " (the model's horizon, for a request that gives none)"
+            raise InvalidInput("horizon", f"must be between 1 and {s.max_horizon}, got {horizon}{given}")
         num_samples = s.default_samples if query.num_samples is None else query.num_samples
         if not 1 <= num_samples <= s.max_samples:
             raise InvalidInput("num_samples", f"must be between 1 and {s.max_samples}, got {num_samples}")

@@ -108,8 +108,14 @@ class Settings(BaseSettings):
 
     # Limits of one request -------------------------------------------------------
     max_agents: int = Field(256, ge=1, description="agents per request, the conditioning agent included")
-    max_samples: int = Field(1000, ge=1, description="`num_samples` per agent and plan")
-    max_horizon: int = Field(100, ge=1, description="future steps a request may ask for")
+    max_samples: int = Field(
+        1000, ge=1, description="`num_samples` per agent and plan (a request without one gets 20, or this if lower)"
+    )
+    max_horizon: int = Field(
+        100,
+        ge=1,
+        description="future steps a request may ask for (below the model's horizon, a request must give its own)",
+    )
     max_body_bytes: int = Field(
         4 * 1024 * 1024, ge=1024, description="HTTP body and gRPC message size received (413 / RESOURCE_EXHAUSTED)"
     )
@@ -208,6 +214,20 @@ class Settings(BaseSettings):
     @property
     def grpc_max_receive_bytes(self) -> int:
         return self.max_body_bytes
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_samples_within_the_limit(cls, data: Any) -> Any:
+        """A request without ``num_samples`` gets 20 samples, or ``max_samples`` where that is lower."""
+        if not isinstance(data, dict) or "default_samples" in data or "max_samples" not in data:
+            return data
+        try:
+            limit = int(data["max_samples"])
+        except (TypeError, ValueError):
+            return data  # the field's own validation names it
+        if 1 <= limit < cls.model_fields["default_samples"].default:
+            return {**data, "default_samples": limit}
+        return data
 
     @model_validator(mode="after")
     def _consistent(self) -> Settings:

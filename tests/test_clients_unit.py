@@ -8,6 +8,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+import grpc
 import httpx
 import numpy as np
 import pytest
@@ -16,7 +17,9 @@ import clients
 from clients import (
     Agent,
     AsyncClient,
+    AsyncGrpcClient,
     Client,
+    GrpcClient,
     InvalidRequest,
     ModelInfo,
     Prediction,
@@ -26,6 +29,7 @@ from clients import (
     Timeout,
     Unavailable,
 )
+from clients._proto.nhuman.v1 import predictor_pb2 as pb
 from clients.grpc import error_for, from_response, to_request
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -414,12 +418,99 @@ def test_grpc_error_replies_map_onto_the_same_tree_with_their_fields() -> None:
     assert isinstance(newer, ServerError) and newer.status == "INTERNAL"
 
 
-def test_a_message_too_large_is_not_retried_but_an_overloaded_server_is() -> None:
+def test_a_message_too_large_is_an_invalid_request_not_retried_but_an_overloaded_server_is() -> None:
     from clients.grpc import _retryable
 
-    assert _retryable(error_for("RESOURCE_EXHAUSTED", "server overloaded", kind="overloaded"))
-    assert not _retryable(error_for("RESOURCE_EXHAUSTED", "too big", kind="payload_too_large"))
-    assert not _retryable(error_for("RESOURCE_EXHAUSTED", "Received message larger than max (5 vs. 4)"))
+    busy = error_for("RESOURCE_EXHAUSTED", "server overloaded", kind="overloaded")
+    assert isinstance(busy, Unavailable) and _retryable(busy)
+    # The server's refusal (its kind) and gRPC's own size check (its message alone): HTTP's 413.
+    for large in (
+        error_for("RESOURCE_EXHAUSTED", "body: too big", kind="payload_too_large"),
+        error_for("RESOURCE_EXHAUSTED", "Received message larger than max (5 vs. 4)"),
+    ):
+        assert isinstance(large, InvalidRequest) and not _retryable(large)
+        assert (large.code, large.status) == ("payload_too_large", "RESOURCE_EXHAUSTED")
+
+
+class _FailedCall(grpc.RpcError):
+    """A failed unary call as grpcio raises it: code, details and the rich status in the trailers."""
+
+    def __init__(self, code: grpc.StatusCode, message: str, retry_s: float | None = None) -> None:
+        from google.protobuf import duration_pb2
+        from google.rpc import error_details_pb2, status_pb2
+        from grpc_status import rpc_status
+
+        status = status_pb2.Status(code=code.value[0], message=message)
+        kind = "overloaded" if code == grpc.StatusCode.RESOURCE_EXHAUSTED else code.name.lower()
+        status.details.add().Pack(pb.Error(status=code.value[0], kind=kind, message=message, reason=message))
+        if retry_s is not None:
+            delay = duration_pb2.Duration(seconds=int(retry_s), nanos=round(retry_s % 1 * 1e9))
+            status.details.add().Pack(error_details_pb2.RetryInfo(retry_delay=delay))
+        self._status = rpc_status.to_status(status)
+
+    def code(self) -> grpc.StatusCode:
+        return self._status.code
+
+    def details(self) -> str:
+        return self._status.details
+
+    def trailing_metadata(self) -> tuple:
+        return self._status.trailing_metadata
+
+
+def test_grpc_retries_wait_as_long_as_the_servers_retry_info_asks(monkeypatch) -> None:
+    from clients import grpc as client_grpc
+
+    waits: list[float] = []
+    monkeypatch.setattr(client_grpc.time, "sleep", waits.append)
+    failures = iter(
+        [
+            _FailedCall(grpc.StatusCode.RESOURCE_EXHAUSTED, "full", retry_s=0.25),
+            _FailedCall(grpc.StatusCode.UNAVAILABLE, "starting"),  # no RetryInfo: the backoff alone
+        ]
+    )
+
+    def method(request, timeout=None, metadata=None):
+        failure = next(failures, None)
+        if failure is not None:
+            raise failure
+        return "answer"
+
+    retry = Retry(attempts=3, backoff=0.01, multiplier=2.0, max_backoff=1.0, jitter=0.0)
+    client = GrpcClient("127.0.0.1:1", retry=retry)
+    try:
+        assert client._unary(method, None, None) == "answer"
+    finally:
+        client.close()
+    assert waits == [0.25, 0.02]
+
+
+def test_async_grpc_retries_take_the_retry_info_too(monkeypatch) -> None:
+    from clients import grpc as client_grpc
+
+    waits: list[float] = []
+
+    async def sleep(seconds: float) -> None:
+        waits.append(seconds)
+
+    monkeypatch.setattr(client_grpc.asyncio, "sleep", sleep)
+    failures = iter([_FailedCall(grpc.StatusCode.UNAVAILABLE, "draining", retry_s=1.0)])
+
+    async def method(request, timeout=None, metadata=None):
+        failure = next(failures, None)
+        if failure is not None:
+            raise failure
+        return "answer"
+
+    async def main() -> str:
+        client = AsyncGrpcClient("127.0.0.1:1", retry=Retry(attempts=2, backoff=0.01, jitter=0.0))
+        try:
+            return await client._unary(method, None, None)
+        finally:
+            await client.close()
+
+    assert asyncio.run(main()) == "answer"
+    assert waits == [1.0]
 
 
 def test_deadline_ms_goes_into_the_body_and_the_request_unless_the_snapshot_sets_one() -> None:

@@ -110,7 +110,6 @@ def test_a_server_whose_limits_are_below_the_warm_up_scenes_still_gets_ready(art
         grpc_port=0,
         model=artifact,
         max_samples=2,
-        default_samples=2,
         max_agents=2,
         max_horizon=3,
     )
@@ -118,6 +117,15 @@ def test_a_server_whose_limits_are_below_the_warm_up_scenes_still_gets_ready(art
         assert srv.predictor.ready, srv.predictor.status_message()
         body = scene_body(agents=1, plans=1, horizon=3, num_samples=2)
         assert httpx.post(f"{srv.http_url}/predict", json=body).status_code == 200
+        # Without num_samples: the limit, below the usual 20.
+        del body["num_samples"]
+        r = httpx.post(f"{srv.http_url}/predict", json=body)
+        assert r.status_code == 200 and {len(p["samples"]) for p in r.json()["predictions"]} == {2}, r.text
+        # Without a horizon: the model's 12, over the limit, and the reason says where it came from.
+        del body["horizon"], body["conditioning"]
+        r = httpx.post(f"{srv.http_url}/predict", json=body)
+        assert r.status_code == 422 and r.json()["field"] == "horizon", r.text
+        assert r.json()["reason"] == "must be between 1 and 3, got 12 (the model's horizon, for a request that gives none)"
 
 
 @pytest.mark.parametrize(
