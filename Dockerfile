@@ -1,7 +1,7 @@
 # nhuman prediction service: HTTP on 8000, gRPC on 50051, the shipped default model inside.
 #
-#   podman build -t nhuman .                    # or docker build; python:3.11-slim base
-#   podman run --init -p 8000:8000 -p 50051:50051 nhuman
+#   podman build --format docker -t nhuman:0.1.0 .   # or docker build; python:3.11-slim base
+#   podman run --init -p 8000:8000 -p 50051:50051 nhuman:0.1.0
 #
 # BASE_IMAGE may be any Debian-like image with python3 (3.11) and its venv module;
 # `make image-test` builds on a debootstrap'd bookworm. Wheels are taken from

@@ -6,9 +6,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install run test test-all lint bench fuzz proto clean image-test
 
+# torch 2.13.0 comes from pip's configured index; where that would give a CUDA build (PyPI on
+# Linux), name the CPU one: make run TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+TORCH_INDEX_URL ?=
+
 $(STAMP): pyproject.toml clients/pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
+	$(if $(TORCH_INDEX_URL),$(PY) -m pip install --quiet --index-url $(TORCH_INDEX_URL) torch==2.13.0)
 	@# Two distributions: the service (model, training, service) and the client (clients/, no torch).
 	$(PY) -m pip install --quiet -c constraints.txt -e ./clients -e '.[dev]'
 	@# The C++ decoder loop (model/native/, ~10 s to compile); without a compiler the TorchScript one serves.

@@ -1,7 +1,7 @@
 """Model calls at once against decoder threads per call, in one process, no transport.
 
-The service runs up to two model calls at once (`NHUMAN_MODEL_CONCURRENCY=2`), and a call
-may split its decoder samples between two threads (`NHUMAN_DECODER_THREADS=2`). This
+The service runs up to two model calls at once (`model_concurrency=2`), and a call
+may split its decoder samples between two threads (`decoder_threads=2`). This
 measures, for calls of 13 standard scenes (what 32 clients batch into) and of 1 scene
 (no batching), throughput and CPU time per scene for:
 

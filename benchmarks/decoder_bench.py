@@ -251,7 +251,7 @@ def write_markdown(s: dict) -> None:
         "",
         "In the TorchScript loop the rest of the decoder is the LSTM gates and the mixture sampling, "
         "about 30 small elementwise operations per step, each a separate pass over memory with its "
-        "own dispatch. The C++ loop (the service's default, `NHUMAN_DECODER=auto`) takes, in float32, a "
+        "own dispatch. The C++ loop (the service's default, `decoder=auto`) takes, in float32, a "
         "few dozen rows at a time through the whole horizon with their state in cache: each step's gates "
         f"are dot products accumulated in vector registers ({', '.join(m['isa']) or 'SSE'} here) and put "
         "straight through the cell, which also adds the constant input and the previous action's part "

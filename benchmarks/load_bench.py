@@ -161,7 +161,7 @@ def main() -> None:
     parser.add_argument("--memory-clients", type=int, default=32)
     parser.add_argument("--overload-queue-max", type=int, default=4)
     parser.add_argument("--precision", default=None, help="NHUMAN_PRECISION of the servers (default: theirs)")
-    parser.add_argument("--out", default="load", help="results file name: benchmarks/results/OUT.md and OUT.json")
+    parser.add_argument("--out", default="load", help="OUT.md and OUT.json in benchmarks/results/<cpu family>/")
     parser.add_argument("--scale", type=float, default=1.0, help="scales the requests of the level and overload runs")
     args = parser.parse_args()
     scenes = load_scenes()

@@ -47,9 +47,9 @@ def predictors() -> dict[str, ScenePredictor]:
     """A seeded random model of the paper's configuration, eager and TorchScript.
 
     "torchscript" is what the service runs: the TorchScript network with its encoders' LSTMs
-    and its decoder's loop in C++ (model.native; NHUMAN_DECODER=auto picks it where it
+    and its decoder's loop in C++ (model.native; decoder=auto picks it where it
     builds). "torchscript_loop" is the same network with its own TorchScript code throughout
-    (NHUMAN_DECODER=torchscript). "torchscript_bf16" is the service's NHUMAN_PRECISION=bfloat16:
+    (decoder=torchscript). "torchscript_bf16" is the service's NHUMAN_PRECISION=bfloat16:
     the C++ loop with its own bfloat16 matmul kernel where the CPU has AVX-512 BF16."""
     torch.manual_seed(0)
     config = ModelConfig()
@@ -376,7 +376,7 @@ def write_markdown(s: dict) -> None:
     lines += [
         f"| eager, float32 (sweep, one core) | {std['eager_p50_ms']:.2f} | - | - | - | - |",
         "",
-        "The C++ code (model/native/, `NHUMAN_DECODER`) reads the TorchScript network's weights. It "
+        "The C++ code (model/native/, the internal constant `decoder`) reads the TorchScript network's weights. It "
         "runs the whole encoding (the masked LSTMs and the glue between them), the prior and the "
         "decoder's start in one call, row by row, and the decoder's loop in one fused loop per "
         "few dozen samples (in float32: the gates in vector registers through the cell, and only the "

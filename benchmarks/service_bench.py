@@ -291,7 +291,7 @@ def main() -> None:
         "native_float32": ServerProcess(model, True, {**internal, "precision": "float32"}),
         "torchscript_float32": ServerProcess(model, True, {**internal, "decoder": "torchscript"}),
     }
-    # NHUMAN_MODEL_CONCURRENCY, 32 clients, batching on and off: the default (2 model calls at
+    # model_concurrency, 32 clients, batching on and off: the default (2 model calls at
     # once) against 1, timed in turns (A, B, B, A).
     one_call = {
         True: ServerProcess(model, True, {**internal, "model_concurrency": "1"}),
@@ -437,7 +437,7 @@ def main() -> None:
         "the order alternating.",
         "",
         f"The default server runs decoder `{default_info.get('decoder')}`, precision "
-        f"`{default_info.get('precision')}` (`NHUMAN_DECODER=auto`, `NHUMAN_PRECISION=auto`). One client, "
+        f"`{default_info.get('precision')}` (`decoder=auto`, `NHUMAN_PRECISION=auto`). One client, "
         "standard scene, three live servers timed in turns (A, B, C, C, B, A; the mean of the two p50s): "
         "the default / the native code in float32 / the TorchScript code (float32): "
         + "; ".join(
@@ -447,7 +447,7 @@ def main() -> None:
         )
         + ".",
         "",
-        "`NHUMAN_MODEL_CONCURRENCY` (model calls at once), standard scene, 32 clients, scenes/s, the default 2 "
+        "`model_concurrency` (model calls at once), standard scene, 32 clients, scenes/s, the default 2 "
         "against 1 (two live servers each, timed in turns A, B, B, A; the mean): "
         + "; ".join(
             f"{k.replace('_batching_', ' batching ').replace('http', 'HTTP').replace('grpc', 'gRPC')}: "

@@ -130,6 +130,20 @@ def main() -> int:
     parser.add_argument("--out", default=str(RESULTS / "train"))
     args = parser.parse_args()
 
+    def command_line(args: argparse.Namespace) -> str:
+        """The run's command, its data folders as DATA/... (the datasets' folder differs by machine)."""
+
+        def shown(value: str) -> Path:
+            path = Path(value).resolve()
+            if path.is_relative_to(ROOT):
+                return path.relative_to(ROOT)
+            if "data" in path.parts:  # DATA/<what follows the last "data" folder>
+                return Path("DATA", *path.parts[len(path.parts) - path.parts[::-1].index("data") :])
+            return path
+
+        data = f"--data-eth {shown(args.data_eth)} --data-nba {shown(args.data_nba)}"
+        return f"python benchmarks/train_bench.py {data} --steps {args.steps} --rounds {args.rounds}"
+
     flags = cpu_flags()
     has_bf16 = bool({"avx512_bf16", "amx_bf16"} & flags)
     datasets = {
@@ -191,7 +205,7 @@ def main() -> int:
     lines = [
         "# Training throughput",
         "",
-        f"`python benchmarks/train_bench.py` on {result['cpu']} ({result['cores']} cores), torch {result['torch']}, "
+        f"`{command_line(args)}` on {result['cpu']} ({result['cores']} cores), torch {result['torch']}, "
         f"{result['date']}. Modeled rows (agent-windows) per second through a full optimiser step, "
         f"batches of about {result['batch_rows']} rows, median of {args.rounds} interleaved rounds of "
         f"{args.steps} steps. `enumerate` sums E_q[log p(y|x,z)] over all 25 latent values; `sampled` (the "

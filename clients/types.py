@@ -149,7 +149,7 @@ class ModelInfo:
     parameters: int
     precision: str  # the decoder's matmul precision: "float32" or "bfloat16"
     limits: Limits
-    decoder: str = ""  # the code running the decoder's loop: "native" or "torchscript" ("": an older server)
+    decoder: str = ""  # the decoder's loop: "native", "torchscript" or "compiled" ("": an older server)
     most_likely: str = ""  # what output "most_likely" returns: "expected" or "argmax" ("": an older server)
     latent_sampling: str = ""  # how samples draw z: "stratified" or "independent" ("": an older server)
 

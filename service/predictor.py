@@ -287,7 +287,7 @@ class Predictor:
 
     def _load_artifact(self, path: Path) -> ScenePredictor:
         """The artifact with the settings' decoder and precision from the start (so that
-        NHUMAN_DECODER=torchscript never builds the C++ loop)."""
+        decoder=torchscript never builds the C++ loop)."""
         return load(path, precision=self.settings.precision, decoder=self.settings.decoder)
 
     def _verify(self, path: Path) -> None:

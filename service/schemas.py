@@ -122,7 +122,9 @@ class ModelInfo(BaseModel):
     edge_radius: float = Field(description="Metres: agents closer than this at the present share an edge.")
     parameters: int
     precision: str = Field(description='The decoder\'s matmul precision: "float32" or "bfloat16".')
-    decoder: str = Field(description='The code running the decoder\'s loop: "native" (C++) or "torchscript".')
+    decoder: str = Field(
+        description='The code running the decoder\'s loop: "native" (C++), "torchscript" or "compiled" (a .pt2).'
+    )
     most_likely: str = Field(
         description='What output most_likely returns: "expected" (the latent values\' mode futures weighted by '
         'p(z|x)) or "argmax" (the most probable value\'s mode future).'

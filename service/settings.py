@@ -4,7 +4,7 @@
 same; flags win over the environment. Nothing reads the environment at import time:
 `Settings()` is built by the CLI (or a test) and passed down explicitly.
 
-An operator tunes the settings of `OPERATOR_GROUPS` (network, model, limits, batching,
+An operator tunes the settings of `OPERATOR_GROUPS` (network, model, limits, load,
 security, lifecycle); their descriptions make the table of docs/configuration.md
 (``python -m service.settings`` prints it; a test checks the file). The other fields are
 the service's internal constants: fixed defaults that tests and benchmarks may set in

@@ -549,7 +549,7 @@ def test_the_service_setting_reaches_the_model(artifact, monkeypatch) -> None:
     from service.predictor import Predictor
 
     def must_not_build() -> bool:
-        raise AssertionError("NHUMAN_DECODER=torchscript must not build or load the C++ loop")
+        raise AssertionError("decoder=torchscript must not build or load the C++ loop")
 
     with monkeypatch.context() as patch:
         patch.setattr(native, "available", must_not_build)

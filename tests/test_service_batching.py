@@ -252,7 +252,7 @@ def test_the_request_timeout_answers_504(artifact: Path) -> None:
 
 
 def test_the_default_server_runs_two_model_calls_at_once(artifact: Path) -> None:
-    """NHUMAN_MODEL_CONCURRENCY defaults to 2: a second request does not wait for the first's
+    """model_concurrency defaults to 2: a second request does not wait for the first's
     model call (each is held inside the model until both are there), and both answer."""
     both = threading.Barrier(2, timeout=20)
     holder: list[GatedModel] = []

@@ -125,7 +125,8 @@ def test_a_server_whose_limits_are_below_the_warm_up_scenes_still_gets_ready(art
         del body["horizon"], body["conditioning"]
         r = httpx.post(f"{srv.http_url}/predict", json=body)
         assert r.status_code == 422 and r.json()["field"] == "horizon", r.text
-        assert r.json()["reason"] == "must be between 1 and 3, got 12 (the model's horizon, for a request that gives none)"
+        reason = "must be between 1 and 3, got 12 (the model's horizon, for a request that gives none)"
+        assert r.json()["reason"] == reason
 
 
 @pytest.mark.parametrize(

@@ -113,7 +113,7 @@ def test_probes_model_metrics_and_docs_answer(client: httpx.Client) -> None:
     info = client.get("/model").json()
     assert info["dt"] == 0.4 and info["horizon"] == 12 and info["node_types"] == ["PEDESTRIAN"]
     assert info["limits"]["max_agents"] == 32 and info["parameters"] > 0
-    assert info["decoder"] == ("native" if native.available() else "torchscript")  # NHUMAN_DECODER=auto
+    assert info["decoder"] == ("native" if native.available() else "torchscript")  # decoder=auto
     assert info["most_likely"] == "expected"
     client.post("/predict", json=small_body())
     text = client.get("/metrics").text

@@ -1,4 +1,4 @@
-"""``python -m training {train,evaluate,export,reexport,ablate,render}``: the one command line of the package.
+"""``python -m training <command>``: the one command line of the package (train, evaluate, export, and the studies).
 
 python -m training train --data DATA/eth_ucy --split eth --out runs/eth --max-minutes 10
 python -m training evaluate --data DATA/eth_ucy --runs runs --out training/results
