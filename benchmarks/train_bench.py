@@ -142,7 +142,8 @@ def main() -> int:
             return path
 
         data = f"--data-eth {shown(args.data_eth)} --data-nba {shown(args.data_nba)}"
-        return f"python benchmarks/train_bench.py {data} --steps {args.steps} --rounds {args.rounds}"
+        counts = f"--steps {args.steps} --rounds {args.rounds} --snapshots {args.snapshots}"
+        return f"python benchmarks/train_bench.py {data} {counts}"
 
     flags = cpu_flags()
     has_bf16 = bool({"avx512_bf16", "amx_bf16"} & flags)

@@ -1,7 +1,8 @@
 """What a call can raise: one small tree, the same for HTTP and gRPC.
 
     NhumanError                 anything the service or the connection refused
-    ├── InvalidRequest          422 / INVALID_ARGUMENT: ``field`` and ``reason`` say what is wrong
+    ├── InvalidRequest          422 / INVALID_ARGUMENT: ``field`` and ``reason`` say what is wrong;
+    │                           413 / RESOURCE_EXHAUSTED ``payload_too_large``: the request is over the size limit
     ├── Unavailable             503 / RESOURCE_EXHAUSTED / UNAVAILABLE / no connection, after the retries
     ├── Timeout                 no answer in time: the client's timeout, 504 or DEADLINE_EXCEEDED
     ├── Superseded              (a stream's reply, newest first) a newer snapshot took this one's place

@@ -155,7 +155,7 @@ def error_for(
     if code == "INVALID_ARGUMENT":
         return InvalidRequest(message, code=kind or "invalid_argument", **extra)
     if _too_large(code, kind, message):  # HTTP's 413: the request itself, which no retry cures
-        return InvalidRequest(message, code="payload_too_large", **extra)
+        return InvalidRequest(message, code="payload_too_large", **{**extra, "reason": reason or message})
     if code in _RETRY_CODES:
         return Unavailable(message, code=kind or code.lower(), **extra)
     if code == "DEADLINE_EXCEEDED":
@@ -172,9 +172,14 @@ def from_error(error: pb.Error) -> NhumanError:
 
 
 def _too_large(code: str, kind: str | None, message: str) -> bool:
-    # RESOURCE_EXHAUSTED also means "message too large": the server says so by its kind,
-    # gRPC's own size check by its message alone.
-    return code == "RESOURCE_EXHAUSTED" and (kind == "payload_too_large" or "larger than" in message)
+    """Whether a RESOURCE_EXHAUSTED refused the request's size: the server says so by its kind,
+    gRPC's own check of what the server receives by its message alone ("SERVER: Received
+    message larger than max"; an answer over a send or receive limit is not the request's)."""
+    if code != "RESOURCE_EXHAUSTED":
+        return False
+    if kind is not None:
+        return kind == "payload_too_large"
+    return "Received message larger than max" in message and "CLIENT" not in message
 
 
 def _detail(exc: grpc.RpcError, message_type: type[T]) -> T | None:
@@ -215,7 +220,8 @@ def _rpc_error(exc: grpc.RpcError) -> NhumanError:
 
 
 def _retryable(error: NhumanError) -> bool:
-    return isinstance(error, Unavailable) and error.status in _RETRY_CODES
+    # An answer over a size limit would be as large the next time.
+    return isinstance(error, Unavailable) and error.status in _RETRY_CODES and "larger than max" not in error.message
 
 
 def _stream_messages(

@@ -2,8 +2,8 @@
 
 A call is retried only when the server said "not now" (HTTP 503, gRPC RESOURCE_EXHAUSTED
 or UNAVAILABLE) or no connection could be made; the service is stateless, so
-repeating a prediction is safe. A ``Retry-After`` header lengthens the wait, never
-beyond ``max_backoff``.
+repeating a prediction is safe. The server's ``Retry-After`` header (HTTP) or
+``google.rpc.RetryInfo`` (gRPC) lengthens the wait, never beyond ``max_backoff``.
 """
 
 from __future__ import annotations

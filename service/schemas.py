@@ -56,7 +56,9 @@ class PredictRequest(BaseModel):
     agents: list[AgentIn] = Field(description="The people in the scene (and the conditioning agent).")
     conditioning: ConditioningIn | None = Field(None, description="Optional candidate plans of one agent.")
     horizon: Integer | None = Field(None, description="Future steps (of dt seconds) to predict; default: the model's.")
-    num_samples: Integer | None = Field(None, description="Futures per agent and plan; default 20.")
+    num_samples: Integer | None = Field(
+        None, description="Futures per agent and plan; default 20 (or the server's max_samples, if lower)."
+    )
     output: Literal["samples", "most_likely"] = Field(
         "samples", description="`samples`: num_samples draws; `most_likely`: one deterministic future."
     )

@@ -20,7 +20,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, TypeAdapter, ValidationError, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 
@@ -222,8 +222,8 @@ class Settings(BaseSettings):
         if not isinstance(data, dict) or "default_samples" in data or "max_samples" not in data:
             return data
         try:
-            limit = int(data["max_samples"])
-        except (TypeError, ValueError):
+            limit = TypeAdapter(int).validate_python(data["max_samples"])
+        except ValidationError:
             return data  # the field's own validation names it
         if 1 <= limit < cls.model_fields["default_samples"].default:
             return {**data, "default_samples": limit}

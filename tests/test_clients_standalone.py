@@ -81,4 +81,4 @@ def test_the_client_distribution_declares_no_torch_and_no_service():
 
     project = tomllib.loads((ROOT / "clients" / "pyproject.toml").read_text())["project"]
     names = {d.split(">")[0].split("=")[0].split("<")[0].strip().lower() for d in project["dependencies"]}
-    assert names == {"httpx", "grpcio", "grpcio-status", "protobuf", "numpy"}
+    assert names == {"httpx", "grpcio", "grpcio-status", "googleapis-common-protos", "protobuf", "numpy"}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import asyncio
 import json
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -423,13 +424,23 @@ def test_a_message_too_large_is_an_invalid_request_not_retried_but_an_overloaded
 
     busy = error_for("RESOURCE_EXHAUSTED", "server overloaded", kind="overloaded")
     assert isinstance(busy, Unavailable) and _retryable(busy)
-    # The server's refusal (its kind) and gRPC's own size check (its message alone): HTTP's 413.
-    for large in (
-        error_for("RESOURCE_EXHAUSTED", "body: too big", kind="payload_too_large"),
-        error_for("RESOURCE_EXHAUSTED", "Received message larger than max (5 vs. 4)"),
-    ):
+    # The server's refusal (its kind) and gRPC's own check of what the server receives (its
+    # message alone, as grpcio words it): HTTP's 413, the message kept whole as the reason.
+    ours = error_for("RESOURCE_EXHAUSTED", "request: too big", kind="payload_too_large", reason="too big")
+    theirs = error_for("RESOURCE_EXHAUSTED", "SERVER: Received message larger than max (4000 vs. 1024)")
+    for large in (ours, theirs):
         assert isinstance(large, InvalidRequest) and not _retryable(large)
         assert (large.code, large.status) == ("payload_too_large", "RESOURCE_EXHAUSTED")
+    assert (theirs.field, theirs.reason) == (None, "SERVER: Received message larger than max (4000 vs. 1024)")
+    assert ours.reason == "too big"
+    # An answer over the server's send limit or the client's receive limit: not the request's
+    # size, and no retry makes it smaller.
+    for answer_too_large in (
+        "SERVER: Sent message larger than max (5000 vs. 2048)",
+        "Stream removed (CLIENT: Received message larger than max (1500 vs. 100))",
+    ):
+        error = error_for("RESOURCE_EXHAUSTED", answer_too_large)
+        assert isinstance(error, Unavailable) and not _retryable(error), answer_too_large
 
 
 class _FailedCall(grpc.RpcError):
@@ -462,7 +473,7 @@ def test_grpc_retries_wait_as_long_as_the_servers_retry_info_asks(monkeypatch) -
     from clients import grpc as client_grpc
 
     waits: list[float] = []
-    monkeypatch.setattr(client_grpc.time, "sleep", waits.append)
+    monkeypatch.setattr(client_grpc, "time", types.SimpleNamespace(sleep=waits.append))  # this module's sleeps only
     failures = iter(
         [
             _FailedCall(grpc.StatusCode.RESOURCE_EXHAUSTED, "full", retry_s=0.25),
@@ -493,7 +504,7 @@ def test_async_grpc_retries_take_the_retry_info_too(monkeypatch) -> None:
     async def sleep(seconds: float) -> None:
         waits.append(seconds)
 
-    monkeypatch.setattr(client_grpc.asyncio, "sleep", sleep)
+    monkeypatch.setattr(client_grpc, "asyncio", types.SimpleNamespace(sleep=sleep))  # this module's sleeps only
     failures = iter([_FailedCall(grpc.StatusCode.UNAVAILABLE, "draining", retry_s=1.0)])
 
     async def method(request, timeout=None, metadata=None):

@@ -48,6 +48,8 @@ def test_settings_read_the_environment_and_flags_win(monkeypatch: pytest.MonkeyP
     assert s.default_samples == 20
     monkeypatch.setenv("NHUMAN_MAX_SAMPLES", "5")  # below the 20 a request without num_samples gets
     assert settings_from_args(["serve"]).default_samples == 5
+    monkeypatch.setenv("NHUMAN_MAX_SAMPLES", "5.0")  # as the field itself reads it
+    assert settings_from_args(["serve"]).default_samples == 5
     s = settings_from_args(["serve", "--http-port", "1", "--grpc-port", "2", "--model", "/tmp/b.pt"])
     assert (s.http_port, s.grpc_port, str(s.model)) == (1, 2, "/tmp/b.pt")
 
