@@ -65,10 +65,10 @@ class PredictRequest(BaseModel):
     seed: Integer | None = Field(
         None, description="Seed of the random draws; same request and seed, same answer. Default: drawn by the server."
     )
-    deadline_ms: Integer | None = Field(
+    # The bounds before the integral check: after it (or on the optional field) they reach
+    # JSON Schema as bare "ge" / "le", which no validator or generator reads.
+    deadline_ms: Annotated[int, Field(ge=0, le=MAX_DEADLINE_MS), BeforeValidator(_integral)] | None = Field(
         None,
-        ge=0,
-        le=MAX_DEADLINE_MS,
         description="Milliseconds the server may take from receiving the request to answering it; past that the "
         "answer is 504 and a request still waiting for the model never runs (0: already expired). Default: "
         "the server's request timeout only.",

@@ -53,6 +53,20 @@ def _count(server: RunningServer, code: str) -> float:
     return registry.get_sample_value("nhuman_requests_total", {"transport": "http", "code": code}) or 0.0
 
 
+def test_openapi_bounds_are_json_schema_keywords(openapi: dict) -> None:
+    # pydantic writes a bound it cannot translate as its own "ge" / "le": JSON Schema ignores
+    # them, so generators send values the server refuses (a negative deadline_ms, found by fuzzing).
+    def stray(node: object, path: str) -> list[str]:
+        if isinstance(node, dict):
+            here = [f"{path}.{k}" for k in ("ge", "gt", "le", "lt", "multiple_of") if k in node]
+            return here + [p for k, v in node.items() for p in stray(v, f"{path}.{k}")]
+        if isinstance(node, list):
+            return [p for i, v in enumerate(node) for p in stray(v, f"{path}[{i}]")]
+        return []
+
+    assert stray(openapi["components"]["schemas"], "schemas") == []
+
+
 def test_openapi_states_the_limits_and_the_model_the_server_enforces(openapi: dict) -> None:
     components = openapi["components"]["schemas"]
     agent, request = components["AgentIn"]["properties"], components["PredictRequest"]["properties"]
@@ -64,6 +78,8 @@ def test_openapi_states_the_limits_and_the_model_the_server_enforces(openapi: di
     assert request["dt"]["minimum"] < 0.4 < request["dt"]["maximum"]
     horizon = next(s for s in request["horizon"]["anyOf"] if s.get("type") == "integer")
     assert (horizon["minimum"], horizon["maximum"]) == (1, FUZZ_LIMITS["max_horizon"])
+    deadline = next(s for s in request["deadline_ms"]["anyOf"] if s.get("type") == "integer")
+    assert (deadline["minimum"], deadline["maximum"]) == (0, 2**32 - 1)
     plans = components["ConditioningIn"]["properties"]["plans"]
     assert (plans["minItems"], plans["maxItems"]) == (1, FUZZ_LIMITS["max_plans"])
     assert "ids are unique" in components["PredictRequest"]["description"]
