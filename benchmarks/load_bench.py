@@ -41,7 +41,8 @@ sys.path.insert(0, str(ROOT))
 
 import machine  # noqa: E402  (benchmarks/, the script's folder)
 
-from service.settings import GLIBC_MALLOC_ENV, default_model_path  # noqa: E402
+from service.settings import GLIBC_MALLOC_ENV, Settings, default_model_path  # noqa: E402
+from service.workers import worker_count  # noqa: E402
 from tests.load import load_scenes, references, run_load  # noqa: E402
 
 RESULTS = machine.results_dir()
@@ -231,6 +232,7 @@ def main() -> None:
         "max_mismatch_m": max(r["max_mismatch_m"] for r in runs),
         "errors": error_count,
         "first_errors": errors[:20],
+        "workers": worker_count(Settings()),  # what the servers ran (they inherit this environment)
     }
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{args.out}.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -242,8 +244,9 @@ def main() -> None:
         "# Load test (`benchmarks/load_bench.py" + "".join(f" {a}" for a in sys.argv[1:]) + "`)",
         "",
         f"Machine: {summary['machine']}; 1-minute load average before / after: {load_before[0]:.2f} / "
-        f"{load_after[0]:.2f} (2 cores shared with other work). Server: `python -m service serve`, "
-        f"model `{args.model.name}`, 1 torch thread, batching on; clients: one asyncio process on the same "
+        f"{load_after[0]:.2f} (2 cores shared with other work). Server: `python -m service serve` with its defaults "
+        f"({summary['workers']} worker(s), each 1 torch thread, batching on), model `{args.model.name}`; "
+        "clients: one asyncio process on the same "
         f"machine, each alternating an HTTP request (`clients.AsyncClient`) and a message on its own gRPC "
         f"stream (`clients.AsyncGrpcClient.stream`), closed loop, no retries. Whole run: {total_s:.0f} s.",
         "",
@@ -255,7 +258,8 @@ def main() -> None:
         line("memory, queue_max 256", mem),
         line(f"overload, queue_max {args.overload_queue_max}", overload),
         "",
-        f"Memory over {memory['requests']} requests at {args.memory_clients} clients (server VmRSS sampled every "
+        f"Memory over {memory['requests']} requests at {args.memory_clients} clients (server VmRSS, summed over "
+        "its processes, sampled every "
         f"0.1 s, {memory['samples']} samples): first 1000 requests {memory['first_1000_mean_mb']:.1f} MB, last 1000 "
         f"{memory['last_1000_mean_mb']:.1f} MB, slope after the first 1000 "
         f"{memory['slope_mb_per_1000_requests']:+.3f} MB per 1000 requests, over the second half "
