@@ -15,10 +15,12 @@ from typing import Any, Literal
 EdgeCombine = Literal["sum", "mean"]
 EdgeInfluence = Literal["bilstm", "sum", "max"]
 MostLikelyLatent = Literal["expected", "argmax"]
+Frame = Literal["world", "heading"]
 
 _EDGE_COMBINE = ("sum", "mean")
 _EDGE_INFLUENCE = ("bilstm", "sum", "max")
 _MOST_LIKELY_LATENT = ("expected", "argmax")
+_FRAMES = ("world", "heading")
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,10 @@ class ModelConfig:
     # ("expected"), or the mode future of the single most probable value ("argmax", the
     # paper's). With the modes carried by z, p(z|x) is flat and argmax z an arbitrary pick.
     most_likely_latent: MostLikelyLatent = "expected"
+    # The axes of each row's features (positions are relative to its node's present either
+    # way): the world's ("world", the paper's), or turned so that the node's present velocity
+    # points along +x ("heading"; beyond the paper: exact rotation invariance, no augmentation).
+    frame: Frame = "world"
 
     def __post_init__(self) -> None:
         if not self.node_types:
@@ -84,6 +90,8 @@ class ModelConfig:
             raise ValueError(f"edge_influence: {self.edge_influence!r} is not one of {_EDGE_INFLUENCE}")
         if self.most_likely_latent not in _MOST_LIKELY_LATENT:
             raise ValueError(f"most_likely_latent: {self.most_likely_latent!r} is not one of {_MOST_LIKELY_LATENT}")
+        if self.frame not in _FRAMES:
+            raise ValueError(f"frame: {self.frame!r} is not one of {_FRAMES}")
         for name in (
             "history_length",
             "horizon",

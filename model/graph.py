@@ -85,6 +85,7 @@ class GraphBatch:
     plan: torch.Tensor  # (B, S, D) conditioning agent's plan states (zeros if none)
     plan_mask: torch.Tensor  # (B,) bool, the node is connected to the conditioning agent
     origin: torch.Tensor  # (B, 2) the node's present position in metres (world frame)
+    heading: torch.Tensor  # (B,) radians from the world's x axis to the row's (0 in the world frame)
     future: torch.Tensor | None = None  # (B, S, D) node's true future states (training)
     # Bookkeeping, not fed to the network.
     row_scene: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (B,)
@@ -442,7 +443,7 @@ def build_batch(
         return torch.from_numpy(array).to(dtype)
 
     has_future = futures is not None
-    return GraphBatch(
+    batch = GraphBatch(
         history=tensor(cat("history")),
         history_mask=tensor(cat("history_mask"), torch.bool),
         neighbors=tensor(cat("neighbors")),
@@ -452,12 +453,18 @@ def build_batch(
         plan=tensor(np.concatenate(plans, axis=0)),
         plan_mask=tensor(cat("plan_mask"), torch.bool),
         origin=tensor(cat("origin")),
+        heading=torch.zeros(len(row_type)),
         future=tensor(cat("future")) if has_future else None,
         row_scene=sort(cat("row_scene")),
         row_agent=sort(cat("row_agent")),
         row_plan=sort(cat("row_plan")),
         edges=[r["edges"] for r in per_scene],
     )
+    if config.frame == "heading":  # each row turned so that its present velocity points along +x
+        velocity = batch.history[:, -1, 2:4]
+        angle = torch.atan2(velocity[:, 1], velocity[:, 0])
+        batch = replace(batch.rotate(-angle), heading=angle)
+    return batch
 
 
 def feature_scale(config: ModelConfig, position: float, velocity: float, acceleration: float) -> torch.Tensor:

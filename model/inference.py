@@ -397,6 +397,11 @@ class ScenePredictor:
         one addition and one conversion for all rows, not one per row)."""
         starts = np.concatenate([[0], np.cumsum(per_row)]).tolist()
         origin = batch.origin.numpy()
+        if bool(batch.heading.any()):  # from each row's heading frame back to the world's axes
+            angle = np.repeat(batch.heading.numpy().astype(np.float64), per_row)[:, None]
+            c, s_ = np.cos(angle), np.sin(angle)
+            px, py = positions[..., 0], positions[..., 1]
+            positions = np.stack((c * px - s_ * py, s_ * px + c * py), axis=-1)
         world = (positions + np.repeat(origin, per_row, axis=0)[:, None, :]).astype(np.float32, copy=False)
         latent = latent.astype(np.int64, copy=False)
         found: dict[int, list[tuple[int, int, AgentPrediction]]] = {s: [] for s in range(len(requests))}

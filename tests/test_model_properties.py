@@ -179,3 +179,61 @@ def test_most_likely_futures_follow_their_agent_whatever_the_order(eager_predict
         assert np.array_equal(p.latent, q.latent), key
         np.testing.assert_allclose(p.samples, q.samples, rtol=1e-4, atol=1e-3)
     assert {frozenset(e) for e in a.edges} == {frozenset(e) for e in b.edges}
+
+
+# The heading frame ------------------------------------------------------------------------
+
+
+def _turned(scene: Scene, angle: float, about: np.ndarray) -> Scene:
+    """The scene rotated by ``angle`` radians about the point ``about``."""
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.array([[c, -s], [s, c]])
+
+    def rotate(points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points) - about) @ turn.T + about
+
+    agents = tuple(Agent(a.id, a.type, rotate(a.history)) for a in scene.agents)
+    cond = scene.conditioning
+    return Scene(agents, None if cond is None else Conditioning(cond.agent_id, rotate(cond.plans)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(scenes())
+def test_the_heading_frame_turns_every_row_to_its_present_velocity(scene):
+    heading = CFG.replace(frame="heading")
+    world, turned = build_batch([scene], CFG), build_batch([scene], heading)
+    velocity = turned.history[:, -1, 2:4]
+    speed = world.history[:, -1, 2:4].norm(dim=-1)
+    assert torch.allclose(velocity[:, 0], speed, atol=1e-4 * (1 + speed.max()))
+    assert torch.allclose(velocity[:, 1], torch.zeros_like(speed), atol=1e-4 * (1 + speed.max()))
+    assert not world.heading.any()
+    # A rotation keeps every feature's length: history, neighbours and plans alike.
+    for name in ("history", "neighbors", "plan"):
+        a, b = getattr(world, name), getattr(turned, name)
+        lengths = [x.reshape(x.shape[0], -1, 2).norm(dim=-1) for x in (a, b)]
+        scale = 1 + (float(lengths[0].max()) if lengths[0].numel() else 0.0)
+        assert torch.allclose(*lengths, rtol=1e-4, atol=1e-4 * scale), name
+
+
+def test_heading_frame_predictions_turn_with_the_scene_and_world_frame_ones_do_not() -> None:
+    from model.inference import Request, ScenePredictor
+    from model.network import NHumanModel
+    from tests.scenes import crowd
+
+    scene, angle, about = crowd(5, seed=3), 1.1, np.array([2.0, -1.0])
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.array([[c, -s], [s, c]])
+    largest = {}
+    for frame in ("heading", "world"):
+        config = CFG.replace(frame=frame)
+        torch.manual_seed(0)
+        predictor = ScenePredictor(NHumanModel(config).eval(), config)
+        scenes_ = (scene, _turned(scene, angle, about))
+        [a], [b] = (predictor.predict([Request(s, num_samples=6, seed=5)]) for s in scenes_)
+        gaps = [
+            np.abs((np.asarray(p.samples, np.float64) - about) @ turn.T + about - np.asarray(q.samples)).max()
+            for p, q in zip(a.predictions, b.predictions, strict=True)
+        ]
+        largest[frame] = max(gaps)
+    assert largest["heading"] < 1e-3, largest  # the same futures, turned
+    assert largest["world"] > 1e-2, largest  # an untrained world-frame network sees a different scene

@@ -26,6 +26,7 @@ from training.train import (
     precompute,
     read_log,
     state_scale_from,
+    step_batch,
     step_groups,
     train,
     training_snapshots,
@@ -221,3 +222,26 @@ def test_train_all_continues_a_run_its_clock_cut_when_the_budget_is_raised(tmp_p
     assert more["stop_reason"] == "max_minutes"
     assert more["steps"] > first["steps"] and more["wall_s"] >= 0.15 * 60
     assert finished(runs / "eth", 0.15)
+
+
+def test_the_heading_frame_refuses_the_augmentations_that_turn_rows_out_of_it(tmp_path: Path) -> None:
+    heading = ModelConfig(frame="heading")
+    for changes in ({"rotation_augmentation": True}, {"rotation_augmentation": False, "mirror_augmentation": True}):
+        with pytest.raises(ValueError, match="heading frame"):
+            train(TrainConfig(**changes), tmp_path / "no-data", tmp_path / "run", model_cfg=heading, progress=False)
+
+
+def test_the_lateral_mirror_flips_y_alone_and_keeps_the_heading_frame() -> None:
+    from model.graph import build_batch
+    from tests.scenes import crowd
+
+    config = ModelConfig(frame="heading")
+    batch = build_batch([crowd(6, seed=2)], config)
+    cfg = TrainConfig(rotation_augmentation=False, lateral_mirror=True)
+    mirrored = step_batch([batch], [0], cfg, torch.Generator().manual_seed(0))
+    pairs = [x.reshape(x.shape[0], -1, 2) for x in (batch.history, mirrored.history)]
+    assert torch.equal(pairs[0][..., 0], pairs[1][..., 0])  # x (along the heading) unchanged
+    flipped = (pairs[1][..., 1] == -pairs[0][..., 1]).all(dim=1) & (pairs[0][..., 1] != 0).any(dim=1)
+    kept = (pairs[1][..., 1] == pairs[0][..., 1]).all(dim=1)
+    assert bool((flipped | kept).all()) and 0 < int(flipped.sum()) < batch.num_rows
+    assert bool((mirrored.history[:, -1, 2] >= 0).all())  # the present velocity still points along +x

@@ -45,6 +45,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-rotation", action="store_true", help="no rotation augmentation")
     p.add_argument("--mirror", action="store_true", help="mirror augmentation in x and y (courts)")
     p.add_argument(
+        "--lateral-mirror", action="store_true", help="mirror augmentation in y alone (with --model frame=heading)"
+    )
+    p.add_argument(
         "--nba-holdout-every",
         type=int,
         default=d.nba_holdout_every,
@@ -160,6 +163,8 @@ def _add_latent_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stride", type=int, default=2, help="every k-th validation frame is scored")
     p.add_argument("--only", default="", help="comma-separated variant names or slugs (default: all)")
     p.add_argument("--report", action="store_true", help="only rebuild the table from finished variants")
+    p.add_argument("--seed", type=int, default=0, help="seed of every variant's run")
+    p.add_argument("--table", default="latent", help="name of the results files (<table>.json, <table>.md)")
 
 
 def _add_train_all(sub: argparse._SubParsersAction) -> None:
@@ -172,6 +177,9 @@ def _add_train_all(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--minutes", type=float, default=60.0, help="budget per run")
     p.add_argument("--workers", type=int, default=2, help="runs at once (one thread each)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--heading-frame", action="store_true", help="pedestrians in the heading frame, lateral mirror, no rotation"
+    )
 
 
 def _add_render(sub: argparse._SubParsersAction) -> None:
@@ -279,13 +287,14 @@ def main(argv: list[str] | None = None) -> int:
             minutes=args.minutes,
             workers=args.workers,
             seed=args.seed,
+            heading=args.heading_frame,
         )
         return 0
     if args.command == "latent-study":
         from training.latent_study import report, study
 
         if args.report:
-            report(args.runs, args.out, split=args.split, minutes=args.minutes)
+            report(args.runs, args.out, split=args.split, minutes=args.minutes, seed=args.seed, table=args.table)
         else:
             only = [s for s in args.only.split(",") if s]
             study(
@@ -294,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                 args.out,
                 split=args.split,
                 minutes=args.minutes,
+                seed=args.seed,
+                table=args.table,
                 workers=args.workers,
                 stride=args.stride,
                 only=only,
@@ -326,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             conditioning_fraction=args.conditioning_fraction,
             rotation_augmentation=not args.no_rotation and args.dataset == "eth_ucy",
             mirror_augmentation=args.mirror,
+            lateral_mirror=args.lateral_mirror,
             nba_holdout_every=args.nba_holdout_every,
             frame_stride=args.frame_stride,
             max_val_rows=args.max_val_rows,

@@ -69,6 +69,9 @@ class TrainConfig:
     # Mirror every row in x, in y, in both or in neither, at random each step: the symmetries
     # of a basketball court (NBA; off for the paper's setting).
     mirror_augmentation: bool = False
+    # Mirror every row across its x axis (y -> -y) at random each step: people pass on either
+    # side. In the heading frame (ModelConfig.frame) the one symmetry left to augment with.
+    lateral_mirror: bool = False
     # NBA: every k-th training example is held out for validation and early stopping, so the
     # validation games are first seen at evaluation (0: validate on the validation games).
     nba_holdout_every: int = 10

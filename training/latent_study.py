@@ -54,6 +54,20 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "sampled z + KL floor 0.5": {"kl_floor": 0.5},
     "sampled z + input noise 0.5 + KL floor 0.07": {"input_noise": 0.5, "kl_floor": 0.07},
     "sampled z + KL floor 0.07, N_GMM=2 (beyond the paper)": {"kl_floor": 0.07, "model": {"mixture_components": 2}},
+    # Beyond the paper: the heading frame (ModelConfig.frame), with the defaults' remedies.
+    "heading frame, no augmentation": {
+        "input_noise": 0.5,
+        "kl_floor": 0.07,
+        "rotation_augmentation": False,
+        "model": {"frame": "heading"},
+    },
+    "heading frame + lateral mirror": {
+        "input_noise": 0.5,
+        "kl_floor": 0.07,
+        "rotation_augmentation": False,
+        "lateral_mirror": True,
+        "model": {"frame": "heading"},
+    },
 }
 
 
@@ -105,6 +119,7 @@ def study(
     stride: int = 2,
     workers: int = 2,
     only: list[str] | None = None,
+    table: str = "latent",
 ) -> dict[str, Any]:
     names = [n for n in VARIANTS if not only or n in only or slug(n) in only]
     todo = [n for n in names if not (Path(runs_dir) / slug(n) / "study.json").is_file()]
@@ -115,10 +130,12 @@ def study(
     else:
         for a in args:
             run_variant(*a)
-    return report(runs_dir, out_dir, split=split, minutes=minutes)
+    return report(runs_dir, out_dir, split=split, minutes=minutes, seed=seed, table=table)
 
 
-def report(runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: float) -> dict[str, Any]:
+def report(
+    runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: float, seed: int = 0, table: str = "latent"
+) -> dict[str, Any]:
     rows = []
     for name in VARIANTS:
         path = Path(runs_dir) / slug(name) / "study.json"
@@ -126,13 +143,13 @@ def report(runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: fl
             rows.append(json.loads(path.read_text()))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result = {"split": split, "minutes": minutes, "rows": rows}
-    (out / "latent.json").write_text(json.dumps(result, indent=1) + "\n")
+    result = {"split": split, "minutes": minutes, "seed": seed, "rows": rows}
+    (out / f"{table}.json").write_text(json.dumps(result, indent=1) + "\n")
     lines = [
         "# Latent remedies, same budget",
         "",
         f"`python -m training latent-study`: each variant trained on the `{split}` split's training scenes for "
-        f"{minutes:g} minutes (one thread, seed 0, two variants at a time on the 2-core machine), scored on the "
+        f"{minutes:g} minutes (one thread, seed {seed}, two variants at a time on the 2-core machine), scored on the "
         "split's validation files. R² = share of the variance of a person's 100 sampled 4.8 s endpoints explained "
         "by the latent value (mean over 512 rows; `chance` with the labels shuffled). Values = joint latent values "
         "with >= 1% of the mean p(z|x). Spread = p-weighted RMS distance of the 25 z-conditioned most-likely "
@@ -154,6 +171,6 @@ def report(runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: fl
             f"{val['ade_best_of_20']:.3f} / {val['fde_best_of_20']:.3f} | "
             f"{val['ade_most_likely']:.3f} / {val['fde_most_likely']:.3f} | {cv['ade']:.3f} / {cv['fde']:.3f} |"
         )
-    (out / "latent.md").write_text("\n".join(lines) + "\n")
+    (out / f"{table}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return result

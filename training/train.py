@@ -187,6 +187,9 @@ def step_batch(
     if cfg.mirror_augmentation:
         flips = torch.rand(batch.num_rows, 2, generator=angles) < 0.5
         batch = batch.mirror(flips[:, 0], flips[:, 1])
+    if cfg.lateral_mirror:
+        flips = torch.rand(batch.num_rows, generator=angles) < 0.5
+        batch = batch.mirror(torch.zeros_like(flips), flips)
     return batch
 
 
@@ -291,6 +294,11 @@ def train(
         )
         model_cfg = ModelConfig.from_dict(ckpt["config"])
     model_cfg = model_cfg or default_model_config(cfg)
+    if model_cfg.frame == "heading" and (cfg.rotation_augmentation or cfg.mirror_augmentation):
+        raise ValueError(
+            "rotation_augmentation and mirror_augmentation turn rows out of the heading frame: "
+            "off with frame='heading' (lateral_mirror is its augmentation)"
+        )
     torch.manual_seed(cfg.seed)
 
     train_snaps = training_snapshots(load_recordings(cfg, data_dir, "train"), cfg, model_cfg)

@@ -7,7 +7,9 @@ epochs) or its budget (``--minutes``) is spent; ``--workers`` runs go at once. A
 run is skipped: its log ends with an "end" record that early stopping wrote, or that a
 budget at least ``--minutes`` wrote. An interrupted run, or one stopped by a smaller budget,
 resumes from its ``last.pt`` within what is left of ``--minutes``. Settings beyond the
-defaults are the ones below, the same for every run.
+defaults are the ones below, the same for every run; ``--heading-frame`` trains the
+pedestrian splits in the heading frame (``ModelConfig.frame``) with the lateral mirror in
+place of the rotation augmentation.
 """
 
 from __future__ import annotations
@@ -16,17 +18,24 @@ import json
 import multiprocessing
 from pathlib import Path
 
+from model.config import ModelConfig
 from training.config import TrainConfig
 from training.train import default_model_config, read_log, train
 
 SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
-def run_config(name: str, patience: int, minutes: float, seed: int) -> TrainConfig:
+def run_config(name: str, patience: int, minutes: float, seed: int, heading: bool = False) -> TrainConfig:
     base = TrainConfig(patience=patience, max_minutes=minutes, seed=seed, max_epochs=1000)
     if name == "nba":
         return base.replace(dataset="nba", rotation_augmentation=False, mirror_augmentation=True, frame_stride=5)
+    if heading:
+        return base.replace(split=name, rotation_augmentation=False, lateral_mirror=True)
     return base.replace(split=name)
+
+
+def run_model_config(name: str, cfg: TrainConfig, heading: bool = False) -> ModelConfig:
+    return default_model_config(cfg, frame="heading") if heading and name != "nba" else default_model_config(cfg)
 
 
 def finished(run_dir: Path, minutes: float) -> bool:
@@ -39,15 +48,14 @@ def finished(run_dir: Path, minutes: float) -> bool:
     return last.get("stop_reason") != "max_minutes" or float(last.get("wall_s", 0.0)) >= minutes * 60 - 1
 
 
-def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed: int) -> dict:
+def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed: int, heading: bool = False) -> dict:
     out = Path(runs) / name
     if finished(out, minutes):
         return {"run": name, "skipped": "finished"}
-    cfg = run_config(name, patience, minutes, seed)
+    cfg = run_config(name, patience, minutes, seed, heading)
     last = out / "last.pt"
-    summary = train(
-        cfg, data, out, model_cfg=default_model_config(cfg), resume=last if last.is_file() else None, progress=False
-    )
+    model_cfg = run_model_config(name, cfg, heading)
+    summary = train(cfg, data, out, model_cfg=model_cfg, resume=last if last.is_file() else None, progress=False)
     print(json.dumps({"run": name, **summary}), flush=True)
     return {"run": name, **summary}
 
@@ -62,13 +70,14 @@ def train_all(
     minutes: float = 60.0,
     workers: int = 2,
     seed: int = 0,
+    heading: bool = False,
 ) -> list[dict]:
     jobs = []
     if nba:  # the longest run first, so that the others fill the second core around it
         jobs.append(("nba", nba))
     if eth_ucy:
         jobs += [(s, eth_ucy) for s in SPLITS]
-    jobs = [(n, d, runs, patience, minutes, seed) for n, d in jobs if not only or n in only]
+    jobs = [(n, d, runs, patience, minutes, seed, heading) for n, d in jobs if not only or n in only]
     if workers > 1 and len(jobs) > 1:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             return pool.starmap(run_one, jobs, chunksize=1)
