@@ -123,14 +123,15 @@ class GraphBatch:
         return replace(self, **values)
 
     def rotate(self, angle: torch.Tensor) -> GraphBatch:
-        """Rotate every feature of row b by ``angle[b]`` radians about its origin (augmentation)."""
+        """Rotate every feature of row b by ``angle[b]`` radians about its origin (augmentation,
+        and the heading frame); the row's axes, ``heading``, turn the other way."""
         c, s = torch.cos(angle).view(-1, 1), torch.sin(angle).view(-1, 1)  # (B, 1)
 
         def turn(pairs: torch.Tensor) -> torch.Tensor:
             px, py = pairs[..., 0], pairs[..., 1]
             return torch.stack((c * px - s * py, s * px + c * py), dim=-1)
 
-        return self._map_pairs(turn)
+        return replace(self._map_pairs(turn), heading=self.heading - angle.to(self.heading.dtype))
 
     def mirror(self, flip_x: torch.Tensor, flip_y: torch.Tensor) -> GraphBatch:
         """Mirror row b in x where ``flip_x[b]`` and in y where ``flip_y[b]`` (bool, (B,)):
@@ -462,8 +463,7 @@ def build_batch(
     )
     if config.frame == "heading":  # each row turned so that its present velocity points along +x
         velocity = batch.history[:, -1, 2:4]
-        angle = torch.atan2(velocity[:, 1], velocity[:, 0])
-        batch = replace(batch.rotate(-angle), heading=angle)
+        batch = batch.rotate(-torch.atan2(velocity[:, 1], velocity[:, 0]))
     return batch
 
 

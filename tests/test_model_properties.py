@@ -207,6 +207,9 @@ def test_the_heading_frame_turns_every_row_to_its_present_velocity(scene):
     assert torch.allclose(velocity[:, 0], speed, atol=1e-4 * (1 + speed.max()))
     assert torch.allclose(velocity[:, 1], torch.zeros_like(speed), atol=1e-4 * (1 + speed.max()))
     assert not world.heading.any()
+    present = world.history[:, -1, 2:4]
+    assert torch.allclose(turned.heading, torch.atan2(present[:, 1], present[:, 0]))
+    assert torch.allclose(world.rotate(turned.heading).heading, -turned.heading)  # axes turn against the features
     # A rotation keeps every feature's length: history, neighbours and plans alike.
     for name in ("history", "neighbors", "plan"):
         a, b = getattr(world, name), getattr(turned, name)
