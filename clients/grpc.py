@@ -134,6 +134,7 @@ def from_model_info(info: pb.ModelInfo) -> ModelInfo:
         decoder=info.decoder,
         most_likely=info.most_likely,
         latent_sampling=info.latent_sampling,
+        frame=info.frame,
         limits=Limits(
             lim.max_agents,
             lim.max_plans,

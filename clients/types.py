@@ -152,6 +152,7 @@ class ModelInfo:
     decoder: str = ""  # the decoder's loop: "native", "torchscript" or "compiled" ("": an older server)
     most_likely: str = ""  # what output "most_likely" returns: "expected" or "argmax" ("": an older server)
     latent_sampling: str = ""  # how samples draw z: "stratified" or "independent" ("": an older server)
+    frame: str = ""  # the axes each person is seen in: "world" or "heading" ("": an older server)
 
     @classmethod
     def from_json(cls, body: Mapping[str, Any]) -> ModelInfo:

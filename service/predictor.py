@@ -221,6 +221,7 @@ class Predictor:
             "decoder": self.model.decoder,
             "most_likely": self.model.config.most_likely_latent,
             "latent_sampling": self.model.latent_sampling,
+            "frame": self.model.config.frame,
             "limits": self.limits(),
         }
 

@@ -135,6 +135,10 @@ class ModelInfo(BaseModel):
         description='How a person\'s samples draw the latent value: "stratified" (in proportion to p(z|x), each '
         'sample still a draw from the model) or "independent".'
     )
+    frame: str = Field(
+        description='The axes each person is seen in: "world" (the paper\'s) or "heading" (turned to the person\'s '
+        "present velocity, so rotation invariant); answers are in world coordinates either way."
+    )
     limits: Limits
 
 

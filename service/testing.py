@@ -157,7 +157,7 @@ def wait_until(condition: Callable[[], bool], timeout: float = 20.0, interval: f
 # Scenes and artifacts for tests and benchmarks ----------------------------------------
 
 
-def export_test_model(path: str | Path, *, seed: int = 0) -> Path:
+def export_test_model(path: str | Path, *, seed: int = 0, frame: str = "world") -> Path:
     """A small artifact with random weights (wire tests need no trained model)."""
     import torch
 
@@ -166,7 +166,7 @@ def export_test_model(path: str | Path, *, seed: int = 0) -> Path:
     from model.network import NHumanModel
 
     torch.manual_seed(seed)
-    export(NHumanModel(ModelConfig()), path, name="test", version="0")
+    export(NHumanModel(ModelConfig(frame=frame)), path, name="test", version="0")
     return Path(path)
 
 

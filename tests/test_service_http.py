@@ -114,7 +114,7 @@ def test_probes_model_metrics_and_docs_answer(client: httpx.Client) -> None:
     assert info["dt"] == 0.4 and info["horizon"] == 12 and info["node_types"] == ["PEDESTRIAN"]
     assert info["limits"]["max_agents"] == 32 and info["parameters"] > 0
     assert info["decoder"] == ("native" if native.available() else "torchscript")  # decoder=auto
-    assert info["most_likely"] == "expected"
+    assert info["most_likely"] == "expected" and info["frame"] == "world"
     client.post("/predict", json=small_body())
     text = client.get("/metrics").text
     for name in ("nhuman_requests_total", "nhuman_request_seconds_bucket", "nhuman_batch_size_bucket"):
@@ -273,3 +273,29 @@ def test_predict_answers_the_same_by_its_direct_route_and_through_fastapis_route
     assert fast.status_code == via_router.status_code == 503
     assert fast.json() == via_router.json() and fast.json()["status"] == "UNAVAILABLE"
     assert wrong_method.status_code == 405
+
+
+def test_a_heading_frame_model_says_so_and_answers_in_world_coordinates(tmp_path: Path) -> None:
+    from clients import GrpcClient
+    from model.export import load
+    from model.graph import Agent, Conditioning, Scene
+    from model.inference import Request
+    from service.testing import export_test_model
+
+    path = export_test_model(tmp_path / "heading.pt", seed=4, frame="heading")
+    body = small_body(seed=9)
+    # float32 as in process (auto would take bfloat16 on a CPU with AVX-512 BF16).
+    settings = Settings(host="127.0.0.1", http_port=0, grpc_port=0, model=path, warmup=False, precision="float32")
+    with running_server(settings) as server, GrpcClient(server.grpc_target) as grpc_client:
+        assert httpx.get(f"{server.http_url}/model").json()["frame"] == "heading"
+        assert grpc_client.model().frame == "heading"
+        served = httpx.post(f"{server.http_url}/predict", json=body).json()["predictions"]
+    # The artifact's own answer in process, turned back to the world's axes there too.
+    agents = tuple(Agent(a["id"], a["type"], np.asarray(a["history"], float)) for a in body["agents"])
+    cond = body["conditioning"]
+    scene = Scene(agents, Conditioning(cond["agent_id"], np.asarray(cond["plans"], float)))
+    [local] = load(path).predict([Request(scene, num_samples=body["num_samples"], seed=9, horizon=body["horizon"])])
+    expected = {(p.agent_id, p.plan_index): np.asarray(p.samples) for p in local.predictions}
+    assert len(served) == len(expected) == 6
+    for p in served:
+        np.testing.assert_allclose(p["samples"], expected[(p["agent_id"], p["plan_index"])], atol=1e-4)

@@ -252,7 +252,7 @@ class Limits(_message.Message):
     def __init__(self, max_agents: _Optional[int] = ..., max_plans: _Optional[int] = ..., max_samples: _Optional[int] = ..., max_horizon: _Optional[int] = ..., max_history_points: _Optional[int] = ..., max_output_points: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "dt", "horizon", "history_length", "node_types", "edge_radius", "parameters", "limits", "precision", "decoder", "most_likely", "latent_sampling")
+    __slots__ = ("name", "version", "dt", "horizon", "history_length", "node_types", "edge_radius", "parameters", "limits", "precision", "decoder", "most_likely", "latent_sampling", "frame")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     DT_FIELD_NUMBER: _ClassVar[int]
@@ -266,6 +266,7 @@ class ModelInfo(_message.Message):
     DECODER_FIELD_NUMBER: _ClassVar[int]
     MOST_LIKELY_FIELD_NUMBER: _ClassVar[int]
     LATENT_SAMPLING_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     dt: float
@@ -279,4 +280,5 @@ class ModelInfo(_message.Message):
     decoder: str
     most_likely: str
     latent_sampling: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., dt: _Optional[float] = ..., horizon: _Optional[int] = ..., history_length: _Optional[int] = ..., node_types: _Optional[_Iterable[str]] = ..., edge_radius: _Optional[float] = ..., parameters: _Optional[int] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., precision: _Optional[str] = ..., decoder: _Optional[str] = ..., most_likely: _Optional[str] = ..., latent_sampling: _Optional[str] = ...) -> None: ...
+    frame: str
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., dt: _Optional[float] = ..., horizon: _Optional[int] = ..., history_length: _Optional[int] = ..., node_types: _Optional[_Iterable[str]] = ..., edge_radius: _Optional[float] = ..., parameters: _Optional[int] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., precision: _Optional[str] = ..., decoder: _Optional[str] = ..., most_likely: _Optional[str] = ..., latent_sampling: _Optional[str] = ..., frame: _Optional[str] = ...) -> None: ...
