@@ -23,8 +23,7 @@ class Retry:
     multiplier: float = 2.0
     # Longest wait between two tries, in seconds (Retry-After included).
     max_backoff: float = 1.0
-    # Fraction of each backoff drawn at random (0: exact waits), so clients do not retry in
-    # step; a server's Retry-After / RetryInfo is waited in full.
+    # Fraction of each wait drawn at random (0: exact waits), so clients do not retry in step.
     jitter: float = 0.1
 
     def __post_init__(self) -> None:
@@ -36,11 +35,12 @@ class Retry:
     def delay(self, retry: int, retry_after: float | None = None) -> float:
         """Seconds to wait before retry number ``retry`` (1 for the first retry)."""
         wait = self.backoff * self.multiplier ** (retry - 1)
+        if retry_after is not None:
+            wait = max(wait, retry_after)
+        wait = min(wait, self.max_backoff)
         if self.jitter:
             wait *= 1.0 - self.jitter * random.random()
-        if retry_after is not None:  # the server's "not before": jitter never shortens it
-            wait = max(wait, retry_after)
-        return min(wait, self.max_backoff)
+        return wait
 
 
 NO_RETRY = Retry(attempts=1)

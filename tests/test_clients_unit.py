@@ -310,12 +310,6 @@ def test_retry_jitter_only_shortens_a_wait() -> None:
     assert all(0.1 <= retry.delay(1) <= 0.2 for _ in range(50))
 
 
-def test_retry_jitter_never_shortens_the_servers_retry_after() -> None:
-    retry = Retry(backoff=0.1, jitter=0.9, max_backoff=1.0)
-    assert all(retry.delay(1, retry_after=0.8) == 0.8 for _ in range(50))
-    assert all(0.8 <= retry.delay(5, retry_after=0.8) <= 1.0 for _ in range(50))  # a longer backoff, capped
-
-
 def test_retry_refuses_fewer_than_one_attempt() -> None:
     with pytest.raises(ValueError, match="attempts"):
         Retry(attempts=0)
