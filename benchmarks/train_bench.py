@@ -120,6 +120,24 @@ def ddp_rows_per_second(cfg: TrainConfig, data: str, limit: int, steps: int, wor
     return sum(queue.get() for _ in range(world))
 
 
+def shown_path(value: str) -> Path:
+    """A data folder as the results file quotes it: inside the checkout relative to it, else
+    DATA/<what follows its last "data" folder> (the datasets' folder differs by machine)."""
+    path = Path(value).resolve()
+    if path.is_relative_to(ROOT):
+        return path.relative_to(ROOT)
+    if "data" in path.parts:
+        return Path("DATA", *path.parts[len(path.parts) - path.parts[::-1].index("data") :])
+    return path
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The run's command, as the results file quotes it."""
+    data = f"--data-eth {shown_path(args.data_eth)} --data-nba {shown_path(args.data_nba)}"
+    counts = f"--steps {args.steps} --rounds {args.rounds} --snapshots {args.snapshots}"
+    return f"python benchmarks/train_bench.py {data} {counts}"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-eth", default=str(ROOT / "tests" / "data" / "eth_ucy"))
@@ -129,21 +147,6 @@ def main() -> int:
     parser.add_argument("--snapshots", type=int, default=3000, help="training snapshots sampled per dataset")
     parser.add_argument("--out", default=str(RESULTS / "train"))
     args = parser.parse_args()
-
-    def command_line(args: argparse.Namespace) -> str:
-        """The run's command, its data folders as DATA/... (the datasets' folder differs by machine)."""
-
-        def shown(value: str) -> Path:
-            path = Path(value).resolve()
-            if path.is_relative_to(ROOT):
-                return path.relative_to(ROOT)
-            if "data" in path.parts:  # DATA/<what follows the last "data" folder>
-                return Path("DATA", *path.parts[len(path.parts) - path.parts[::-1].index("data") :])
-            return path
-
-        data = f"--data-eth {shown(args.data_eth)} --data-nba {shown(args.data_nba)}"
-        counts = f"--steps {args.steps} --rounds {args.rounds} --snapshots {args.snapshots}"
-        return f"python benchmarks/train_bench.py {data} {counts}"
 
     flags = cpu_flags()
     has_bf16 = bool({"avx512_bf16", "amx_bf16"} & flags)

@@ -221,8 +221,9 @@ def _rpc_error(exc: grpc.RpcError) -> NhumanError:
 
 
 def _retryable(error: NhumanError) -> bool:
-    # An answer over a size limit would be as large the next time.
-    return isinstance(error, Unavailable) and error.status in _RETRY_CODES and "larger than max" not in error.message
+    # Unavailable is RESOURCE_EXHAUSTED or UNAVAILABLE; an answer over a size limit would be as
+    # large the next time.
+    return isinstance(error, Unavailable) and "larger than max" not in error.message
 
 
 def _stream_messages(

@@ -40,6 +40,9 @@ PLAIN: dict[str, Any] = {
     "kl_anneal_steps": 500,
 }
 
+# The remedies the training defaults take (TrainConfig), on top of PLAIN.
+DEFAULT_REMEDIES: dict[str, Any] = {"input_noise": 0.5, "kl_floor": 0.07}
+
 # Variant name -> changes from PLAIN ("model": ModelConfig changes from the paper's).
 VARIANTS: dict[str, dict[str, Any]] = {
     "enumerated z (exact ELBO)": {"latent_samples": 0},
@@ -52,18 +55,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "sampled z + KL floor + MI + input noise": {"kl_floor": 0.07, "mi_weight": 1.0, "input_noise": 0.5},
     "sampled z + input noise 0.25": {"input_noise": 0.25},
     "sampled z + KL floor 0.5": {"kl_floor": 0.5},
-    "sampled z + input noise 0.5 + KL floor 0.07": {"input_noise": 0.5, "kl_floor": 0.07},
+    "sampled z + input noise 0.5 + KL floor 0.07": DEFAULT_REMEDIES,
     "sampled z + KL floor 0.07, N_GMM=2 (beyond the paper)": {"kl_floor": 0.07, "model": {"mixture_components": 2}},
     # Beyond the paper: the heading frame (ModelConfig.frame), with the defaults' remedies.
     "heading frame, no augmentation": {
-        "input_noise": 0.5,
-        "kl_floor": 0.07,
+        **DEFAULT_REMEDIES,
         "rotation_augmentation": False,
         "model": {"frame": "heading"},
     },
     "heading frame + lateral mirror": {
-        "input_noise": 0.5,
-        "kl_floor": 0.07,
+        **DEFAULT_REMEDIES,
         "rotation_augmentation": False,
         "lateral_mirror": True,
         "model": {"frame": "heading"},

@@ -25,17 +25,18 @@ from training.train import default_model_config, read_log, train
 SPLITS = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
-def run_config(name: str, patience: int, minutes: float, seed: int, heading: bool = False) -> TrainConfig:
+def run_config(
+    name: str, patience: int, minutes: float, seed: int, heading: bool = False
+) -> tuple[TrainConfig, ModelConfig]:
     base = TrainConfig(patience=patience, max_minutes=minutes, seed=seed, max_epochs=1000)
     if name == "nba":
-        return base.replace(dataset="nba", rotation_augmentation=False, mirror_augmentation=True, frame_stride=5)
+        cfg = base.replace(dataset="nba", rotation_augmentation=False, mirror_augmentation=True, frame_stride=5)
+        return cfg, default_model_config(cfg)
     if heading:
-        return base.replace(split=name, rotation_augmentation=False, lateral_mirror=True)
-    return base.replace(split=name)
-
-
-def run_model_config(name: str, cfg: TrainConfig, heading: bool = False) -> ModelConfig:
-    return default_model_config(cfg, frame="heading") if heading and name != "nba" else default_model_config(cfg)
+        cfg = base.replace(split=name, rotation_augmentation=False, lateral_mirror=True)
+        return cfg, default_model_config(cfg, frame="heading")
+    cfg = base.replace(split=name)
+    return cfg, default_model_config(cfg)
 
 
 def finished(run_dir: Path, minutes: float) -> bool:
@@ -52,9 +53,8 @@ def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed
     out = Path(runs) / name
     if finished(out, minutes):
         return {"run": name, "skipped": "finished"}
-    cfg = run_config(name, patience, minutes, seed, heading)
+    cfg, model_cfg = run_config(name, patience, minutes, seed, heading)
     last = out / "last.pt"
-    model_cfg = run_model_config(name, cfg, heading)
     summary = train(cfg, data, out, model_cfg=model_cfg, resume=last if last.is_file() else None, progress=False)
     print(json.dumps({"run": name, **summary}), flush=True)
     return {"run": name, **summary}
