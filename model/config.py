@@ -92,6 +92,8 @@ class ModelConfig:
             raise ValueError(f"most_likely_latent: {self.most_likely_latent!r} is not one of {_MOST_LIKELY_LATENT}")
         if self.frame not in _FRAMES:
             raise ValueError(f"frame: {self.frame!r} is not one of {_FRAMES}")
+        if not isinstance(self.use_acceleration, bool):
+            raise ValueError(f"use_acceleration: must be true or false, got {self.use_acceleration!r}")
         for name in (
             "history_length",
             "horizon",

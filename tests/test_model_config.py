@@ -21,6 +21,7 @@ def test_defaults_are_the_papers():
     assert (c.edge_combine, c.edge_influence, c.edge_radius) == ("sum", "bilstm", 3.0)
     assert (c.history_length, c.horizon, c.dt, c.max_speed) == (8, 12, 0.4, 12.42)
     assert c.num_latents == 25 and c.state_dim == 4
+    assert c.frame == "world"  # the beyond-paper option is off
 
 
 def test_config_is_frozen_and_round_trips_through_a_dict():
@@ -40,6 +41,7 @@ def test_config_is_frozen_and_round_trips_through_a_dict():
         ({"edge_radius": -1.0}, "edge_radius"),
         ({"node_types": ()}, "node_types"),
         ({"node_types": ("A", "A")}, "node_types"),
+        ({"use_acceleration": 1}, "use_acceleration"),
     ],
 )
 def test_invalid_config_names_the_field(changes, field):
