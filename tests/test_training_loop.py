@@ -245,3 +245,22 @@ def test_the_lateral_mirror_flips_y_alone_and_keeps_the_heading_frame() -> None:
     kept = (pairs[1][..., 1] == pairs[0][..., 1]).all(dim=1)
     assert bool((flipped | kept).all()) and 0 < int(flipped.sum()) < batch.num_rows
     assert bool((mirrored.history[:, -1, 2] >= 0).all())  # the present velocity still points along +x
+
+
+def test_the_latent_study_scores_the_deterministic_future_it_is_asked_for(tmp_path):
+    from training.latent_study import report, score
+
+    train(FAST, ETH, tmp_path / "run", model_cfg=TINY_CFG, progress=False)
+    best = tmp_path / "run" / "best.pt"
+    scores = {m: score(best, ETH, "eth", stride=1, seed=0, most_likely=m) for m in ("expected", "argmax")}
+    expected, argmax = scores["expected"]["val"], scores["argmax"]["val"]
+    assert expected["ade_best_of_20"] == argmax["ade_best_of_20"]  # the samples do not depend on it
+    assert expected["ade_most_likely"] != argmax["ade_most_likely"]
+    study = tmp_path / "study"
+    (study / "sampled-z").mkdir(parents=True)
+    row = {"variant": "sampled z", "changes": {}, "summary": {}, **scores["argmax"]}
+    (study / "sampled-z" / "study.json").write_text(json.dumps(row))
+    out = report(study, tmp_path / "out", split="eth", minutes=1, most_likely="argmax")
+    assert out["most_likely"] == "argmax" and len(out["rows"]) == 1
+    caption = (tmp_path / "out" / "latent.md").read_text()
+    assert "Most likely = the mode future of the most probable latent value" in caption

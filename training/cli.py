@@ -165,6 +165,12 @@ def _add_latent_study(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", action="store_true", help="only rebuild the table from finished variants")
     p.add_argument("--seed", type=int, default=0, help="seed of every variant's run")
     p.add_argument("--table", default="latent", help="name of the results files (<table>.json, <table>.md)")
+    p.add_argument(
+        "--most-likely",
+        choices=("expected", "argmax"),
+        default="expected",
+        help="the deterministic future scored: the p(z|x)-weighted mean of the mode futures, or argmax z's",
+    )
 
 
 def _add_train_all(sub: argparse._SubParsersAction) -> None:
@@ -294,7 +300,15 @@ def main(argv: list[str] | None = None) -> int:
         from training.latent_study import report, study
 
         if args.report:
-            report(args.runs, args.out, split=args.split, minutes=args.minutes, seed=args.seed, table=args.table)
+            report(
+                args.runs,
+                args.out,
+                split=args.split,
+                minutes=args.minutes,
+                seed=args.seed,
+                table=args.table,
+                most_likely=args.most_likely,
+            )
         else:
             only = [s for s in args.only.split(",") if s]
             study(
@@ -305,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
                 minutes=args.minutes,
                 seed=args.seed,
                 table=args.table,
+                most_likely=args.most_likely,
                 workers=args.workers,
                 stride=args.stride,
                 only=only,

@@ -76,9 +76,13 @@ def slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
-def score(checkpoint: Path, data_dir: str | Path, split: str, *, stride: int, seed: int) -> dict[str, Any]:
-    """Validation NLL, diagnostics and displacement errors of a checkpoint on the split's val files."""
+def score(
+    checkpoint: Path, data_dir: str | Path, split: str, *, stride: int, seed: int, most_likely: str = "expected"
+) -> dict[str, Any]:
+    """Validation NLL, diagnostics and displacement errors of a checkpoint on the split's val
+    files; ``most_likely``: the `ModelConfig.most_likely_latent` the deterministic future is scored with."""
     ckpt = load_checkpoint(checkpoint)
+    ckpt["config"] = {**ckpt["config"], "most_likely_latent": most_likely}
     network = model_from_checkpoint(ckpt).eval()
     config = network.config
     snaps = evaluation_snapshots(D.load_eth_ucy(data_dir, split, "val"), config, stride)
@@ -96,7 +100,9 @@ def score(checkpoint: Path, data_dir: str | Path, split: str, *, stride: int, se
     }
 
 
-def run_variant(name: str, data_dir: str, runs_dir: str, split: str, minutes: float, seed: int, stride: int) -> None:
+def run_variant(
+    name: str, data_dir: str, runs_dir: str, split: str, minutes: float, seed: int, stride: int, most_likely: str
+) -> None:
     torch.set_num_threads(1)
     out = Path(runs_dir) / slug(name)
     changes = {**PLAIN, **VARIANTS[name]}
@@ -104,7 +110,7 @@ def run_variant(name: str, data_dir: str, runs_dir: str, split: str, minutes: fl
     cfg = TrainConfig(split=split, seed=seed, max_minutes=minutes, patience=1000, **changes)
     summary = train(cfg, data_dir, out, model_cfg=default_model_config(cfg, **model_changes), progress=False)
     result = {"variant": name, "changes": VARIANTS[name], "summary": summary}
-    result.update(score(out / "best.pt", data_dir, split, stride=stride, seed=seed))
+    result.update(score(out / "best.pt", data_dir, split, stride=stride, seed=seed, most_likely=most_likely))
     (out / "study.json").write_text(json.dumps(result, indent=1) + "\n")
     print(f"{name}: R2 {result['latent']['endpoint_r2']:.2f} val ADE {result['val']['ade_best_of_20']:.3f}", flush=True)
 
@@ -121,21 +127,35 @@ def study(
     workers: int = 2,
     only: list[str] | None = None,
     table: str = "latent",
+    most_likely: str = "expected",
 ) -> dict[str, Any]:
     names = [n for n in VARIANTS if not only or n in only or slug(n) in only]
     todo = [n for n in names if not (Path(runs_dir) / slug(n) / "study.json").is_file()]
-    args = [(n, str(data_dir), str(runs_dir), split, minutes, seed, stride) for n in todo]
+    args = [(n, str(data_dir), str(runs_dir), split, minutes, seed, stride, most_likely) for n in todo]
     if workers > 1 and len(args) > 1:
         with multiprocessing.get_context("spawn").Pool(workers) as pool:
             pool.starmap(run_variant, args, chunksize=1)
     else:
         for a in args:
             run_variant(*a)
-    return report(runs_dir, out_dir, split=split, minutes=minutes, seed=seed, table=table)
+    return report(runs_dir, out_dir, split=split, minutes=minutes, seed=seed, table=table, most_likely=most_likely)
+
+
+_MOST_LIKELY = {
+    "expected": "the p(z|x)-weighted mean of the 25 latent values' mode futures (the service's default)",
+    "argmax": "the mode future of the most probable latent value (the paper's)",
+}
 
 
 def report(
-    runs_dir: str | Path, out_dir: str | Path, *, split: str, minutes: float, seed: int = 0, table: str = "latent"
+    runs_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    split: str,
+    minutes: float,
+    seed: int = 0,
+    table: str = "latent",
+    most_likely: str = "expected",
 ) -> dict[str, Any]:
     rows = []
     for name in VARIANTS:
@@ -144,7 +164,7 @@ def report(
             rows.append(json.loads(path.read_text()))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result = {"split": split, "minutes": minutes, "seed": seed, "rows": rows}
+    result = {"split": split, "minutes": minutes, "seed": seed, "most_likely": most_likely, "rows": rows}
     (out / f"{table}.json").write_text(json.dumps(result, indent=1) + "\n")
     lines = [
         "# Latent remedies, same budget",
@@ -154,7 +174,7 @@ def report(
         "split's validation files. R² = share of the variance of a person's 100 sampled 4.8 s endpoints explained "
         "by the latent value (mean over 512 rows; `chance` with the labels shuffled). Values = joint latent values "
         "with >= 1% of the mean p(z|x). Spread = p-weighted RMS distance of the 25 z-conditioned most-likely "
-        "endpoints from their mean.",
+        f"endpoints from their mean. Most likely = {_MOST_LIKELY[most_likely]}.",
         "",
         "| variant | steps | val NLL | KL per variable | I(x;z) | values | spread (m) | R² (chance) | "
         "best-of-20 ADE / FDE | most likely ADE / FDE | const. velocity |",
