@@ -146,16 +146,19 @@ def _train_on_fork(cfg: TrainConfig, steps: int = 200) -> NHumanModel:
 FORK_SCHEDULE = {"kl_anneal_steps": 100}
 
 
-def test_default_training_puts_each_branch_of_a_fork_on_its_own_latent_values():
-    model = _train_on_fork(TrainConfig(**FORK_SCHEDULE))
+@pytest.mark.parametrize("remedies", [{}, {"input_noise": 0.0}], ids=["default", "kl-floor-alone"])
+def test_default_training_puts_each_branch_of_a_fork_on_its_own_latent_values(remedies):
+    model = _train_on_fork(TrainConfig(**remedies, **FORK_SCHEDULE))
     report = fork_report(model, fork_batch(128, SMALL, 2)[0])
     assert report["mass_left"] >= 0.3 and report["mass_right"] >= 0.3, report
     assert report["both_branches_covered"] >= 0.95, report
 
 
-def test_the_fork_check_fails_on_a_collapsed_training():
-    """Without the remedies the latent collapses on this fork (the mixture takes the modes)."""
-    model = _train_on_fork(TrainConfig(kl_floor=0.0, input_noise=0.0, **FORK_SCHEDULE))
+@pytest.mark.parametrize("input_noise", [0.0, 0.5], ids=["no-remedy", "input-noise-alone"])
+def test_the_fork_check_fails_on_a_collapsed_training(input_noise):
+    """Without the KL floor the latent collapses on this fork (the mixture takes the modes),
+    with or without the input noise: why the default takes both."""
+    model = _train_on_fork(TrainConfig(kl_floor=0.0, input_noise=input_noise, **FORK_SCHEDULE))
     report = fork_report(model, fork_batch(128, SMALL, 2)[0])
     assert min(report["mass_left"], report["mass_right"]) < 0.3, report
 
