@@ -1,17 +1,19 @@
 """Served throughput at 32 clients against the model's own rate in process: prints a table, writes results.
 
-    python benchmarks/serving_bench.py [--seconds 10] [--clients 32]
+    python benchmarks/serving_bench.py [--seconds 10] [--clients 32] [--rounds 3]
 
 The standard scene (10 people + a robot with one plan, 20 samples, horizon 12). In process:
 scenes per second of one model call handed ``--clients`` such scenes (validated, batched,
 predicted and unpacked, no transport), measured before, between and after the served runs.
-Served: ``nhuman serve`` with its default settings (a worker per CPU), and with one worker,
+Served: ``nhuman serve`` with its default settings (a worker per CPU) in ``--rounds`` rounds
+of both transports in turn, and with one worker once,
 loaded by generators that take almost no CPU from the server on a 2-core machine: `wrk`
 (HTTP/1.1, ``--clients`` keep-alive connections) and `h2load` from nghttp2 (gRPC unary
 calls: HTTP/2 POSTs of the length-prefixed protobuf, ``--clients`` connections with one
 call in flight each). Each
 generator's CPU time is reported, the server's, and how busy its model threads were. Goal:
-served >= 90% of in process over both transports.
+served >= 90% of in process over both transports, the median of the
+default's rounds (one 10 s run moves by a few percent with this VM's speed).
 
 Where the difference goes, measured in the same run: the same scenes through the predictor's
 batcher and worker threads from 32 coroutines in this process (no transport), and each
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import itertools
 import json
 import re
 import resource
@@ -156,6 +159,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds per load run")
     parser.add_argument("--clients", type=int, default=32)
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="served runs per transport with the default settings (goal: their median)"
+    )
     parser.add_argument("--model", type=Path, default=None, help="artifact (default: the shipped one)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an internal setting")
     args = parser.parse_args()
@@ -179,19 +185,22 @@ def main() -> None:
     }
     workers = worker_count(Settings(**internal))
     served = {}
-    # The default (a worker per CPU), then one worker: the same transports, side by side.
+    # The default (a worker per CPU) in --rounds rounds of both transports in turn, then one
+    # worker once: the same transports, side by side.
     for count in dict.fromkeys((workers, 1)):
-        label = "" if count == workers else f", {count} worker"
+        rounds = args.rounds if count == workers else 1
         server = ServerProcess(model, batching=True, internal={**internal, "workers": str(count)})
         try:
             with grpc.insecure_channel(server.grpc) as channel:  # the frame h2load sends is a valid call
                 reply = pb_grpc.PredictorStub(channel).Predict(grpc_request(standard_scene()), timeout=30)
                 assert reply.predictions, "empty gRPC answer"
-            for transport_name, run in runs.items():
-                name = transport_name + label
+            for turn, (transport_name, run) in itertools.product(range(rounds), runs.items()):
+                name = transport_name + (f", {count} worker" if count != workers else "")
+                name += f", round {turn + 1}" if rounds > 1 else ""
                 run(server)  # warm: the first seconds fill the batcher's and the allocator's pools
                 served[name] = _with_cpu(server, run)
                 served[name]["workers"] = count
+                served[name]["transport"] = transport_name
                 reference.append(in_process(predictor, args.clients, args.seconds / 2))
                 served[name]["in_process_scenes_per_s"] = (reference[-2] + reference[-1]) / 2
                 served[name]["ratio"] = served[name]["scenes_per_s"] / served[name]["in_process_scenes_per_s"]
@@ -207,6 +216,10 @@ def main() -> None:
             print(f"{name} alone: {transport[name]['scenes_per_s']:.0f} requests/s", flush=True)
     finally:
         server.stop()
+    goal = {
+        t: float(np.median([r["ratio"] for r in served.values() if r["transport"] == t and r["workers"] == workers]))
+        for t in runs
+    }
     batcher_reference = (reference[0] + reference[1]) / 2
     summary = {
         "machine": machine.describe(),
@@ -223,6 +236,8 @@ def main() -> None:
         "transport_alone": transport,
         "workers": workers,
         "goal_ratio": GOAL,
+        "rounds": args.rounds,
+        "median_ratio": goal,
     }
     (RESULTS / "serving.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_markdown(summary)
@@ -281,7 +296,8 @@ def write_markdown(s: dict) -> None:
         "# Served against in process (`benchmarks/serving_bench.py`)",
         "",
         f"{machine.line(s['machine'])}. Model `{s['model']}`, `nhuman serve` with its default settings "
-        f"({s['workers']} workers: one per CPU), and with one worker; "
+        f"({s['workers']} workers: one per CPU; {s['rounds']} rounds of both transports in turn), and with one "
+        "worker; "
         f"standard scene (10 people + robot, 20 samples, horizon 12); {s['clients']} clients, "
         f"{s['seconds']:g} s per run after a warm-up run. In process: one model call of {s['clients']} scenes, "
         f"back to back, at the start, after the batcher run, and after each served run ({ref} scenes/s); "
@@ -289,25 +305,28 @@ def write_markdown(s: dict) -> None:
         "",
         "| transport (generator) | served scenes/s | in process scenes/s | served / in process | errors | "
         "generator CPU (cores) | server CPU (cores) | machine idle | VM steal | model calls running | "
-        "requests per call | goal |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "requests per call |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in s["served"].items():
         errors = (r.get("non_2xx") or 0) + (r.get("failed") or 0) + sum(r.get("server_errors", {}).values())
-        met = "met" if r["ratio"] >= s["goal_ratio"] else "missed"
-        goal = f">= {s['goal_ratio']:.0%}: {met}" if r.get("workers", s["workers"]) == s["workers"] else "-"
         lines.append(
             f"| {name} | {r['scenes_per_s']:.0f} | {r['in_process_scenes_per_s']:.0f} | {r['ratio']:.0%} | {errors} | "
             f"{r['generator_cpu_cores']:.2f} | {r['server_cpu_cores']:.2f} | {r['machine_idle_share']:.0%} | "
-            f"{r['machine_steal_share']:.0%} | {r['model_calls_running']:.2f} | {r['mean_batch']:.1f} | "
-            f"{goal} |"
+            f"{r['machine_steal_share']:.0%} | {r['model_calls_running']:.2f} | {r['mean_batch']:.1f} |"
         )
     b = s["through_batcher"]
+    verdicts = [
+        f"{t} {ratio:.1%} ({'met' if ratio >= s['goal_ratio'] else 'missed'})" for t, ratio in s["median_ratio"].items()
+    ]
     lines += [
+        "",
+        f"Goal: served >= {s['goal_ratio']:.0%} of in process with the default settings, the median of its "
+        f"{s['rounds']} rounds per transport: " + "; ".join(verdicts) + ".",
         "",
         "Model calls running: the server's model threads busy with a call, on average, summed over its "
         "workers (one call at a time in each of several workers, two in a lone one); requests per call: the "
-        "batches they got (the server's `/metrics`). The goal is the default's (the first two rows).",
+        "batches they got (the server's `/metrics`).",
         "",
         "Where the difference goes:",
         "",
