@@ -196,7 +196,7 @@ def main() -> None:
                 assert reply.predictions, "empty gRPC answer"
             for turn, (transport_name, run) in itertools.product(range(rounds), runs.items()):
                 name = transport_name + (f", {count} worker" if count != workers else "")
-                name += f", round {turn + 1}" if rounds > 1 else ""
+                name += f", {turn + 1}/{rounds}" if rounds > 1 else ""
                 run(server)  # warm: the first seconds fill the batcher's and the allocator's pools
                 served[name] = _with_cpu(server, run)
                 served[name]["workers"] = count
