@@ -264,3 +264,17 @@ def test_the_latent_study_scores_the_deterministic_future_it_is_asked_for(tmp_pa
     assert out["most_likely"] == "argmax" and len(out["rows"]) == 1
     caption = (tmp_path / "out" / "latent.md").read_text()
     assert "Most likely = the mode future of the most probable latent value" in caption
+
+
+def test_train_all_continues_a_run_stopped_early_when_the_patience_is_raised(tmp_path):
+    from training.train_all import finished, train_all
+
+    runs = tmp_path / "runs"
+    first = train_all(str(ETH), None, str(runs), only=["eth"], minutes=3, workers=1, patience=1)[0]
+    assert first["stop_reason"] == "early_stopping"
+    assert finished(runs / "eth", 3, patience=1) and not finished(runs / "eth", 3, patience=2)
+    again = train_all(str(ETH), None, str(runs), only=["eth"], minutes=3, workers=1, patience=1)
+    assert again == [{"run": "eth", "skipped": "finished"}]
+    more = train_all(str(ETH), None, str(runs), only=["eth"], minutes=3, workers=1, patience=2)[0]
+    assert more["epochs"] > first["epochs"] and more["stop_reason"] == "early_stopping"
+    assert finished(runs / "eth", 3, patience=2)

@@ -282,13 +282,14 @@ def train(
     started = time.monotonic()
 
     ckpt = load_checkpoint(resume) if resume else None
-    if ckpt is not None:
+    if ckpt is not None:  # the stopping rules and threads are the caller's; the rest the run's
         cfg = TrainConfig.from_dict(
             {
                 **ckpt["train_config"],
                 "max_minutes": cfg.max_minutes,
                 "max_epochs": cfg.max_epochs,
                 "max_steps": cfg.max_steps,
+                "patience": cfg.patience,
                 "threads": cfg.threads,
             }
         )

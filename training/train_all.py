@@ -4,9 +4,10 @@
 
 Each run trains on one thread until its validation NLL stops improving (``--patience``
 epochs) or its budget (``--minutes``) is spent; ``--workers`` runs go at once. A finished
-run is skipped: its log ends with an "end" record that early stopping wrote, or that a
-budget at least ``--minutes`` wrote. An interrupted run, or one stopped by a smaller budget,
-resumes from its ``last.pt`` within what is left of ``--minutes``. Settings beyond the
+run is skipped: its log ends with an "end" record that early stopping with at least this
+``--patience`` wrote, or that a budget at least ``--minutes`` wrote. An interrupted run, one
+stopped by a smaller budget, or one stopped early by a smaller ``--patience`` goes on from
+its ``last.pt`` (within what is left of ``--minutes``). Settings beyond the
 defaults are the ones below, the same for every run; ``--heading-frame`` trains the
 pedestrian splits in the heading frame (``ModelConfig.frame``) with the lateral mirror in
 place of the rotation augmentation.
@@ -39,19 +40,24 @@ def run_config(
     return cfg, default_model_config(cfg)
 
 
-def finished(run_dir: Path, minutes: float) -> bool:
+def finished(run_dir: Path, minutes: float, patience: int | None = None) -> bool:
     log = run_dir / "metrics.jsonl"
     ends = [r for r in read_log(log) if r.get("kind") == "end"] if log.is_file() else []
     if not ends:
         return False
     last = ends[-1]
-    # A run cut by its clock goes on when the budget is raised; any other stop is final.
-    return last.get("stop_reason") != "max_minutes" or float(last.get("wall_s", 0.0)) >= minutes * 60 - 1
+    # A run cut by its clock goes on when the budget is raised, one stopped early when the
+    # patience is (its config.json: the settings of its last start); any other stop is final.
+    if last.get("stop_reason") == "max_minutes":
+        return float(last.get("wall_s", 0.0)) >= minutes * 60 - 1
+    if last.get("stop_reason") == "early_stopping" and patience is not None:
+        return patience <= json.loads((run_dir / "config.json").read_text())["train"]["patience"]
+    return True
 
 
 def run_one(name: str, data: str, runs: str, patience: int, minutes: float, seed: int, heading: bool = False) -> dict:
     out = Path(runs) / name
-    if finished(out, minutes):
+    if finished(out, minutes, patience):
         return {"run": name, "skipped": "finished"}
     cfg, model_cfg = run_config(name, patience, minutes, seed, heading)
     last = out / "last.pt"
