@@ -216,7 +216,7 @@ def main() -> None:
             print(f"{name} alone: {transport[name]['scenes_per_s']:.0f} requests/s", flush=True)
     finally:
         server.stop()
-    goal = {
+    median = {
         t: float(np.median([r["ratio"] for r in served.values() if r["transport"] == t and r["workers"] == workers]))
         for t in runs
     }
@@ -237,7 +237,7 @@ def main() -> None:
         "workers": workers,
         "goal_ratio": GOAL,
         "rounds": args.rounds,
-        "median_ratio": goal,
+        "median_ratio": median,
     }
     (RESULTS / "serving.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_markdown(summary)

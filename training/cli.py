@@ -299,31 +299,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "latent-study":
         from training.latent_study import report, study
 
+        table = {
+            "split": args.split,
+            "minutes": args.minutes,
+            "seed": args.seed,
+            "table": args.table,
+            "most_likely": args.most_likely,
+        }
         if args.report:
-            report(
-                args.runs,
-                args.out,
-                split=args.split,
-                minutes=args.minutes,
-                seed=args.seed,
-                table=args.table,
-                most_likely=args.most_likely,
-            )
+            report(args.runs, args.out, **table)
         else:
             only = [s for s in args.only.split(",") if s]
-            study(
-                args.data,
-                args.runs,
-                args.out,
-                split=args.split,
-                minutes=args.minutes,
-                seed=args.seed,
-                table=args.table,
-                most_likely=args.most_likely,
-                workers=args.workers,
-                stride=args.stride,
-                only=only,
-            )
+            study(args.data, args.runs, args.out, workers=args.workers, stride=args.stride, only=only, **table)
         return 0
 
     if args.command == "train":
