@@ -9,8 +9,9 @@
 2. Narrow calls: one sample per person, 2-15 rows, padded to 16 rows (the default) or not.
 3. Parts: one call over 1-10 standard scenes, in parts of at most 256 samples (the
    default) or in one part per thread.
-4. Idle gaps: the standard scene on one core and with the decoder in 2 threads, each call
-   after 0, 2, 20 or 50 ms of sleep (a planner asking at 10 Hz leaves the machine idle).
+4. Idle gaps: the standard scene on one core and with the decoder in 2 threads (its helper
+   steered off the caller's CPU, the default, and not), each call after 0, 2, 20, 50 or
+   100 ms of sleep (a planner asking at 10 Hz leaves the machine idle).
 
 Every A/B pair is timed interleaved in one process (this VM's speed drifts by tens of
 percent within minutes). Writes benchmarks/results/<cpu family>/decoder.{json,md}. A seeded random
@@ -69,17 +70,20 @@ def interleaved(a, b, runs: int) -> tuple[float, float]:
     return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
 
 
-def in_blocks(a, b, runs: int, rounds: int = 3) -> tuple[float, float]:
-    """p50 ms of a and of b, each in blocks of back-to-back calls, the blocks taking turns."""
-    ta, tb = [], []
+def in_blocks(fns, runs: int, rounds: int = 3, pause_s: float = 0.0) -> list[float]:
+    """p50 ms of each function, in blocks of back-to-back calls, the blocks taking turns; with
+    ``pause_s``, a sleep before each call, not timed."""
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(rounds):
-        for fn, out in ((a, ta), (b, tb)):
+        for fn, out in zip(fns, times, strict=True):
             for i in range(3 + max(1, runs // rounds)):
+                if pause_s:
+                    time.sleep(pause_s)
                 t = time.perf_counter()
                 fn()
                 if i >= 3:
                     out.append(time.perf_counter() - t)
-    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
+    return [float(np.median(t) * 1e3) for t in times]
 
 
 def floor(predictor: ScenePredictor, config: ModelConfig, runs: int) -> dict:
@@ -203,19 +207,24 @@ def gaps(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
     one = ScenePredictor(script(model), config)
     split = ScenePredictor(script(model), config, decoder_threads=2)
     req = Request(crowd(10, seed=0), num_samples=20, seed=0)
+    steering = native.available()
+
+    def unsteered() -> None:  # the helper thread woken wherever the kernel puts it
+        torch.ops.nhuman.steer_helpers(False)
+        try:
+            split.predict([req])
+        finally:
+            torch.ops.nhuman.steer_helpers(True)
+
+    fns = [lambda: one.predict([req]), lambda: split.predict([req])] + ([unsteered] if steering else [])
     out = []
-    for gap_ms in (0, 2, 20, 50):
-
-        def after_gap(predictor: ScenePredictor, gap_s: float = gap_ms / 1e3) -> None:
-            if gap_s:
-                time.sleep(gap_s)
-            predictor.predict([req])
-
-        # the sleep is inside the timed call here; it is taken off below
-        a, b = in_blocks(lambda: after_gap(one), lambda: after_gap(split), max(20, runs // 3))
-        a, b = a - gap_ms, b - gap_ms
-        out.append({"gap_ms": gap_ms, "one_core_ms": a, "split_ms": b})
-        print(f"after {gap_ms:2d} ms idle: one core {a:6.2f} ms, decoder in 2 threads {b:6.2f} ms")
+    for gap_ms in (0, 2, 20, 50, 100):
+        got = in_blocks(fns, max(20, runs // 3), pause_s=gap_ms / 1e3)
+        row = {"gap_ms": gap_ms, "one_core_ms": got[0], "split_ms": got[1]}
+        row["split_unsteered_ms"] = got[2] if steering else None
+        out.append(row)
+        more = f", helper not steered {got[2]:6.2f} ms" if steering else ""
+        print(f"after {gap_ms:3d} ms idle: one core {got[0]:6.2f} ms, decoder in 2 threads {got[1]:6.2f} ms{more}")
     return out
 
 
@@ -310,16 +319,18 @@ def write_markdown(s: dict) -> None:
         "",
         "## Idle gaps (standard scene)",
         "",
-        "Each call follows a sleep of the given length (a planner asking at 10 Hz leaves the "
-        "machine idle between its requests); the sleep is not counted. Where the two columns meet "
-        "after a long sleep, this VM gives the two decoder threads less than two cores' speed "
-        "after idleness, and the split gains little for sporadic requests.",
+        "Each call follows a sleep of the given length, not counted (a planner asking at 10 Hz "
+        "leaves the machine idle between its requests). The C++ loop's helper thread is woken with "
+        "the caller's CPU taken out of its affinity (`steered`); the last column wakes it wherever "
+        "the kernel puts it, which after a sleep can be the caller's own CPU, where it waits until "
+        "the caller has decoded every part alone.",
         "",
-        "| idle before each call | one core, ms | decoder in 2 threads, ms |",
-        "|---:|---:|---:|",
+        "| idle before each call | one core, ms | decoder in 2 threads, ms | the same, helper not steered, ms |",
+        "|---:|---:|---:|---:|",
     ]
     for r in s["gaps"]:
-        lines.append(f"| {r['gap_ms']} ms | {r['one_core_ms']:.2f} | {r['split_ms']:.2f} |")
+        unsteered = "-" if r.get("split_unsteered_ms") is None else f"{r['split_unsteered_ms']:.2f}"
+        lines.append(f"| {r['gap_ms']} ms | {r['one_core_ms']:.2f} | {r['split_ms']:.2f} | {unsteered} |")
     (RESULTS / "decoder.md").write_text("\n".join(lines) + "\n")
 
 

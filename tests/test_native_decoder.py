@@ -354,6 +354,87 @@ def test_decode_rows_is_decode_on_the_gathered_gates_in_any_parts_and_threads(bf
                 assert torch.equal(got, reference), (mode, parts, threads, len(given))
 
 
+def _decode_in_two_threads(case) -> torch.Tensor:
+    (gx, gz, hx, hz), (node, latent), a0, weights, noise = case
+    tail = (*weights, *noise, -5.0, 2.0, 3.0, False, False, 2, 2, [])
+    return torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail)
+
+
+def _helpers() -> dict[int, tuple[int, set[int]]]:
+    """The library's helper threads (Linux names them): tid -> (times it has been run on a
+    CPU, the CPUs it may run on)."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            if Path(f"/proc/self/task/{tid}/comm").read_text().strip() == "nhuman-decoder":
+                runs = int(Path(f"/proc/self/task/{tid}/schedstat").read_text().split()[2])
+                out[int(tid)] = (runs, os.sched_getaffinity(int(tid)))
+        except (FileNotFoundError, ProcessLookupError):  # a thread that has just ended
+            pass
+    return out
+
+
+def _woken_helpers_cpus(case) -> list[set[int]]:
+    """Decode in two threads -> the CPUs of each helper thread woken meanwhile."""
+    before = _helpers()
+    _decode_in_two_threads(case)
+    return [cpus for tid, (runs, cpus) in _helpers().items() if runs > before.get(tid, (0,))[0]]
+
+
+@needs_native
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs Linux and 2 CPUs"
+)
+def test_the_decoders_helper_is_woken_off_the_callers_cpu() -> None:
+    """A helper thread woken onto its caller's CPU waits there until the caller has decoded
+    every part alone: so each is handed its task with the caller's CPU out of its affinity
+    (and all of the caller's CPUs with the steering off). The answer stays the same."""
+    case = _rows_case(256)
+    reference = _decode_in_two_threads(case)
+    allowed = os.sched_getaffinity(0)
+    a, b = sorted(allowed)[:2]
+    try:
+        for cpu, other in ((a, b), (b, a), (a, b)):
+            os.sched_setaffinity(0, {cpu})  # this thread only (Linux): the caller on one CPU
+            assert torch.equal(_decode_in_two_threads(case), reference)
+            woken = _woken_helpers_cpus(case)
+            assert woken, "no helper thread named nhuman-decoder was woken"
+            assert all(cpu not in h and other in h for h in woken), (cpu, woken)
+        os.sched_setaffinity(0, allowed)
+        assert torch.ops.nhuman.steer_helpers(False) is True
+        assert torch.equal(_decode_in_two_threads(case), reference)
+        woken = _woken_helpers_cpus(case)
+        assert woken and all(h == allowed for h in woken), woken
+    finally:
+        torch.ops.nhuman.steer_helpers(True)
+        os.sched_setaffinity(0, allowed)
+
+
+def _decode_in_a_child(queue) -> None:
+    torch.set_num_threads(1)  # torch's own OpenMP threads hang in a forked child otherwise
+    queue.put(_decode_in_two_threads(_rows_case(256)).numpy())
+
+
+@needs_native
+def test_a_forked_child_decodes_in_threads_of_its_own() -> None:
+    """The parent's helper threads do not exist in a forked child: it makes its own."""
+    import multiprocessing
+
+    reference = _decode_in_two_threads(_rows_case(256))  # the parent's helpers exist now
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_decode_in_a_child, args=(queue,))
+    child.start()
+    try:
+        got = queue.get(timeout=60)
+    finally:
+        child.join(timeout=60)
+        if child.is_alive():
+            child.kill()
+    assert child.exitcode == 0
+    np.testing.assert_array_equal(got, reference.numpy())
+
+
 @needs_native
 def test_decode_rows_refuses_rows_outside_the_gates_and_no_parts() -> None:
     (gx, gz, hx, hz), (node, latent), a0, weights, noise = _rows_case(16)

@@ -21,7 +21,6 @@
 // too each output is one fixed sequence of dot products over its row.
 
 #include <ATen/ATen.h>
-#include <ATen/Parallel.h>
 #include <c10/core/InferenceMode.h>
 #include <torch/library.h>
 
@@ -32,14 +31,21 @@
 #include <cstdint>
 #include <cstring>
 #include <exception>
+#include <functional>
 #include <mutex>
 #include <span>
+#include <thread>
 #include <memory>
 #include <tuple>
 #include <vector>
 
 #if defined(__x86_64__)
 #include <immintrin.h>
+#endif
+#if defined(__linux__)
+#include <pthread.h>
+#include <sched.h>
+#include <unistd.h>
 #endif
 
 #if defined(__x86_64__) && (defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 11))
@@ -759,6 +765,144 @@ at::Tensor decode(
   return d.out;
 }
 
+// The decoder's helper threads: long-lived (a thread made per call would start cold under
+// load), each handed one task at a time. On Linux a helper is woken with the caller's CPU
+// taken out of its affinity: once the process has slept (a planner's requests at 10 Hz),
+// Linux may wake it onto the caller's own CPU (seen on a VM, where the idle vCPU counts as
+// busy), and there it waits until the caller has decoded every part alone.
+class HelperPool {
+ public:
+  std::atomic<bool> steering{true};  // off only to measure what it buys (decoder_bench.py)
+
+  void launch(std::function<void()> task) {
+    Helper* h = nullptr;
+    {
+      std::lock_guard<std::mutex> hold(lock_);
+#if defined(__linux__)
+      if (pid_ != getpid()) {  // a forked child has none of the parent's threads
+        idle_.clear();
+        pid_ = getpid();
+        have_allowed_ = false;
+      }
+      if (!have_allowed_)  // the CPUs helpers may use: the first caller's (a pinned caller's later are not)
+        have_allowed_ = sched_getaffinity(0, sizeof allowed_, &allowed_) == 0;
+#endif
+      if (!idle_.empty()) {
+        h = idle_.back();
+        idle_.pop_back();
+      }
+    }
+    const int avoid = steering && have_allowed_ ? caller_cpu() : -1;
+    if (h == nullptr) {  // a new helper; never freed: it may outlive static destruction
+      h = new Helper;
+      h->task = std::move(task);
+      h->avoided = avoid;
+      std::thread([this, h, avoid] {
+#if defined(__linux__)
+        pthread_setname_np(pthread_self(), "nhuman-decoder");  // so top -H and /proc name it
+#endif
+        steer(0, avoid);
+        loop(h);
+      }).detach();
+      return;
+    }
+    if (h->avoided != avoid) {
+      steer(h->tid, avoid);
+      h->avoided = avoid;
+    }
+    {
+      std::lock_guard<std::mutex> hold(h->lock);
+      h->task = std::move(task);
+    }
+    h->wake.notify_one();
+  }
+
+ private:
+  struct Helper {
+    std::mutex lock;
+    std::condition_variable wake;
+    std::function<void()> task;
+    int tid = 0;
+    int avoided = -1;  // the CPU left out of its affinity (-1: none)
+  };
+
+  void loop(Helper* h) {
+#if defined(__linux__)
+    h->tid = static_cast<int>(gettid());
+#endif
+    for (;;) {
+      std::function<void()> task;
+      {
+        std::unique_lock<std::mutex> hold(h->lock);
+        h->wake.wait(hold, [h] { return static_cast<bool>(h->task); });
+        task = std::move(h->task);
+        h->task = nullptr;
+      }
+      current_ = h;
+      task();  // never throws: decode_rows's work keeps its failure for the caller
+      release();
+    }
+  }
+
+ public:
+  // The calling helper back among the idle ones, once per task (no-op on other threads): a
+  // task calls it before its caller can see the work done, so that the next call finds this
+  // helper, steered and warm, rather than making another.
+  void release() {
+    Helper* const h = current_;
+    if (h == nullptr) return;
+    current_ = nullptr;
+    std::lock_guard<std::mutex> hold(lock_);
+    idle_.push_back(h);
+  }
+
+ private:
+  static thread_local Helper* current_;  // the task this helper runs, until released
+
+  static int caller_cpu() {
+#if defined(__linux__)
+    return sched_getcpu();
+#else
+    return -1;
+#endif
+  }
+
+  // A helper's CPUs: the allowed ones less `avoid` (all of them where that leaves none, or
+  // avoid is -1).
+  void steer(int tid, int avoid) const {
+#if defined(__linux__)
+    if (!have_allowed_) return;
+    cpu_set_t mask = allowed_;
+    if (avoid >= 0 && CPU_ISSET(avoid, &mask) && CPU_COUNT(&mask) >= 2) CPU_CLR(avoid, &mask);
+    sched_setaffinity(tid, sizeof mask, &mask);  // a failure leaves the helper where it was
+#else
+    (void)tid;
+    (void)avoid;
+#endif
+  }
+
+  std::mutex lock_;
+  std::vector<Helper*> idle_;
+  bool have_allowed_ = false;
+#if defined(__linux__)
+  pid_t pid_ = getpid();
+  cpu_set_t allowed_;
+#endif
+};
+
+thread_local HelperPool::Helper* HelperPool::current_ = nullptr;
+
+HelperPool& helper_pool() {
+  static HelperPool* const pool = new HelperPool;  // never destroyed: helpers outlive exit
+  return *pool;
+}
+
+void launch_helper(std::function<void()> task) { helper_pool().launch(std::move(task)); }
+void release_helper() { helper_pool().release(); }
+
+// Whether helpers are woken away from the caller's CPU (the default) -> the previous setting.
+bool steer_helpers(bool on) { return helper_pool().steering.exchange(on); }
+
 // All rows of one node type, in `parts` consecutive parts taken one at a time by `threads`
 // threads (this one and threads - 1 more), without the GIL: gates_const and h0 of row r
 // are gx[:, node[r]] + gz[:, latent[r]] and hx[:, node[r]] + hz[:, latent[r]]. Each part's
@@ -792,7 +936,7 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
   const auto work = [](Shared& sh) {
     c10::InferenceMode guard;  // thread-local
     const int64_t rows = sh.d.total;
-    for (int64_t i; (i = sh.next.fetch_add(1)) < sh.parts;) {
+    for (int64_t i = sh.next.fetch_add(1); i < sh.parts;) {
       if (!sh.failed) {  // after a failure the parts left are only counted
         try {
           sh.d.run(rows * i / sh.parts, rows * (i + 1) / sh.parts);
@@ -802,15 +946,17 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
           sh.failed = true;
         }
       }
+      const int64_t next = sh.next.fetch_add(1);  // taken before part i counts as done
+      if (next >= sh.parts) release_helper();    // so a helper is idle again before its caller returns
       if (sh.done.fetch_add(1) + 1 == sh.parts) {
         std::lock_guard<std::mutex> hold(sh.lock);
         sh.finished.notify_all();
       }
+      i = next;
     }
+    release_helper();  // one that found no part left
   };
-  // Helpers from torch's inter-op thread pool: long-lived threads (a thread made per call
-  // would start cold under load, and MKL keeps buffers per thread).
-  for (int64_t t = 1; t < threads; ++t) at::launch([shared, work] { work(*shared); });
+  for (int64_t t = 1; t < threads; ++t) launch_helper([shared, work] { work(*shared); });
   work(*shared);
   {
     std::unique_lock<std::mutex> hold(shared->lock);
@@ -1314,6 +1460,7 @@ TORCH_LIBRARY(nhuman, lib) {
       &decode_rows);
   lib.def("pack_decoder(Tensor w_rec, Tensor w_head, Tensor b_head, bool bfloat16) -> Tensor[]", &pack_decoder);
   lib.def("bfloat16_supported() -> bool", &bfloat16_supported);
+  lib.def("steer_helpers(bool on) -> bool", &steer_helpers);
   lib.def(
       "masked_lstm(Tensor x, Tensor mask, Tensor weight_ih, Tensor weight_hh, Tensor bias, Tensor gate_scale) "
       "-> (Tensor, Tensor)",
