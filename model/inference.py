@@ -212,7 +212,7 @@ class ScenePredictor:
     def set_decoder_threads(self, threads: int) -> None:
         """Split the decoder's samples between this many threads (each at torch's intra-op
         thread count; TorchScript and the C++ loop release the GIL), for calls with at least
-        ``MIN_PART_ROWS`` samples per thread: the C++ loop's own (torch's inter-op pool), the
+        ``MIN_PART_ROWS`` samples per thread: the C++ loop's own (the library's helper threads), the
         TorchScript loop's in a Python pool. Samples never interact in the decoder: with the
         C++ loop the answer is the same bit for bit, with the TorchScript loop to float
         rounding (narrower matrices; a given call's split is fixed, so the same request alone
