@@ -70,19 +70,31 @@ def interleaved(a, b, runs: int) -> tuple[float, float]:
     return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
 
 
-def in_blocks(fns, runs: int, rounds: int = 3, pause_s: float = 0.0) -> list[float]:
-    """p50 ms of each function, in blocks of back-to-back calls, the blocks taking turns; with
-    ``pause_s``, a sleep before each call, not timed."""
-    times: list[list[float]] = [[] for _ in fns]
+def in_blocks(a, b, runs: int, rounds: int = 3) -> tuple[float, float]:
+    """p50 ms of a and of b, each in blocks of back-to-back calls, the blocks taking turns."""
+    ta, tb = [], []
     for _ in range(rounds):
-        for fn, out in zip(fns, times, strict=True):
+        for fn, out in ((a, ta), (b, tb)):
             for i in range(3 + max(1, runs // rounds)):
-                if pause_s:
-                    time.sleep(pause_s)
                 t = time.perf_counter()
                 fn()
                 if i >= 3:
                     out.append(time.perf_counter() - t)
+    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
+
+
+def after_pauses(fns, runs: int, pause_s: float) -> list[float]:
+    """p50 ms of each function, each call after a sleep of ``pause_s`` (not timed); the
+    functions take turns call by call, in an order shuffled every round (seeded)."""
+    order = np.random.default_rng(0)
+    times: list[list[float]] = [[] for _ in fns]
+    for r in range(3 + runs):
+        for k in order.permutation(len(fns)):
+            time.sleep(pause_s)
+            t = time.perf_counter()
+            fns[k]()
+            if r >= 3:
+                times[k].append(time.perf_counter() - t)
     return [float(np.median(t) * 1e3) for t in times]
 
 
@@ -219,7 +231,7 @@ def gaps(model: NHumanModel, config: ModelConfig, runs: int) -> list[dict]:
     fns = [lambda: one.predict([req]), lambda: split.predict([req])] + ([unsteered] if steering else [])
     out = []
     for gap_ms in (0, 2, 20, 50, 100):
-        got = in_blocks(fns, max(20, runs // 3), pause_s=gap_ms / 1e3)
+        got = after_pauses(fns, max(20, runs // 3), gap_ms / 1e3)
         row = {"gap_ms": gap_ms, "one_core_ms": got[0], "split_ms": got[1]}
         row["split_unsteered_ms"] = got[2] if steering else None
         out.append(row)
@@ -320,10 +332,10 @@ def write_markdown(s: dict) -> None:
         "## Idle gaps (standard scene)",
         "",
         "Each call follows a sleep of the given length, not counted (a planner asking at 10 Hz "
-        "leaves the machine idle between its requests). The C++ loop's helper thread is woken with "
-        "the caller's CPU taken out of its affinity (`steered`); the last column wakes it wherever "
-        "the kernel puts it, which after a sleep can be the caller's own CPU, where it waits until "
-        "the caller has decoded every part alone.",
+        "leaves the machine idle between its requests); the three settings take turns call by call. "
+        "The C++ loop's helper thread is woken with the caller's CPU taken out of its affinity (the "
+        "default); the last column wakes it wherever the kernel puts it, which after a sleep can be "
+        "the caller's own CPU, where it waits until the caller has decoded every part alone.",
         "",
         "| idle before each call | one core, ms | decoder in 2 threads, ms | the same, helper not steered, ms |",
         "|---:|---:|---:|---:|",
