@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -367,7 +368,8 @@ def _helpers() -> dict[int, tuple[int, set[int]]]:
     for tid in os.listdir("/proc/self/task"):
         try:
             if Path(f"/proc/self/task/{tid}/comm").read_text().strip() == "nhuman-decoder":
-                runs = int(Path(f"/proc/self/task/{tid}/schedstat").read_text().split()[2])
+                stat = Path(f"/proc/self/task/{tid}/schedstat")
+                runs = int(stat.read_text().split()[2]) if stat.exists() else 0
                 out[int(tid)] = (runs, os.sched_getaffinity(int(tid)))
         except (FileNotFoundError, ProcessLookupError):  # a thread that has just ended
             pass
@@ -375,7 +377,9 @@ def _helpers() -> dict[int, tuple[int, set[int]]]:
 
 
 def _woken_helpers_cpus(case) -> list[set[int]]:
-    """Decode in two threads -> the CPUs of each helper thread woken meanwhile."""
+    """Decode in two threads -> the CPUs of each helper thread woken meanwhile (after a pause
+    in which a helper woken late by an earlier call has finished)."""
+    time.sleep(0.05)
     before = _helpers()
     _decode_in_two_threads(case)
     return [cpus for tid, (runs, cpus) in _helpers().items() if runs > before.get(tid, (0,))[0]]
@@ -385,6 +389,7 @@ def _woken_helpers_cpus(case) -> list[set[int]]:
 @pytest.mark.skipif(
     not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs Linux and 2 CPUs"
 )
+@pytest.mark.skipif(not Path("/proc/self/schedstat").exists(), reason="no /proc/<pid>/schedstat here")
 def test_the_decoders_helper_is_woken_off_the_callers_cpu() -> None:
     """A helper thread woken onto its caller's CPU waits there until the caller has decoded
     every part alone: so each is handed its task with the caller's CPU out of its affinity
@@ -410,14 +415,36 @@ def test_the_decoders_helper_is_woken_off_the_callers_cpu() -> None:
         os.sched_setaffinity(0, allowed)
 
 
+@needs_native
+def test_decode_rows_keeps_no_reference_to_its_inputs_once_it_returns() -> None:
+    """A helper thread late to wake may hold the call's state after the call has returned:
+    the inputs must not be in it (one made from a numpy array is freed under the GIL, which
+    ends that thread, and the process, if Python is finalizing)."""
+    (gx, gz, hx, hz), (node, latent), a0, weights, noise = _rows_case(256)
+    inputs = (gx, gz, hx, hz, node, latent, a0, *weights, *noise)
+
+    def references() -> list[int]:
+        return [torch._C._storage_Use_Count(t.untyped_storage()._cdata) for t in inputs]
+
+    before = references()
+    for i in range(200):
+        if i % 10 == 0:
+            time.sleep(0.02)  # the helper sleeps: it may wake late for the next call
+        tail = (*weights, *noise, -5.0, 2.0, 3.0, False, False, 2, 2, [])
+        torch.ops.nhuman.decode_rows(gx, gz, hx, hz, node, latent, a0, *tail)
+        assert references() == before, i
+
+
 def _decode_in_a_child(queue) -> None:
     torch.set_num_threads(1)  # torch's own OpenMP threads hang in a forked child otherwise
-    queue.put(_decode_in_two_threads(_rows_case(256)).numpy())
+    got = _decode_in_two_threads(_rows_case(256)).numpy()
+    queue.put((got, len(_helpers()) if Path("/proc/self/task").exists() else None))
 
 
 @needs_native
 def test_a_forked_child_decodes_in_threads_of_its_own() -> None:
-    """The parent's helper threads do not exist in a forked child: it makes its own."""
+    """The parent's helper threads do not exist in a forked child: it makes its own (and
+    does not hand its part to one of the parent's, which would leave the caller all of it)."""
     import multiprocessing
 
     reference = _decode_in_two_threads(_rows_case(256))  # the parent's helpers exist now
@@ -426,13 +453,14 @@ def test_a_forked_child_decodes_in_threads_of_its_own() -> None:
     child = context.Process(target=_decode_in_a_child, args=(queue,))
     child.start()
     try:
-        got = queue.get(timeout=60)
+        got, helpers = queue.get(timeout=60)
     finally:
         child.join(timeout=60)
         if child.is_alive():
             child.kill()
     assert child.exitcode == 0
     np.testing.assert_array_equal(got, reference.numpy())
+    assert helpers is None or helpers >= 1, "the child decoded without a helper thread of its own"
 
 
 @needs_native

@@ -34,6 +34,7 @@
 #include <functional>
 #include <mutex>
 #include <span>
+#include <system_error>
 #include <thread>
 #include <memory>
 #include <tuple>
@@ -45,6 +46,7 @@
 #if defined(__linux__)
 #include <pthread.h>
 #include <sched.h>
+#include <sys/syscall.h>
 #include <unistd.h>
 #endif
 
@@ -772,63 +774,115 @@ at::Tensor decode(
 // busy), and there it waits until the caller has decoded every part alone.
 class HelperPool {
  public:
+  HelperPool() {
+#if defined(__linux__)
+    // The lock is held across a fork (a helper holding it then would leave the child's
+    // locked for good), and the child, which has none of the parent's threads, starts afresh.
+    pthread_atfork([] { helper_pool_lock().lock(); }, [] { helper_pool_lock().unlock(); },
+                   [] {
+                     reset_after_fork();
+                     helper_pool_lock().unlock();
+                   });
+#endif
+  }
+
   std::atomic<bool> steering{true};  // off only to measure what it buys (decoder_bench.py)
 
-  void launch(std::function<void()> task) {
+  // Hands the task to an idle helper, or a new one -> false where none can take it (the
+  // pool is at its bound, or no thread could be made): the caller does the work itself.
+  bool launch(std::function<void()> task) {
     Helper* h = nullptr;
-    {
-      std::lock_guard<std::mutex> hold(lock_);
+    bool have_mask = false;
 #if defined(__linux__)
-      if (pid_ != getpid()) {  // a forked child has none of the parent's threads
-        idle_.clear();
-        pid_ = getpid();
-        have_allowed_ = false;
-      }
-      if (!have_allowed_)  // the CPUs helpers may use: the first caller's (a pinned caller's later are not)
-        have_allowed_ = sched_getaffinity(0, sizeof allowed_, &allowed_) == 0;
+    cpu_set_t mask;
 #endif
+    {
+      std::lock_guard<std::mutex> hold(helper_pool_lock());
       if (!idle_.empty()) {
         h = idle_.back();
         idle_.pop_back();
+      } else if (count_ >= bound()) {
+        return false;
+      } else {
+        ++count_;
       }
+#if defined(__linux__)
+      if (!have_allowed_)  // the CPUs helpers may use: those of the first caller
+        have_allowed_ = sched_getaffinity(0, sizeof allowed_, &allowed_) == 0;
+      have_mask = have_allowed_;
+      mask = allowed_;
+#endif
     }
-    const int avoid = steering && have_allowed_ ? caller_cpu() : -1;
+    int avoid = -1;
+#if defined(__linux__)
+    if (have_mask && steering) {
+      avoid = sched_getcpu();
+      if (avoid >= 0 && CPU_ISSET(avoid, &mask) && CPU_COUNT(&mask) >= 2) CPU_CLR(avoid, &mask);
+    }
+#endif
     if (h == nullptr) {  // a new helper; never freed: it may outlive static destruction
       h = new Helper;
       h->task = std::move(task);
-      h->avoided = avoid;
-      std::thread([this, h, avoid] {
+      try {
+        std::thread([=, this] {
 #if defined(__linux__)
-        pthread_setname_np(pthread_self(), "nhuman-decoder");  // so top -H and /proc name it
+          pthread_setname_np(pthread_self(), "nhuman-decoder");  // so top -H and /proc name it
+          if (have_mask && sched_setaffinity(0, sizeof mask, &mask) == 0) h->avoided = avoid;
 #endif
-        steer(0, avoid);
-        loop(h);
-      }).detach();
-      return;
+          loop(h);
+        }).detach();
+      } catch (const std::system_error&) {
+        delete h;
+        std::lock_guard<std::mutex> hold(helper_pool_lock());
+        --count_;
+        return false;
+      }
+      return true;
     }
-    if (h->avoided != avoid) {
-      steer(h->tid, avoid);
-      h->avoided = avoid;
+#if defined(__linux__)
+    if (have_mask && h->avoided != avoid) {
+      h->avoided = sched_setaffinity(h->tid, sizeof mask, &mask) == 0 ? avoid : kUnknown;
     }
+#endif
     {
       std::lock_guard<std::mutex> hold(h->lock);
       h->task = std::move(task);
     }
     h->wake.notify_one();
+    return true;
+  }
+
+  // The calling helper back among the idle ones, once per task (no-op on other threads): a
+  // task calls it before its caller can see the work done, so that the next call finds this
+  // helper, steered and warm, rather than making another.
+  void release() {
+    Helper* const h = current_;
+    if (h == nullptr) return;
+    current_ = nullptr;
+    std::lock_guard<std::mutex> hold(helper_pool_lock());
+    idle_.push_back(h);
   }
 
  private:
+  static constexpr int kUnknown = -2;  // a helper's affinity after a failed change
+
   struct Helper {
     std::mutex lock;
     std::condition_variable wake;
     std::function<void()> task;
     int tid = 0;
-    int avoided = -1;  // the CPU left out of its affinity (-1: none)
+    int avoided = kUnknown;  // the CPU left out of its affinity (-1: none left out)
   };
+
+  static std::mutex& helper_pool_lock();
+  static void reset_after_fork();
+
+  // Helpers at most: some more than the CPUs, for calls at once and helpers late to wake.
+  static int64_t bound() { return 2 * std::max<int64_t>(1, std::thread::hardware_concurrency()) + 2; }
 
   void loop(Helper* h) {
 #if defined(__linux__)
-    h->tid = static_cast<int>(gettid());
+    h->tid = static_cast<int>(syscall(SYS_gettid));
 #endif
     for (;;) {
       std::function<void()> task;
@@ -844,48 +898,12 @@ class HelperPool {
     }
   }
 
- public:
-  // The calling helper back among the idle ones, once per task (no-op on other threads): a
-  // task calls it before its caller can see the work done, so that the next call finds this
-  // helper, steered and warm, rather than making another.
-  void release() {
-    Helper* const h = current_;
-    if (h == nullptr) return;
-    current_ = nullptr;
-    std::lock_guard<std::mutex> hold(lock_);
-    idle_.push_back(h);
-  }
-
- private:
   static thread_local Helper* current_;  // the task this helper runs, until released
 
-  static int caller_cpu() {
-#if defined(__linux__)
-    return sched_getcpu();
-#else
-    return -1;
-#endif
-  }
-
-  // A helper's CPUs: the allowed ones less `avoid` (all of them where that leaves none, or
-  // avoid is -1).
-  void steer(int tid, int avoid) const {
-#if defined(__linux__)
-    if (!have_allowed_) return;
-    cpu_set_t mask = allowed_;
-    if (avoid >= 0 && CPU_ISSET(avoid, &mask) && CPU_COUNT(&mask) >= 2) CPU_CLR(avoid, &mask);
-    sched_setaffinity(tid, sizeof mask, &mask);  // a failure leaves the helper where it was
-#else
-    (void)tid;
-    (void)avoid;
-#endif
-  }
-
-  std::mutex lock_;
   std::vector<Helper*> idle_;
+  int64_t count_ = 0;  // helpers made
   bool have_allowed_ = false;
 #if defined(__linux__)
-  pid_t pid_ = getpid();
   cpu_set_t allowed_;
 #endif
 };
@@ -897,7 +915,21 @@ HelperPool& helper_pool() {
   return *pool;
 }
 
-void launch_helper(std::function<void()> task) { helper_pool().launch(std::move(task)); }
+std::mutex& HelperPool::helper_pool_lock() {
+  static std::mutex* const lock = new std::mutex;  // never destroyed, as the pool
+  return *lock;
+}
+
+// In a forked child (its one thread holds the pool's lock): none of the helpers exist.
+void HelperPool::reset_after_fork() {
+  HelperPool& pool = helper_pool();
+  pool.idle_.clear();  // leaked: they belong to threads the child does not have
+  pool.count_ = 0;
+  pool.have_allowed_ = false;
+  current_ = nullptr;
+}
+
+bool launch_helper(std::function<void()> task) { return helper_pool().launch(std::move(task)); }
 void release_helper() { helper_pool().release(); }
 
 // Whether helpers are woken away from the caller's CPU (the default) -> the previous setting.
@@ -935,10 +967,10 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
   shared->parts = parts;
   const auto work = [](Shared& sh) {
     c10::InferenceMode guard;  // thread-local
-    const int64_t rows = sh.d.total;
-    for (int64_t i = sh.next.fetch_add(1); i < sh.parts;) {
+    for (int64_t i = sh.next.fetch_add(1); i < sh.parts;) {  // sh.d only with a part taken
       if (!sh.failed) {  // after a failure the parts left are only counted
         try {
+          const int64_t rows = sh.d.total;
           sh.d.run(rows * i / sh.parts, rows * (i + 1) / sh.parts);
         } catch (...) {
           std::lock_guard<std::mutex> hold(sh.lock);
@@ -956,14 +988,20 @@ at::Tensor decode_rows(const at::Tensor& gx, const at::Tensor& gz, const at::Ten
     }
     release_helper();  // one that found no part left
   };
-  for (int64_t t = 1; t < threads; ++t) launch_helper([shared, work] { work(*shared); });
+  for (int64_t t = 1; t < threads; ++t)  // with fewer helpers, the caller takes more parts
+    if (!launch_helper([shared, work] { work(*shared); })) break;
   work(*shared);
   {
     std::unique_lock<std::mutex> hold(shared->lock);
     shared->finished.wait(hold, [&] { return shared->done.load() == shared->parts; });
   }
+  // The inputs go with this call: a helper late to wake may hold `shared` last, and a tensor
+  // made from a numpy array frees it under the GIL, which ends such a thread (and the
+  // process) once Python is finalizing.
+  at::Tensor out = std::move(shared->d.out);
+  shared->d = Decoder{};
   if (shared->failure) std::rethrow_exception(shared->failure);
-  return shared->d.out;
+  return out;
 }
 
 // out (width) = bias + the sum over k of v1[k] w1[k, :] (k < k1), then of v2[k] w2[k, :]
