@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import logging
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -182,23 +183,31 @@ def lenient(message_type: Any) -> Callable[[bytes], Any]:
     return decode
 
 
-def _points(points: Any) -> np.ndarray:
-    return np.array([(p.x, p.y) for p in points], dtype=np.float64).reshape(-1, 2)
+def _point_arrays(sequences: Sequence[Any]) -> list[np.ndarray]:
+    """Each sequence of points as an (n, 2) float64 array: views of one array made in one
+    call (one numpy conversion per request, not per agent)."""
+    flat = np.array([c for points in sequences for p in points for c in (p.x, p.y)], dtype=np.float64)
+    bounds = list(itertools.accumulate((len(points) for points in sequences), initial=0))
+    flat = flat.reshape(-1, 2)
+    return [flat[lo:hi] for lo, hi in itertools.pairwise(bounds)]
 
 
 def to_query(request: pb.PredictRequest | Undecodable) -> Query:
     if isinstance(request, Undecodable):
         raise request.error
-    agents = [Agent(a.id, a.type, _points(a.history)) for a in request.agents]
     has_cond = request.HasField("conditioning")
     cond = request.conditioning
+    histories = [a.history for a in request.agents]
+    plans = [p.points for p in cond.plans] if has_cond else []
+    arrays = _point_arrays(histories + plans)
+    agents = [Agent(a.id, a.type, h) for a, h in zip(request.agents, arrays[: len(histories)], strict=True)]
     if request.output not in (pb.OUTPUT_UNSPECIFIED, pb.OUTPUT_SAMPLES, pb.OUTPUT_MOST_LIKELY):
         raise InvalidInput("output", f"unknown output {request.output}; use OUTPUT_SAMPLES or OUTPUT_MOST_LIKELY")
     return Query(
         agents=agents,
         dt=request.dt if request.HasField("dt") else None,
         conditioning_agent=cond.agent_id if has_cond else None,
-        plans=[_points(p.points) for p in cond.plans] if has_cond else (),
+        plans=arrays[len(histories) :] if has_cond else (),
         horizon=request.horizon if request.HasField("horizon") else None,
         num_samples=request.num_samples if request.HasField("num_samples") else None,
         most_likely=request.output == pb.OUTPUT_MOST_LIKELY,
@@ -237,7 +246,7 @@ def from_prediction(prediction: Prediction, model: dict[str, Any]) -> pb.Predict
     )
     for p in prediction.scene.predictions:
         samples = p.samples
-        entry = pb.AgentPrediction(
+        entry = out.predictions.add(  # in place: append would copy the message
             agent_id=p.agent_id,
             num_samples=samples.shape[0],
             horizon=samples.shape[1],
@@ -246,7 +255,6 @@ def from_prediction(prediction: Prediction, model: dict[str, Any]) -> pb.Predict
         entry.MergeFromString(packed_samples(samples))
         if p.plan_index is not None:
             entry.plan_index = p.plan_index
-        out.predictions.append(entry)
     return out
 
 
