@@ -70,19 +70,6 @@ def interleaved(a, b, runs: int) -> tuple[float, float]:
     return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
 
 
-def in_blocks(a, b, runs: int, rounds: int = 3) -> tuple[float, float]:
-    """p50 ms of a and of b, each in blocks of back-to-back calls, the blocks taking turns."""
-    ta, tb = [], []
-    for _ in range(rounds):
-        for fn, out in ((a, ta), (b, tb)):
-            for i in range(3 + max(1, runs // rounds)):
-                t = time.perf_counter()
-                fn()
-                if i >= 3:
-                    out.append(time.perf_counter() - t)
-    return float(np.median(ta) * 1e3), float(np.median(tb) * 1e3)
-
-
 def after_pauses(fns, runs: int, pause_s: float) -> list[float]:
     """p50 ms of each function, each call after a sleep of ``pause_s`` (not timed); the
     functions take turns call by call, in an order shuffled every round (seeded)."""

@@ -772,16 +772,23 @@ at::Tensor decode(
 // taken out of its affinity: once the process has slept (a planner's requests at 10 Hz),
 // Linux may wake it onto the caller's own CPU (seen on a VM, where the idle vCPU counts as
 // busy), and there it waits until the caller has decoded every part alone.
+class HelperPool;
+HelperPool& helper_pool();
+
 class HelperPool {
  public:
   HelperPool() {
 #if defined(__linux__)
     // The lock is held across a fork (a helper holding it then would leave the child's
     // locked for good), and the child, which has none of the parent's threads, starts afresh.
-    pthread_atfork([] { helper_pool_lock().lock(); }, [] { helper_pool_lock().unlock(); },
+    pthread_atfork([] { helper_pool().lock_.lock(); }, [] { helper_pool().lock_.unlock(); },
                    [] {
-                     reset_after_fork();
-                     helper_pool_lock().unlock();
+                     HelperPool& pool = helper_pool();  // its one thread holds the lock
+                     pool.idle_.clear();  // leaked: they belong to threads the child does not have
+                     pool.count_ = 0;
+                     pool.have_allowed_ = false;
+                     current_ = nullptr;
+                     pool.lock_.unlock();
                    });
 #endif
   }
@@ -797,7 +804,7 @@ class HelperPool {
     cpu_set_t mask;
 #endif
     {
-      std::lock_guard<std::mutex> hold(helper_pool_lock());
+      std::lock_guard<std::mutex> hold(lock_);
       if (!idle_.empty()) {
         h = idle_.back();
         idle_.pop_back();
@@ -833,7 +840,7 @@ class HelperPool {
         }).detach();
       } catch (const std::system_error&) {
         delete h;
-        std::lock_guard<std::mutex> hold(helper_pool_lock());
+        std::lock_guard<std::mutex> hold(lock_);
         --count_;
         return false;
       }
@@ -859,7 +866,7 @@ class HelperPool {
     Helper* const h = current_;
     if (h == nullptr) return;
     current_ = nullptr;
-    std::lock_guard<std::mutex> hold(helper_pool_lock());
+    std::lock_guard<std::mutex> hold(lock_);
     idle_.push_back(h);
   }
 
@@ -873,9 +880,6 @@ class HelperPool {
     int tid = 0;
     int avoided = kUnknown;  // the CPU left out of its affinity (-1: none left out)
   };
-
-  static std::mutex& helper_pool_lock();
-  static void reset_after_fork();
 
   // Helpers at most: some more than the CPUs, for calls at once and helpers late to wake.
   static int64_t bound() { return 2 * std::max<int64_t>(1, std::thread::hardware_concurrency()) + 2; }
@@ -900,6 +904,7 @@ class HelperPool {
 
   static thread_local Helper* current_;  // the task this helper runs, until released
 
+  std::mutex lock_;
   std::vector<Helper*> idle_;
   int64_t count_ = 0;  // helpers made
   bool have_allowed_ = false;
@@ -913,20 +918,6 @@ thread_local HelperPool::Helper* HelperPool::current_ = nullptr;
 HelperPool& helper_pool() {
   static HelperPool* const pool = new HelperPool;  // never destroyed: helpers outlive exit
   return *pool;
-}
-
-std::mutex& HelperPool::helper_pool_lock() {
-  static std::mutex* const lock = new std::mutex;  // never destroyed, as the pool
-  return *lock;
-}
-
-// In a forked child (its one thread holds the pool's lock): none of the helpers exist.
-void HelperPool::reset_after_fork() {
-  HelperPool& pool = helper_pool();
-  pool.idle_.clear();  // leaked: they belong to threads the child does not have
-  pool.count_ = 0;
-  pool.have_allowed_ = false;
-  current_ = nullptr;
 }
 
 bool launch_helper(std::function<void()> task) { return helper_pool().launch(std::move(task)); }
